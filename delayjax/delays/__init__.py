@@ -1,0 +1,63 @@
+"""Random delays: distributions, online statistics, execution models, the delayed-env wrapper."""
+
+from delayjax.delays import stats
+from delayjax.delays.distributions import (
+    cdf,
+    constant,
+    dmax_of,
+    from_pmf,
+    geometric,
+    sample,
+    uniform,
+    validate_pmf,
+)
+from delayjax.delays.execution import (
+    MODELS,
+    AgeTreeLevel,
+    PaperExecution,
+    age_path_probability,
+    age_tree,
+    all_age_paths,
+    executed_age_marginal,
+    executed_age_transition,
+    paper_execution,
+    reachable_age_paths,
+)
+from delayjax.delays.stats import DelayStats
+from delayjax.delays.wrapper import (
+    AgentObservation,
+    DelayConfig,
+    DelayedEnv,
+    DelayedState,
+    GroundTruth,
+    StepRecord,
+)
+
+__all__ = [
+    "MODELS",
+    "AgeTreeLevel",
+    "AgentObservation",
+    "DelayConfig",
+    "DelayStats",
+    "DelayedEnv",
+    "DelayedState",
+    "GroundTruth",
+    "PaperExecution",
+    "StepRecord",
+    "age_path_probability",
+    "age_tree",
+    "all_age_paths",
+    "cdf",
+    "constant",
+    "dmax_of",
+    "executed_age_marginal",
+    "executed_age_transition",
+    "from_pmf",
+    "geometric",
+    "paper_execution",
+    "reachable_age_paths",
+    "sample",
+    "stats",
+    "uniform",
+    "validate_pmf",
+]

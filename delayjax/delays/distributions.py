@@ -1,0 +1,108 @@
+"""Delay distributions: probability mass functions on ``{0, ..., dmax}`` (in agent steps).
+
+A delay distribution is a plain array ``pmf`` of shape ``[dmax + 1]`` with ``pmf[d] = P(delay = d)``;
+``dmax`` is its static length minus one. The constructors validate on the host (numpy, float64)
+and return a ``jnp`` array, so a pmf can be closed over or passed into jitted code; ``sample`` is
+jittable and vmappable.
+"""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+PMF_TOLERANCE = 1e-6
+
+
+def check_dmax(dmax: object, name: str = "dmax") -> int:
+    """Returns ``dmax`` as an int, or raises ``ValueError`` unless it is a non-negative integer."""
+    if isinstance(dmax, bool) or not isinstance(dmax, numbers.Integral):
+        raise ValueError(f"{name} must be a non-negative integer number of steps, got {dmax!r}")
+    if dmax < 0:
+        raise ValueError(f"{name} must be a non-negative integer number of steps, got {dmax}")
+    return int(dmax)
+
+
+def validate_pmf(probs: Sequence[float] | np.ndarray | jax.Array, dmax: int | None = None) -> np.ndarray:
+    """Checks a delay pmf on the host and returns it as float64 numpy.
+
+    Args:
+      probs: ``[dmax + 1]`` probabilities of delays ``0..dmax``.
+      dmax: if given, the length must be ``dmax + 1``.
+
+    Raises:
+      ValueError: if ``probs`` is not one-dimensional and non-empty, has a non-finite or negative
+        entry, does not sum to one within ``1e-6``, or its length does not match ``dmax``.
+    """
+    p = np.asarray(probs, dtype=np.float64)
+    if p.ndim != 1 or p.size == 0:
+        raise ValueError(f"a delay pmf must be a non-empty 1-D array over 0..dmax, got shape {p.shape}")
+    if dmax is not None:
+        dmax = check_dmax(dmax)
+        if p.size != dmax + 1:
+            raise ValueError(
+                f"a delay pmf for dmax={dmax} needs {dmax + 1} entries (delays 0..{dmax}), "
+                f"got {p.size}"
+            )
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"delay pmf has non-finite entries at delays {np.flatnonzero(~np.isfinite(p)).tolist()}")
+    if np.any(p < 0):
+        raise ValueError(f"delay pmf has negative entries at delays {np.flatnonzero(p < 0).tolist()}")
+    total = float(p.sum())
+    if abs(total - 1.0) > PMF_TOLERANCE:
+        raise ValueError(f"delay pmf sums to {total!r}, not 1 (tolerance {PMF_TOLERANCE})")
+    return p
+
+
+def from_pmf(probs: Sequence[float] | np.ndarray | jax.Array, dmax: int | None = None) -> jax.Array:
+    """A user-given delay pmf, validated (see ``validate_pmf``). Returns ``[dmax + 1]``."""
+    return jnp.asarray(validate_pmf(probs, dmax))
+
+
+def uniform(dmax: int) -> jax.Array:
+    """``U[0, dmax]``, the paper's delay law: ``pmf[d] = 1 / (dmax + 1)``. Returns ``[dmax + 1]``."""
+    dmax = check_dmax(dmax)
+    return jnp.asarray(np.full(dmax + 1, 1.0 / (dmax + 1)))
+
+
+def constant(delay: int, dmax: int | None = None) -> jax.Array:
+    """All mass on ``delay``; ``dmax`` (default ``delay``) sets the support length. ``[dmax + 1]``."""
+    delay = check_dmax(delay, "delay")
+    dmax = delay if dmax is None else check_dmax(dmax)
+    if delay > dmax:
+        raise ValueError(f"constant delay {delay} exceeds dmax={dmax}")
+    p = np.zeros(dmax + 1)
+    p[delay] = 1.0
+    return jnp.asarray(p)
+
+
+def geometric(dmax: int, p: float) -> jax.Array:
+    """Geometric law truncated to ``0..dmax``: ``pmf[d] ∝ p (1 - p)^d``. Returns ``[dmax + 1]``.
+
+    ``p`` in ``(0, 1]`` is the per-step arrival probability; ``p = 1`` is the zero delay.
+    """
+    dmax = check_dmax(dmax)
+    if not (isinstance(p, numbers.Real) and 0.0 < float(p) <= 1.0):
+        raise ValueError(f"geometric delay needs an arrival probability p in (0, 1], got {p!r}")
+    w = float(p) * (1.0 - float(p)) ** np.arange(dmax + 1)
+    return jnp.asarray(w / w.sum())
+
+
+def dmax_of(pmf: jax.Array | np.ndarray) -> int:
+    """The largest delay of a pmf (its static length minus one)."""
+    return int(np.shape(pmf)[-1]) - 1
+
+
+def cdf(pmf: jax.Array) -> jax.Array:
+    """``F(d) = P(delay <= d)`` for ``d = 0..dmax``; the last entry is forced to exactly one."""
+    return jnp.cumsum(pmf, axis=-1).at[..., -1].set(1.0)
+
+
+def sample(key: jax.Array, pmf: jax.Array, shape: Sequence[int] = ()) -> jax.Array:
+    """Draws delays (int32, values in ``0..dmax``) of the given shape. Jittable and vmappable."""
+    logits = jnp.log(jnp.asarray(pmf))
+    return jax.random.categorical(key, logits, shape=tuple(shape)).astype(jnp.int32)

@@ -1,0 +1,484 @@
+"""A functional wrapper that puts random observation and action delays around any ``Env``.
+
+Semantics (DESIGN.md §2; time ``t`` counts agent steps, one ``step`` call each):
+
+* ``step(state, a_t)`` issues ``a_t`` with delay ``δ_t ~ D_a``; it reaches the executor at ``t + δ_t``.
+  The executor applies the newest-issued action that has arrived (``e_t`` = its age); before any
+  arrives, the default action (zeros), which counts as issued before the episode with no delay.
+* The environment steps with the executed action and emits ``o_{t+1}`` with ``r_t`` and
+  ``done_t``; the message gets delay ``ω ~ D_o`` and also carries the executor's report ``e_t``.
+  The first observation of an episode is delivered at once (``ω = 0``).
+* Before choosing ``a_{t+1}`` the agent holds the newest-emitted observation that has arrived,
+  ``o_{t+1-age}``, and knows ``age``. ``reward`` sums the rewards carried by every observation
+  newer than the previous one held (skipped ones included), so the episode return is preserved.
+  ``done`` is set when the held observation is the episode's last one; the next ``step`` call
+  ignores its action and starts a new episode (``first`` is set on the state it returns).
+  After the environment ends, the episode continues (no physics) until the final observation
+  arrives, at most ``dmax_o`` steps.
+* Delays are drawn per message (default) or once per episode, per channel, from the state's key.
+* ``state.obs`` is what the agent may use: the held observation, its age, the last
+  ``N = dmax_o + dmax_a`` issued actions and the executor report that came with the observation.
+* ``state.record`` is the relabelled undelayed stream: every ``step`` releases the record of the
+  step taken ``dmax_o`` calls earlier, which the agent can have received in full by then.
+  Records follow DreamerV3's convention: record ``k`` holds ``o_k`` with the reward that came
+  with it (``r_{k-1}``) and ``a_k`` issued after it; an episode of ``L`` environment steps gives
+  ``L + 1`` valid records, the last one flagged ``last``.
+* ``state.info`` is ground truth (executed action and age, drawn delays, the undelayed
+  observation) for tests, diagnostics and the oracle only.
+"""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from delayjax.delays.distributions import check_dmax, constant, sample, validate_pmf
+from delayjax.envs.protocol import Env, truncated
+
+Mode = Literal["per_message", "per_episode"]
+MODES = ("per_message", "per_episode")
+
+DelaySpec = int | Sequence[float] | np.ndarray | jax.Array
+
+
+def _as_pmf(spec: DelaySpec, dmax: int | None, channel: str) -> tuple[float, ...]:
+    """A constant delay (int) or a pmf, validated, as a hashable tuple."""
+    if isinstance(spec, numbers.Number) and not isinstance(spec, bool):
+        if not isinstance(spec, numbers.Integral) and not float(spec).is_integer():
+            raise ValueError(f"{channel} delay must be a whole number of steps, got {spec!r}")
+        if spec < 0:
+            raise ValueError(f"{channel} delay must be non-negative, got {spec}")
+        spec = np.asarray(constant(int(spec), dmax))
+    try:
+        return tuple(float(p) for p in validate_pmf(spec, dmax))
+    except ValueError as err:
+        raise ValueError(f"{channel} delay: {err}") from None
+
+
+@dataclass(frozen=True)
+class DelayConfig:
+    """Delay laws of both channels, validated at construction.
+
+    Attributes:
+      obs_delay: observation delay ``D_o``: an int (constant) or a pmf over ``0..dmax_o``.
+      action_delay: action delay ``D_a``: an int or a pmf over ``0..dmax_a``.
+      obs_mode / action_mode: ``"per_message"`` (a fresh delay for every message) or
+        ``"per_episode"`` (one delay per episode).
+      dmax_obs / dmax_action: optional; if given they must match the pmfs' lengths.
+    """
+
+    obs_delay: DelaySpec = 0
+    action_delay: DelaySpec = 0
+    obs_mode: Mode = "per_message"
+    action_mode: Mode = "per_message"
+    dmax_obs: int | None = None
+    dmax_action: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("dmax_obs", "dmax_action"):
+            if getattr(self, name) is not None:
+                check_dmax(getattr(self, name), name)
+        object.__setattr__(self, "obs_delay", _as_pmf(self.obs_delay, self.dmax_obs, "observation"))
+        object.__setattr__(
+            self, "action_delay", _as_pmf(self.action_delay, self.dmax_action, "action")
+        )
+        object.__setattr__(self, "dmax_obs", len(self.obs_delay) - 1)
+        object.__setattr__(self, "dmax_action", len(self.action_delay) - 1)
+        for name in ("obs_mode", "action_mode"):
+            if getattr(self, name) not in MODES:
+                raise ValueError(
+                    f"{name}={getattr(self, name)!r} is not a delay mode; valid choices: "
+                    f"{', '.join(MODES)}"
+                )
+
+    @property
+    def buffer_size(self) -> int:
+        """``N = dmax_o + dmax_a``: how many issued actions the agent's action buffer holds."""
+        return self.dmax_obs + self.dmax_action
+
+
+@struct.dataclass
+class AgentObservation:
+    """What a (non-oracle) agent sees at step ``t``.
+
+    Attributes:
+      latest: ``o_{t-age}``, the newest-emitted observation that has arrived (the env's obs pytree).
+      age: int32 ``[]`` in ``0..dmax_o``.
+      action_buffer: float32 ``[N, A]``: ``a_{t-N} .. a_{t-1}``, oldest first (zeros before the episode).
+      executed_age: int32 ``[]``: the executor's report that came with ``latest``: the age of the
+        action applied during step ``t-age-1`` (0 for the episode's first observation).
+    """
+
+    latest: Any
+    age: jax.Array
+    action_buffer: jax.Array
+    executed_age: jax.Array
+
+
+@struct.dataclass
+class StepRecord:
+    """Record ``k`` of the relabelled undelayed stream (DreamerV3's convention).
+
+    Attributes:
+      obs: ``o_k``.
+      reward: ``r_{k-1}``, the reward that came with ``o_k`` (0 when ``first``).
+      first / last / terminal: bool ``[]``: ``k = 0``; ``o_k`` ends the episode; it ends it in a
+        terminal state (not by a time limit).
+      action: ``[A]`` ``a_k``, the action issued after ``o_k``.
+      executed_age: int32 ``[]`` ``e_k``, age of the action the executor applied during step ``k``
+        (reported with ``o_{k+1}``; the executor's choice with no physics when ``last``).
+      obs_age: int32 ``[]`` age of the observation the agent held when it issued ``a_k``.
+      action_buffer: ``[N, A]`` the ``N`` actions issued before ``a_k``, oldest first.
+      past_action_delay: int32 ``[]`` delay of ``a_{k - dmax_a}``, which has reached the executor by
+        step ``k`` and is therefore known; these feed ``delays.stats`` without bias.
+      past_action_delay_valid: bool ``[]`` ``k >= dmax_a`` (older actions are the defaults).
+      valid: bool ``[]``: this is a real record (false while the stream fills and after ``last``).
+    """
+
+    obs: Any
+    reward: jax.Array
+    first: jax.Array
+    last: jax.Array
+    terminal: jax.Array
+    action: jax.Array
+    executed_age: jax.Array
+    obs_age: jax.Array
+    action_buffer: jax.Array
+    past_action_delay: jax.Array
+    past_action_delay_valid: jax.Array
+    valid: jax.Array
+
+
+@struct.dataclass
+class GroundTruth:
+    """Ground truth of the ``step`` call just made; not for non-oracle agents.
+
+    Attributes:
+      executed_action: ``[A]`` the action applied (``ã_t``).
+      executed_age: int32 ``[]`` ``e_t``.
+      action_delay: int32 ``[]`` delay drawn for the action issued by this call.
+      obs_delay: int32 ``[]`` delay drawn for the observation emitted by this call.
+      env_stepped: bool ``[]`` the environment stepped (false once its episode has ended).
+      true_obs: the undelayed current observation ``o_{t+1}`` of the underlying environment.
+    """
+
+    executed_action: jax.Array
+    executed_age: jax.Array
+    action_delay: jax.Array
+    obs_delay: jax.Array
+    env_stepped: jax.Array
+    true_obs: Any
+
+
+@struct.dataclass
+class Inbox:
+    """Observation messages of the last ``dmax_o + 1`` steps, oldest first (entry ``i`` has
+    age ``dmax_o - i``); ``sent`` is false for steps that emitted nothing."""
+
+    obs: Any
+    delay: jax.Array
+    sent: jax.Array
+    reward: jax.Array
+    last: jax.Array
+    terminal: jax.Array
+    executed_age: jax.Array
+
+
+@struct.dataclass
+class DelayCore:
+    """Internal state of ``DelayedEnv``.
+
+    Attributes:
+      env: the wrapped environment's state (frozen once its episode has ended).
+      key: the wrapper's PRNG key.
+      k: int32 ``[]`` steps since the episode began.
+      action_buffer: ``[N, A]`` the last ``N`` issued actions, oldest first.
+      action_delays: int32 ``[dmax_a]`` their delays (the last ``dmax_a`` of them).
+      episode_obs_delay / episode_action_delay: int32 ``[]`` delays of ``per_episode`` mode.
+      inbox: observation messages in flight or recently received.
+      pending: ``StepRecord`` with leading axis ``[dmax_o]``, records awaiting release, oldest first.
+      terminal_recorded: bool ``[]`` the record of the final observation has been written.
+    """
+
+    env: Any
+    key: jax.Array
+    k: jax.Array
+    action_buffer: jax.Array
+    action_delays: jax.Array
+    episode_obs_delay: jax.Array
+    episode_action_delay: jax.Array
+    inbox: Inbox
+    pending: StepRecord
+    terminal_recorded: jax.Array
+
+
+@struct.dataclass
+class DelayedState:
+    """State of ``DelayedEnv`` (follows the ``Env`` protocol: ``obs``, ``reward``, ``done``).
+
+    Attributes:
+      obs: ``AgentObservation``.
+      reward: float32 ``[]`` rewards carried by the observations received this step.
+      done: bool ``[]`` the held observation is the episode's last.
+      first: bool ``[]`` this state begins an episode.
+      record: ``StepRecord`` released by this step (check ``record.valid``).
+      info: ``GroundTruth``.
+      core: ``DelayCore``.
+    """
+
+    obs: AgentObservation
+    reward: jax.Array
+    done: jax.Array
+    first: jax.Array
+    record: StepRecord
+    info: GroundTruth
+    core: DelayCore
+
+
+def _where(cond: jax.Array, x: Any, y: Any) -> Any:
+    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), x, y)
+
+
+def _push(buffer: Any, item: Any) -> Any:
+    """Appends ``item`` to ``buffer`` (leading axis); returns ``(buffer + [item])``."""
+    return jax.tree.map(lambda b, x: jnp.concatenate([b, x[None]]), buffer, item)
+
+
+def _newest(mask: jax.Array) -> jax.Array:
+    """Index of the last true entry of ``mask`` (``-1`` if none)."""
+    return jnp.max(jnp.where(mask, jnp.arange(mask.shape[0]), -1))
+
+
+class DelayedEnv:
+    """Random observation and action delays around ``env`` (see the module docstring).
+
+    ``reset`` and ``step`` are pure and act on one environment; ``jax.vmap`` them over a batch.
+    ``env`` follows ``delayjax.envs.protocol.Env`` and must not reset itself.
+    """
+
+    def __init__(self, env: Env, config: DelayConfig) -> None:
+        if not isinstance(config, DelayConfig):
+            raise TypeError(f"config must be a DelayConfig, got {type(config).__name__}")
+        for name in ("reset", "step", "action_size"):
+            if not hasattr(env, name):
+                raise TypeError(f"env must follow the Env protocol; it has no {name!r}")
+        size = env.action_size
+        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
+            raise ValueError(f"env.action_size must be a positive integer, got {size!r}")
+        self.env = env
+        self.config = config
+        self._obs_pmf = jnp.asarray(config.obs_delay, jnp.float32)
+        self._action_pmf = jnp.asarray(config.action_delay, jnp.float32)
+
+    @property
+    def action_size(self) -> int:
+        return int(self.env.action_size)
+
+    @property
+    def dmax_obs(self) -> int:
+        return self.config.dmax_obs
+
+    @property
+    def dmax_action(self) -> int:
+        return self.config.dmax_action
+
+    # -- episode start ------------------------------------------------------------------------
+
+    def _start_episode(
+        self, key: jax.Array, next_key: jax.Array, pending: StepRecord, record: StepRecord,
+        info: GroundTruth,
+    ) -> DelayedState:
+        """A new episode from ``key``; ``next_key`` becomes the state's key."""
+        cfg = self.config
+        k_env, k_obs, k_act = jax.random.split(key, 3)
+        env_state = self.env.reset(k_env)
+        zero_i = jnp.zeros((), jnp.int32)
+        n_inbox = cfg.dmax_obs + 1
+        inbox = Inbox(
+            obs=jax.tree.map(
+                lambda o: jnp.zeros((n_inbox, *o.shape), o.dtype).at[-1].set(o), env_state.obs
+            ),
+            delay=jnp.zeros(n_inbox, jnp.int32),
+            sent=jnp.zeros(n_inbox, bool).at[-1].set(True),
+            reward=jnp.zeros(n_inbox, jnp.float32),
+            last=jnp.zeros(n_inbox, bool).at[-1].set(env_state.done),
+            terminal=jnp.zeros(n_inbox, bool),
+            executed_age=jnp.zeros(n_inbox, jnp.int32),
+        )
+        buffer = jnp.zeros((cfg.buffer_size, self.action_size), jnp.float32)
+        core = DelayCore(
+            env=env_state,
+            key=next_key,
+            k=zero_i,
+            action_buffer=buffer,
+            action_delays=jnp.zeros(cfg.dmax_action, jnp.int32),
+            episode_obs_delay=sample(k_obs, self._obs_pmf),
+            episode_action_delay=sample(k_act, self._action_pmf),
+            inbox=inbox,
+            pending=pending,
+            terminal_recorded=jnp.zeros((), bool),
+        )
+        return DelayedState(
+            obs=AgentObservation(
+                latest=env_state.obs, age=zero_i, action_buffer=buffer, executed_age=zero_i
+            ),
+            reward=jnp.zeros((), jnp.float32),
+            done=jnp.zeros((), bool),
+            first=jnp.ones((), bool),
+            record=record,
+            info=info.replace(true_obs=env_state.obs),
+            core=core,
+        )
+
+    def _empty_record(self, obs: Any) -> StepRecord:
+        zero_i, false = jnp.zeros((), jnp.int32), jnp.zeros((), bool)
+        return StepRecord(
+            obs=jax.tree.map(jnp.zeros_like, obs),
+            reward=jnp.zeros((), jnp.float32),
+            first=false,
+            last=false,
+            terminal=false,
+            action=jnp.zeros(self.action_size, jnp.float32),
+            executed_age=zero_i,
+            obs_age=zero_i,
+            action_buffer=jnp.zeros((self.config.buffer_size, self.action_size), jnp.float32),
+            past_action_delay=zero_i,
+            past_action_delay_valid=false,
+            valid=false,
+        )
+
+    def reset(self, key: jax.Array) -> DelayedState:
+        """Starts the first episode. The stream releases invalid records for ``dmax_o`` steps."""
+        obs = jax.eval_shape(self.env.reset, key).obs
+        obs = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), obs)
+        empty = self._empty_record(obs)
+        pending = jax.tree.map(
+            lambda x: jnp.zeros((self.dmax_obs, *x.shape), x.dtype), empty
+        )
+        info = GroundTruth(
+            executed_action=jnp.zeros(self.action_size, jnp.float32),
+            executed_age=jnp.zeros((), jnp.int32),
+            action_delay=jnp.zeros((), jnp.int32),
+            obs_delay=jnp.zeros((), jnp.int32),
+            env_stepped=jnp.zeros((), bool),
+            true_obs=obs,
+        )
+        k_start, k_next = jax.random.split(key)
+        return self._start_episode(k_start, k_next, pending, empty, info)
+
+    # -- one agent step -----------------------------------------------------------------------
+
+    def step(self, state: DelayedState, action: jax.Array) -> DelayedState:
+        """Issues ``action`` (float32 ``[A]``) and advances one agent step; see module docstring."""
+        action = jnp.asarray(action, jnp.float32)
+        if action.shape != (self.action_size,):
+            raise ValueError(
+                f"action must have shape ({self.action_size},) for one environment, got "
+                f"{action.shape}; vmap the step over a batch"
+            )
+        cfg, core = self.config, state.core
+        key, k_act, k_obs, k_reset = jax.random.split(core.key, 4)
+        dmax_o, dmax_a, n = cfg.dmax_obs, cfg.dmax_action, cfg.buffer_size
+
+        # Issue a_t; the executor applies the newest-issued action that has arrived.
+        delta = (
+            core.episode_action_delay
+            if cfg.action_mode == "per_episode"
+            else sample(k_act, self._action_pmf)
+        )
+        actions = jnp.concatenate([core.action_buffer, action[None]])  # [N + 1, A], ages N..0
+        delays = jnp.concatenate([core.action_delays, delta[None]])  # [dmax_a + 1], ages dmax_a..0
+        arrived = delays <= dmax_a - jnp.arange(dmax_a + 1)
+        executed_age = dmax_a - _newest(arrived)
+        executed = actions[n - executed_age]
+
+        # Physics, unless the environment's episode is over (then it stays frozen).
+        env_over = core.env.done
+        env_state = _where(env_over, core.env, self.env.step(core.env, executed))
+
+        # Record k of the undelayed stream; release the one written dmax_o steps ago.
+        record = StepRecord(
+            obs=core.env.obs,
+            reward=jnp.where(core.k == 0, 0.0, core.env.reward).astype(jnp.float32),
+            first=core.k == 0,
+            last=env_over,
+            terminal=env_over & ~truncated(core.env),
+            action=action,
+            executed_age=executed_age,
+            obs_age=state.obs.age,
+            action_buffer=core.action_buffer,
+            past_action_delay=delays[0],
+            past_action_delay_valid=core.k >= dmax_a,
+            valid=~core.terminal_recorded,
+        )
+        queue = _push(core.pending, record)
+        released = jax.tree.map(lambda x: x[0], queue)
+        pending = jax.tree.map(lambda x: x[1:], queue)
+
+        # Emit o_{t+1} (if the env stepped) and receive the newest observation that has arrived.
+        omega = (
+            core.episode_obs_delay
+            if cfg.obs_mode == "per_episode"
+            else sample(k_obs, self._obs_pmf)
+        )
+        message = Inbox(
+            obs=env_state.obs,
+            delay=omega,
+            sent=~env_over,
+            reward=jnp.asarray(env_state.reward, jnp.float32),
+            last=env_state.done,
+            terminal=env_state.done & ~truncated(env_state),
+            executed_age=executed_age,
+        )
+        inbox = jax.tree.map(lambda x: x[1:], _push(core.inbox, message))
+        ages = dmax_o - jnp.arange(dmax_o + 1)
+        held = _newest(inbox.sent & (inbox.delay <= ages))
+        age = dmax_o - held
+        newly = inbox.sent & (ages >= age) & (ages <= state.obs.age)
+
+        info = GroundTruth(
+            executed_action=executed,
+            executed_age=executed_age,
+            action_delay=delta,
+            obs_delay=omega,
+            env_stepped=~env_over,
+            true_obs=env_state.obs,
+        )
+        continued = DelayedState(
+            obs=AgentObservation(
+                latest=jax.tree.map(lambda x: x[held], inbox.obs),
+                age=age,
+                action_buffer=actions[1:],
+                executed_age=inbox.executed_age[held],
+            ),
+            reward=jnp.sum(jnp.where(newly, inbox.reward, 0.0)),
+            done=inbox.last[held],
+            first=jnp.zeros((), bool),
+            record=released,
+            info=info,
+            core=DelayCore(
+                env=env_state,
+                key=key,
+                k=core.k + 1,
+                action_buffer=actions[1:],
+                action_delays=delays[1:],
+                episode_obs_delay=core.episode_obs_delay,
+                episode_action_delay=core.episode_action_delay,
+                inbox=inbox,
+                pending=pending,
+                terminal_recorded=core.terminal_recorded | env_over,
+            ),
+        )
+        # The call after the agent saw `done` starts the next episode (its action is ignored).
+        return jax.lax.cond(
+            state.done,
+            lambda: self._start_episode(k_reset, key, pending, released, info),
+            lambda: continued,
+        )

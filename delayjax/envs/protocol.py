@@ -1,0 +1,37 @@
+"""The functional environment protocol every delayjax environment and wrapper follows.
+
+An environment is an object with two pure functions and a static action size::
+
+    state = env.reset(key)             # key: a jax.random key
+    state = env.step(state, action)    # action: float32 [action_size]
+
+``state`` is any pytree with at least ``obs`` (a pytree), ``reward`` (float32 ``[]``, the reward of
+the step just taken) and ``done`` (bool ``[]``, the episode is over). An optional bool ``truncated``
+says that ``done`` came from a time limit rather than a terminal state (DMC episodes always end
+this way). Environments act on one instance; batch them with ``jax.vmap``. Environments wrapped
+by ``DelayedEnv`` must not reset themselves: the wrapper owns episode boundaries.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import jax
+
+
+@runtime_checkable
+class Env(Protocol):
+    """A functional environment (see module docstring)."""
+
+    @property
+    def action_size(self) -> int: ...
+
+    def reset(self, key: jax.Array) -> Any: ...
+
+    def step(self, state: Any, action: jax.Array) -> Any: ...
+
+
+def truncated(state: Any) -> jax.Array:
+    """The state's ``truncated`` flag, ``False`` for environments that do not report one."""
+    flag = getattr(state, "truncated", None)
+    return jax.numpy.asarray(False) if flag is None else flag

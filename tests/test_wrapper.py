@@ -1,0 +1,180 @@
+"""DelayedEnv against the event-by-event reference simulator, and its configuration errors."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from delayjax import delays
+from delayjax.delays import DelayConfig, DelayedEnv
+from delayjax.envs import LinearEnv
+from tests.reference_delay_sim import LinearSystem, ReferenceDelaySim
+
+SETTINGS = [
+    # (obs pmf, action pmf, obs mode, action mode, episode length, terminal bound)
+    (delays.uniform(3), delays.uniform(2), "per_message", "per_message", 12, None),
+    (delays.uniform(0), delays.uniform(4), "per_message", "per_message", 9, None),
+    (delays.uniform(4), delays.uniform(0), "per_message", "per_message", 7, None),
+    (delays.from_pmf([0.1, 0.0, 0.6, 0.3]), delays.geometric(3, 0.4), "per_message",
+     "per_message", 15, 2.5),
+    (delays.uniform(3), delays.uniform(3), "per_episode", "per_episode", 10, None),
+    (delays.uniform(2), delays.uniform(5), "per_episode", "per_message", 8, 3.0),
+    (delays.constant(0), delays.constant(0), "per_message", "per_message", 6, None),
+]
+
+
+def run_wrapper(env: DelayedEnv, actions: np.ndarray, seed: int):
+    def body(state, action):
+        state = env.step(state, action)
+        return state, state
+
+    first = env.reset(jax.random.key(seed))
+    _, states = jax.jit(lambda s: jax.lax.scan(body, s, jnp.asarray(actions)))(first)
+    states = states.replace(core=None)  # drop the internals (and their PRNG keys)
+    return first, jax.tree.map(np.asarray, states)
+
+
+def at(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def assert_observation(got, want, where):
+    np.testing.assert_allclose(got.latest, want["latest"], rtol=1e-5, atol=1e-5, err_msg=where)
+    assert int(got.age) == want["age"], where
+    np.testing.assert_allclose(got.action_buffer, want["action_buffer"], atol=1e-6, err_msg=where)
+    assert int(got.executed_age) == want["executed_age"], where
+
+
+@pytest.mark.parametrize("setting", range(len(SETTINGS)))
+@pytest.mark.parametrize("seed", [0, 1])
+def test_wrapper_matches_reference(setting, seed):
+    obs_pmf, act_pmf, obs_mode, act_mode, length, bound = SETTINGS[setting]
+    cfg = DelayConfig(obs_delay=obs_pmf, action_delay=act_pmf, obs_mode=obs_mode,
+                      action_mode=act_mode)
+    inner = LinearEnv(action_size=2, episode_length=length, decay=0.8, init_scale=0.0,
+                      terminal_bound=bound)
+    env = DelayedEnv(inner, cfg)
+    n_steps = 6 * length
+    actions = np.random.default_rng(100 + seed).uniform(-1, 1, (n_steps, 2)).astype(np.float32)
+    first, states = run_wrapper(env, actions, seed)
+
+    sim = ReferenceDelaySim(LinearSystem(2, length, 0.8, bound), cfg.dmax_obs, cfg.dmax_action)
+    assert_observation(first.obs, sim.observation(), "reset")
+    n_episodes, n_records = 0, 0
+    for t in range(n_steps):
+        s = at(states, t)
+        want = sim.step(actions[t], int(s.info.action_delay), int(s.info.obs_delay))
+        where = f"step {t}"
+        assert_observation(s.obs, want["obs"], where)
+        np.testing.assert_allclose(s.reward, want["reward"], rtol=1e-5, atol=1e-5, err_msg=where)
+        assert bool(s.done) == want["done"], where
+        assert bool(s.first) == want["first"], where
+        n_episodes += want["first"]
+        truth = want["info"]
+        np.testing.assert_allclose(s.info.executed_action, truth["executed_action"], atol=1e-6)
+        assert int(s.info.executed_age) == truth["executed_age"], where
+        assert bool(s.info.env_stepped) == truth["env_stepped"], where
+        np.testing.assert_allclose(s.info.true_obs, truth["true_obs"], rtol=1e-5, atol=1e-5)
+        rec, want_rec = s.record, want["record"]
+        assert bool(rec.valid) == (want_rec is not None and want_rec["valid"]), where
+        if rec.valid:
+            n_records += 1
+            for name in ("first", "last", "terminal", "past_action_delay_valid"):
+                assert bool(getattr(rec, name)) == want_rec[name], (where, name)
+            for name in ("executed_age", "obs_age"):
+                assert int(getattr(rec, name)) == want_rec[name], (where, name)
+            if want_rec["past_action_delay_valid"]:
+                assert int(rec.past_action_delay) == want_rec["past_action_delay"], where
+            for name in ("obs", "reward", "action", "action_buffer"):
+                np.testing.assert_allclose(getattr(rec, name), want_rec[name], rtol=1e-5,
+                                           atol=1e-5, err_msg=f"{where} record.{name}")
+    assert n_episodes >= 3, "the run must cross several episode ends"
+    assert n_records > n_steps // 2
+
+
+@pytest.mark.parametrize("obs_mode, act_mode", [("per_episode", "per_message"),
+                                                ("per_message", "per_episode")])
+def test_per_episode_delays_are_constant_within_an_episode(obs_mode, act_mode):
+    cfg = DelayConfig(obs_delay=delays.uniform(3), action_delay=delays.uniform(3),
+                      obs_mode=obs_mode, action_mode=act_mode)
+    env = DelayedEnv(LinearEnv(action_size=1, episode_length=10), cfg)
+    actions = np.ones((400, 1), np.float32)
+    _, s = run_wrapper(env, actions, seed=3)
+    # Call t acts in the episode that was running before it (a starting call ends the old one).
+    episode = np.concatenate([[0], np.cumsum(s.first)[:-1]])
+    per_ep = s.info.obs_delay if obs_mode == "per_episode" else s.info.action_delay
+    per_msg = s.info.action_delay if obs_mode == "per_episode" else s.info.obs_delay
+    for e in np.unique(episode):
+        values = per_ep[episode == e]
+        assert np.unique(values).size == 1, f"episode {e}: per-episode delays {values}"
+    assert np.unique(per_ep).size > 1, "episodes must draw different delays"
+    assert np.unique(per_msg[:30]).size > 1, "the other channel stays per message"
+
+
+def test_zero_delays_are_the_undelayed_environment():
+    inner = LinearEnv(action_size=2, episode_length=20, init_scale=1.0)
+    env = DelayedEnv(inner, DelayConfig())
+    actions = np.random.default_rng(0).normal(size=(19, 2)).astype(np.float32)
+    first, s = run_wrapper(env, actions, seed=5)
+    x = inner.reset(jax.random.split(jax.random.split(jax.random.key(5))[0], 3)[0])
+    for t in range(19):
+        x = inner.step(x, actions[t])
+        np.testing.assert_allclose(s.obs.latest[t], x.obs, rtol=1e-6)
+        np.testing.assert_allclose(s.reward[t], x.reward, rtol=1e-6)
+    assert np.all(s.obs.age == 0) and np.all(s.info.executed_age == 0)
+    np.testing.assert_allclose(s.info.executed_action, actions)
+    assert np.all(s.record.valid) and np.all(s.record.action == actions)
+
+
+def test_seeded_runs_are_reproducible_and_seeds_differ():
+    cfg = DelayConfig(obs_delay=delays.uniform(4), action_delay=delays.uniform(4))
+    env = DelayedEnv(LinearEnv(action_size=1), cfg)
+    actions = np.ones((30, 1), np.float32)
+    _, a = run_wrapper(env, actions, seed=7)
+    _, b = run_wrapper(env, actions, seed=7)
+    _, c = run_wrapper(env, actions, seed=8)
+    np.testing.assert_array_equal(a.info.action_delay, b.info.action_delay)
+    np.testing.assert_array_equal(a.obs.latest, b.obs.latest)
+    assert not np.array_equal(a.info.action_delay, c.info.action_delay)
+
+
+def test_vmap_over_environments_gives_independent_delays():
+    cfg = DelayConfig(obs_delay=delays.uniform(2), action_delay=delays.uniform(2))
+    env = DelayedEnv(LinearEnv(action_size=1), cfg)
+    keys = jax.random.split(jax.random.key(0), 8)
+    state = jax.vmap(env.reset)(keys)
+    state = jax.jit(jax.vmap(env.step))(state, jnp.ones((8, 1)))
+    assert state.obs.action_buffer.shape == (8, 4, 1)
+    assert np.unique(np.asarray(state.info.action_delay)).size > 1
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(action_delay=-1), "non-negative"),
+        (dict(obs_delay=2.5), "whole number"),
+        (dict(action_delay=[0.5, 0.6]), "sums to"),
+        (dict(action_delay=[0.5, -0.5, 1.0]), "negative"),
+        (dict(obs_delay=[0.5, np.nan]), "non-finite"),
+        (dict(action_delay=delays.uniform(3), dmax_action=4), "needs 5 entries"),
+        (dict(obs_delay=delays.uniform(2), dmax_obs=-1), "non-negative integer"),
+        (dict(obs_mode="per_step"), "valid choices: per_message, per_episode"),
+    ],
+)
+def test_bad_configurations_fail_at_construction(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        DelayConfig(**kwargs)
+
+
+def test_wrong_action_shape_is_a_clear_error():
+    env = DelayedEnv(LinearEnv(action_size=2), DelayConfig(action_delay=1))
+    state = env.reset(jax.random.key(0))
+    with pytest.raises(ValueError, match=r"action must have shape \(2,\)"):
+        env.step(state, jnp.zeros(3))
+
+
+def test_env_without_protocol_is_rejected():
+    with pytest.raises(TypeError, match="Env protocol"):
+        DelayedEnv(object(), DelayConfig())
