@@ -25,8 +25,9 @@ class LinearSystem:
 
     def reset(self) -> dict:
         x = np.zeros(self.action_size)
-        return dict(x=x, obs=self._obs(x, np.zeros_like(x), 0), reward=0.0, done=False,
-                    truncated=False, t=0)
+        return dict(
+            x=x, obs=self._obs(x, np.zeros_like(x), 0), reward=0.0, done=False, truncated=False, t=0
+        )
 
     def _obs(self, x, u, t):
         return np.concatenate([x, u, [float(t)]])
@@ -36,8 +37,14 @@ class LinearSystem:
         t = s["t"] + 1
         terminal = self.terminal_bound is not None and abs(x[0]) > self.terminal_bound
         time_up = t >= self.episode_length
-        return dict(x=x, obs=self._obs(x, u, t), reward=float(x[0] - 0.1 * np.mean(x**2)),
-                    done=bool(terminal or time_up), truncated=bool(time_up and not terminal), t=t)
+        return dict(
+            x=x,
+            obs=self._obs(x, u, t),
+            reward=float(x[0] - 0.1 * np.mean(x**2)),
+            done=bool(terminal or time_up),
+            truncated=bool(time_up and not terminal),
+            t=t,
+        )
 
 
 @dataclass
@@ -78,8 +85,11 @@ class ReferenceDelaySim:
         ep = Episode(env=env)
         # The default action counts as issued at step -1 and already received.
         ep.executing = Message(sent_at=-1, arrives_at=-1, payload=dict(action=default))
-        first = Message(sent_at=0, arrives_at=0, payload=dict(
-            obs=env["obs"], cum_reward=0.0, last=env["done"], report=0))
+        first = Message(
+            sent_at=0,
+            arrives_at=0,
+            payload=dict(obs=env["obs"], cum_reward=0.0, last=env["done"], report=0),
+        )
         ep.obs_sent.append(first)
         ep.holding = first
         self.ep = ep
@@ -87,13 +97,17 @@ class ReferenceDelaySim:
     def buffer(self) -> np.ndarray:
         """The last N issued actions, oldest first, zero-padded before the episode."""
         pad = [np.zeros(self.system.action_size)] * self.n_buffer
-        recent = (pad + self.ep.issued)[len(pad + self.ep.issued) - self.n_buffer:]
+        recent = (pad + self.ep.issued)[len(pad + self.ep.issued) - self.n_buffer :]
         return np.array(recent).reshape(self.n_buffer, self.system.action_size)
 
     def observation(self) -> dict:
         ep = self.ep
-        return dict(latest=ep.holding.payload["obs"], age=ep.k - ep.holding.sent_at,
-                    action_buffer=self.buffer(), executed_age=ep.holding.payload["report"])
+        return dict(
+            latest=ep.holding.payload["obs"],
+            age=ep.k - ep.holding.sent_at,
+            action_buffer=self.buffer(),
+            executed_age=ep.holding.payload["report"],
+        )
 
     def step(self, action: np.ndarray, action_delay: int, obs_delay: int) -> dict:
         ep = self.ep
@@ -116,12 +130,18 @@ class ReferenceDelaySim:
         valid = ep.final_step is None or k <= ep.final_step
         past = k - self.dmax_action
         record = dict(
-            valid=valid, obs=env_before["obs"], reward=0.0 if k == 0 else env_before["reward"],
-            first=k == 0, last=env_before["done"],
+            valid=valid,
+            obs=env_before["obs"],
+            reward=0.0 if k == 0 else env_before["reward"],
+            first=k == 0,
+            last=env_before["done"],
             terminal=env_before["done"] and not env_before["truncated"],
-            action=np.asarray(action), executed_age=executed_age, obs_age=obs_before["age"],
+            action=np.asarray(action),
+            executed_age=executed_age,
+            obs_age=obs_before["age"],
             action_buffer=buffer_before,
-            past_action_delay=ep.action_delay_of.get(past, 0), past_action_delay_valid=past >= 0,
+            past_action_delay=ep.action_delay_of.get(past, 0),
+            past_action_delay_valid=past >= 0,
         )
         self.history.append(record)
         if env_running:
@@ -129,8 +149,15 @@ class ReferenceDelaySim:
             if ep.env["done"]:
                 ep.final_step = k + 1
             cum = ep.obs_sent[-1].payload["cum_reward"] + ep.env["reward"]
-            ep.obs_sent.append(Message(k + 1, k + 1 + obs_delay, dict(
-                obs=ep.env["obs"], cum_reward=cum, last=ep.env["done"], report=executed_age)))
+            ep.obs_sent.append(
+                Message(
+                    k + 1,
+                    k + 1 + obs_delay,
+                    dict(
+                        obs=ep.env["obs"], cum_reward=cum, last=ep.env["done"], report=executed_age
+                    ),
+                )
+            )
         # The agent takes the newest-sent observation that has arrived by step k + 1.
         before = ep.holding
         for msg in ep.obs_sent:
@@ -140,15 +167,20 @@ class ReferenceDelaySim:
         ep.k = k + 1
         n = len(self.history) - 1
         released = self.history[n - self.dmax_obs] if n - self.dmax_obs >= 0 else None
-        truth = dict(executed_action=executed, executed_age=executed_age, env_stepped=env_running,
-                     true_obs=ep.env["obs"])
+        truth = dict(
+            executed_action=executed,
+            executed_age=executed_age,
+            env_stepped=env_running,
+            true_obs=ep.env["obs"],
+        )
         if self.done:  # this call starts the next episode; its action is ignored
             self._new_episode()
             out = dict(obs=self.observation(), reward=0.0, done=False, first=True)
             truth["true_obs"] = self.ep.env["obs"]
         else:
-            out = dict(obs=self.observation(), reward=reward, done=ep.holding.payload["last"],
-                       first=False)
+            out = dict(
+                obs=self.observation(), reward=reward, done=ep.holding.payload["last"], first=False
+            )
         self.done = out["done"]
         out.update(record=released, info=truth)
         return out

@@ -17,8 +17,14 @@ SETTINGS = [
     (delays.uniform(3), delays.uniform(2), "per_message", "per_message", 12, None),
     (delays.uniform(0), delays.uniform(4), "per_message", "per_message", 9, None),
     (delays.uniform(4), delays.uniform(0), "per_message", "per_message", 7, None),
-    (delays.from_pmf([0.1, 0.0, 0.6, 0.3]), delays.geometric(3, 0.4), "per_message",
-     "per_message", 15, 2.5),
+    (
+        delays.from_pmf([0.1, 0.0, 0.6, 0.3]),
+        delays.geometric(3, 0.4),
+        "per_message",
+        "per_message",
+        15,
+        2.5,
+    ),
     (delays.uniform(3), delays.uniform(3), "per_episode", "per_episode", 10, None),
     (delays.uniform(2), delays.uniform(5), "per_episode", "per_message", 8, 3.0),
     (delays.constant(0), delays.constant(0), "per_message", "per_message", 6, None),
@@ -51,10 +57,12 @@ def assert_observation(got, want, where):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_wrapper_matches_reference(setting, seed):
     obs_pmf, act_pmf, obs_mode, act_mode, length, bound = SETTINGS[setting]
-    cfg = DelayConfig(obs_delay=obs_pmf, action_delay=act_pmf, obs_mode=obs_mode,
-                      action_mode=act_mode)
-    inner = LinearEnv(action_size=2, episode_length=length, decay=0.8, init_scale=0.0,
-                      terminal_bound=bound)
+    cfg = DelayConfig(
+        obs_delay=obs_pmf, action_delay=act_pmf, obs_mode=obs_mode, action_mode=act_mode
+    )
+    inner = LinearEnv(
+        action_size=2, episode_length=length, decay=0.8, init_scale=0.0, terminal_bound=bound
+    )
     env = DelayedEnv(inner, cfg)
     n_steps = 6 * length
     actions = np.random.default_rng(100 + seed).uniform(-1, 1, (n_steps, 2)).astype(np.float32)
@@ -88,17 +96,27 @@ def test_wrapper_matches_reference(setting, seed):
             if want_rec["past_action_delay_valid"]:
                 assert int(rec.past_action_delay) == want_rec["past_action_delay"], where
             for name in ("obs", "reward", "action", "action_buffer"):
-                np.testing.assert_allclose(getattr(rec, name), want_rec[name], rtol=1e-5,
-                                           atol=1e-5, err_msg=f"{where} record.{name}")
+                np.testing.assert_allclose(
+                    getattr(rec, name),
+                    want_rec[name],
+                    rtol=1e-5,
+                    atol=1e-5,
+                    err_msg=f"{where} record.{name}",
+                )
     assert n_episodes >= 3, "the run must cross several episode ends"
     assert n_records > n_steps // 2
 
 
-@pytest.mark.parametrize("obs_mode, act_mode", [("per_episode", "per_message"),
-                                                ("per_message", "per_episode")])
+@pytest.mark.parametrize(
+    "obs_mode, act_mode", [("per_episode", "per_message"), ("per_message", "per_episode")]
+)
 def test_per_episode_delays_are_constant_within_an_episode(obs_mode, act_mode):
-    cfg = DelayConfig(obs_delay=delays.uniform(3), action_delay=delays.uniform(3),
-                      obs_mode=obs_mode, action_mode=act_mode)
+    cfg = DelayConfig(
+        obs_delay=delays.uniform(3),
+        action_delay=delays.uniform(3),
+        obs_mode=obs_mode,
+        action_mode=act_mode,
+    )
     env = DelayedEnv(LinearEnv(action_size=1, episode_length=10), cfg)
     actions = np.ones((400, 1), np.float32)
     _, s = run_wrapper(env, actions, seed=3)
@@ -117,8 +135,10 @@ def test_zero_delays_are_the_undelayed_environment():
     inner = LinearEnv(action_size=2, episode_length=20, init_scale=1.0)
     env = DelayedEnv(inner, DelayConfig())
     actions = np.random.default_rng(0).normal(size=(19, 2)).astype(np.float32)
-    first, s = run_wrapper(env, actions, seed=5)
-    x = inner.reset(jax.random.split(jax.random.split(jax.random.key(5))[0], 3)[0])
+    first = env.reset(jax.random.key(5))
+    _, s = run_wrapper(env, actions, seed=5)
+    x = first.core.env
+    assert float(jnp.abs(x.x).sum()) > 0, "start from a random state"
     for t in range(19):
         x = inner.step(x, actions[t])
         np.testing.assert_allclose(s.obs.latest[t], x.obs, rtol=1e-6)

@@ -1,6 +1,6 @@
 """Delay distributions: probability mass functions on ``{0, ..., dmax}`` (in agent steps).
 
-A delay distribution is a plain array ``pmf`` of shape ``[dmax + 1]`` with ``pmf[d] = P(delay = d)``;
+A delay distribution is a plain array ``pmf`` of shape ``[dmax + 1]``, ``pmf[d] = P(delay = d)``;
 ``dmax`` is its static length minus one. The constructors validate on the host (numpy, float64)
 and return a ``jnp`` array, so a pmf can be closed over or passed into jitted code; ``sample`` is
 jittable and vmappable.
@@ -27,7 +27,9 @@ def check_dmax(dmax: object, name: str = "dmax") -> int:
     return int(dmax)
 
 
-def validate_pmf(probs: Sequence[float] | np.ndarray | jax.Array, dmax: int | None = None) -> np.ndarray:
+def validate_pmf(
+    probs: Sequence[float] | np.ndarray | jax.Array, dmax: int | None = None
+) -> np.ndarray:
     """Checks a delay pmf on the host and returns it as float64 numpy.
 
     Args:
@@ -40,7 +42,9 @@ def validate_pmf(probs: Sequence[float] | np.ndarray | jax.Array, dmax: int | No
     """
     p = np.asarray(probs, dtype=np.float64)
     if p.ndim != 1 or p.size == 0:
-        raise ValueError(f"a delay pmf must be a non-empty 1-D array over 0..dmax, got shape {p.shape}")
+        raise ValueError(
+            f"a delay pmf must be a non-empty 1-D array over 0..dmax, got shape {p.shape}"
+        )
     if dmax is not None:
         dmax = check_dmax(dmax)
         if p.size != dmax + 1:
@@ -49,9 +53,13 @@ def validate_pmf(probs: Sequence[float] | np.ndarray | jax.Array, dmax: int | No
                 f"got {p.size}"
             )
     if not np.all(np.isfinite(p)):
-        raise ValueError(f"delay pmf has non-finite entries at delays {np.flatnonzero(~np.isfinite(p)).tolist()}")
+        raise ValueError(
+            f"delay pmf has non-finite entries at delays {np.flatnonzero(~np.isfinite(p)).tolist()}"
+        )
     if np.any(p < 0):
-        raise ValueError(f"delay pmf has negative entries at delays {np.flatnonzero(p < 0).tolist()}")
+        raise ValueError(
+            f"delay pmf has negative entries at delays {np.flatnonzero(p < 0).tolist()}"
+        )
     total = float(p.sum())
     if abs(total - 1.0) > PMF_TOLERANCE:
         raise ValueError(f"delay pmf sums to {total!r}, not 1 (tolerance {PMF_TOLERANCE})")
@@ -64,13 +72,13 @@ def from_pmf(probs: Sequence[float] | np.ndarray | jax.Array, dmax: int | None =
 
 
 def uniform(dmax: int) -> jax.Array:
-    """``U[0, dmax]``, the paper's delay law: ``pmf[d] = 1 / (dmax + 1)``. Returns ``[dmax + 1]``."""
+    """``U[0, dmax]``, the paper's delay law: ``pmf[d] = 1 / (dmax + 1)``. ``[dmax + 1]``."""
     dmax = check_dmax(dmax)
     return jnp.asarray(np.full(dmax + 1, 1.0 / (dmax + 1)))
 
 
 def constant(delay: int, dmax: int | None = None) -> jax.Array:
-    """All mass on ``delay``; ``dmax`` (default ``delay``) sets the support length. ``[dmax + 1]``."""
+    """All mass on ``delay``; ``dmax`` (default ``delay``) sets the support. ``[dmax + 1]``."""
     delay = check_dmax(delay, "delay")
     dmax = delay if dmax is None else check_dmax(dmax)
     if delay > dmax:
@@ -98,11 +106,41 @@ def dmax_of(pmf: jax.Array | np.ndarray) -> int:
 
 
 def cdf(pmf: jax.Array) -> jax.Array:
-    """``F(d) = P(delay <= d)`` for ``d = 0..dmax``; the last entry is forced to exactly one."""
-    return jnp.cumsum(pmf, axis=-1).at[..., -1].set(1.0)
+    """``F(d) = P(delay <= d)`` for ``d = 0..dmax``, clipped to ``[0, 1]`` against rounding; the
+    last entry is exactly one."""
+    return jnp.clip(jnp.cumsum(pmf, axis=-1), 0.0, 1.0).at[..., -1].set(1.0)
+
+
+def quantile(pmf: jax.Array, u: jax.Array) -> jax.Array:
+    """Inverse CDF: the delay ``d`` with ``F(d - 1) <= u < F(d)`` for uniforms ``u`` in ``[0, 1)``.
+
+    Delays of zero probability are never returned. int32, the shape of ``u``.
+    """
+    return jnp.searchsorted(cdf(jnp.asarray(pmf)), u, side="right").astype(jnp.int32)
 
 
 def sample(key: jax.Array, pmf: jax.Array, shape: Sequence[int] = ()) -> jax.Array:
     """Draws delays (int32, values in ``0..dmax``) of the given shape. Jittable and vmappable."""
-    logits = jnp.log(jnp.asarray(pmf))
-    return jax.random.categorical(key, logits, shape=tuple(shape)).astype(jnp.int32)
+    return quantile(pmf, jax.random.uniform(key, tuple(shape)))
+
+
+SPEC_FORMS = "uniform:DMAX, constant:D, geometric:DMAX:P, or pmf:P0,P1,...,PDMAX"
+
+
+def parse(spec: str) -> jax.Array:
+    """A pmf from a command-line spec: ``uniform:8``, ``constant:3``, ``geometric:6:0.35``,
+    ``pmf:0.2,0.5,0.3``. Raises ``ValueError`` naming the valid forms."""
+    kind, _, rest = str(spec).strip().partition(":")
+    args = rest.split(":") if rest else []
+    try:
+        if kind == "uniform" and len(args) == 1:
+            return uniform(int(args[0]))
+        if kind == "constant" and len(args) == 1:
+            return constant(int(args[0]))
+        if kind == "geometric" and len(args) == 2:
+            return geometric(int(args[0]), float(args[1]))
+        if kind == "pmf" and len(args) == 1:
+            return from_pmf([float(x) for x in args[0].split(",")])
+    except ValueError as err:
+        raise ValueError(f"bad delay spec {spec!r}: {err}") from None
+    raise ValueError(f"bad delay spec {spec!r}; valid forms: {SPEC_FORMS}")

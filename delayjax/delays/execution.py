@@ -36,7 +36,7 @@ which sums to one because ``F(dmax) = 1`` (telescoping: ``Σ_i F(i) Π_{c<i}(1-F
 Derivation of the chain. Given ``e_t = a`` we know ``δ_{t-c} > c`` for ``c < a`` and that
 ``a_{t-a}`` has arrived; the past adds nothing about actions newer than ``t - a`` (not having
 arrived by ``t`` implies not by ``t - 1``), so ``e`` is Markov. At ``t + 1`` the action of age
-``b`` (issued at ``t + 1 - b``) is executed, for ``b <= a``, iff it arrives now and no newer one has:
+``b`` (issued at ``t + 1 - b``), ``b <= a``, is executed iff it arrives now and no newer one has:
 
     P(e_{t+1} = b | e_t = a) = [p(b) / (1 - F(b-1))] · (1 - F(0)) · Π_{0<c<b} (1-F(c))/(1-F(c-1))
                              = p(b),                                  b <= a,
@@ -170,9 +170,9 @@ def _first_ages(dmax: int, init_age: int | None) -> range:
 def age_tree(dmax: int, K: int, init_age: int | None = None) -> list[AgeTreeLevel]:
     """The monotone executed-age tree over ``K`` steps, built in numpy (static, for tracing).
 
-    Level ``k`` holds every reachable prefix ``(e_0..e_k)``: ``e_{k+1}`` in ``0..min(e_k + 1, dmax)``;
-    ``e_0`` in ``0..dmax`` or, given ``init_age``, in ``0..min(init_age + 1, dmax)``. Nodes are in
-    lexicographic order of their prefixes.
+    Level ``k`` holds every reachable prefix ``(e_0..e_k)``, with ``e_{k+1}`` in
+    ``0..min(e_k + 1, dmax)`` and ``e_0`` in ``0..dmax`` or, given ``init_age``, in
+    ``0..min(init_age + 1, dmax)``. Nodes are in lexicographic order of their prefixes.
     """
     dmax, K = check_dmax(dmax), check_dmax(K, "K")
     if K == 0:

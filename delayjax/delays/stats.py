@@ -50,18 +50,23 @@ def init(dmax: int, prior: float | np.ndarray | jax.Array | None = None) -> Dela
     if prior is None:
         alpha = np.zeros(dmax + 1)
     else:
-        alpha = np.broadcast_to(np.asarray(prior, dtype=np.float64), (dmax + 1,))
-        if alpha.shape != (dmax + 1,):
-            raise ValueError(f"prior must be a scalar or have {dmax + 1} entries, got {np.shape(prior)}")
+        alpha = np.asarray(prior, dtype=np.float64)
+        if alpha.shape not in ((), (dmax + 1,)):
+            raise ValueError(
+                f"prior must be a scalar or have {dmax + 1} entries, got {alpha.shape}"
+            )
+        alpha = np.broadcast_to(alpha, (dmax + 1,))
         if not np.all(np.isfinite(alpha)) or np.any(alpha < 0):
-            raise ValueError(f"Dirichlet prior must be finite and non-negative, got {alpha.tolist()}")
+            raise ValueError(
+                f"Dirichlet prior must be finite and non-negative, got {alpha.tolist()}"
+            )
     return DelayStats(
         counts=jnp.zeros(dmax + 1, jnp.float32), prior=jnp.asarray(alpha, jnp.float32)
     )
 
 
 def histogram(delays: jax.Array, dmax: int, mask: jax.Array | None = None) -> jax.Array:
-    """Counts of ``delays`` (ints of any shape, in ``0..dmax``) where ``mask`` holds. ``[dmax + 1]``."""
+    """Counts of ``delays`` (ints, any shape, ``0..dmax``) where ``mask`` holds. ``[dmax + 1]``."""
     one_hot = jax.nn.one_hot(delays, dmax + 1, dtype=jnp.float32)
     if mask is not None:
         one_hot = one_hot * jnp.asarray(mask, jnp.float32)[..., None]
@@ -79,7 +84,7 @@ def update(stats: DelayStats, counts: jax.Array) -> DelayStats:
 
 
 def pmf(stats: DelayStats) -> jax.Array:
-    """The estimate ``(N(k) + alpha_k) / (N + sum alpha)``; uniform when that is ``0 / 0``. ``[dmax + 1]``."""
+    """The estimate ``(N(k) + alpha_k) / (N + sum alpha)``, ``[dmax + 1]``; uniform if ``0 / 0``."""
     mass = stats.counts + stats.prior
     total = mass.sum()
     uniform = jnp.full_like(mass, 1.0 / mass.shape[-1])

@@ -2,9 +2,10 @@
 
 Semantics (DESIGN.md §2; time ``t`` counts agent steps, one ``step`` call each):
 
-* ``step(state, a_t)`` issues ``a_t`` with delay ``δ_t ~ D_a``; it reaches the executor at ``t + δ_t``.
-  The executor applies the newest-issued action that has arrived (``e_t`` = its age); before any
-  arrives, the default action (zeros), which counts as issued before the episode with no delay.
+* ``step(state, a_t)`` issues ``a_t`` with delay ``δ_t ~ D_a``; it reaches the executor at
+  ``t + δ_t``. The executor applies the newest-issued action that has arrived (``e_t`` = its
+  age); before any arrives, the default action (zeros), which counts as issued before the
+  episode with no delay.
 * The environment steps with the executed action and emits ``o_{t+1}`` with ``r_t`` and
   ``done_t``; the message gets delay ``ω ~ D_o`` and also carries the executor's report ``e_t``.
   The first observation of an episode is delivered at once (``ω = 0``).
@@ -39,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from delayjax.delays.distributions import check_dmax, constant, sample, validate_pmf
+from delayjax.delays.distributions import check_dmax, constant, quantile, validate_pmf
 from delayjax.envs.protocol import Env, truncated
 
 Mode = Literal["per_message", "per_episode"]
@@ -111,7 +112,8 @@ class AgentObservation:
     Attributes:
       latest: ``o_{t-age}``, the newest-emitted observation that has arrived (the env's obs pytree).
       age: int32 ``[]`` in ``0..dmax_o``.
-      action_buffer: float32 ``[N, A]``: ``a_{t-N} .. a_{t-1}``, oldest first (zeros before the episode).
+      action_buffer: float32 ``[N, A]``: ``a_{t-N} .. a_{t-1}``, oldest first (zeros before the
+        episode).
       executed_age: int32 ``[]``: the executor's report that came with ``latest``: the age of the
         action applied during step ``t-age-1`` (0 for the episode's first observation).
     """
@@ -179,12 +181,16 @@ class GroundTruth:
 
 @struct.dataclass
 class Inbox:
-    """Observation messages of the last ``dmax_o + 1`` steps, oldest first (entry ``i`` has
-    age ``dmax_o - i``); ``sent`` is false for steps that emitted nothing."""
+    """Observation messages of the last ``dmax_o + 1`` agent steps, a ring indexed by emission time.
+
+    Slot ``s`` holds the message sent at the latest time ``τ ≡ s (mod dmax_o + 1)``; ``valid`` is
+    false for slots of steps that sent nothing or of an earlier episode. Fields: ``[dmax_o + 1]``.
+    """
 
     obs: Any
+    sent_at: jax.Array
     delay: jax.Array
-    sent: jax.Array
+    valid: jax.Array
     reward: jax.Array
     last: jax.Array
     terminal: jax.Array
@@ -198,17 +204,20 @@ class DelayCore:
     Attributes:
       env: the wrapped environment's state (frozen once its episode has ended).
       key: the wrapper's PRNG key.
+      time: int32 ``[]`` agent steps since ``reset`` (across episodes): the clock of the rings.
       k: int32 ``[]`` steps since the episode began.
       action_buffer: ``[N, A]`` the last ``N`` issued actions, oldest first.
-      action_delays: int32 ``[dmax_a]`` their delays (the last ``dmax_a`` of them).
+      action_delays: int32 ``[dmax_a]`` the delays of the last ``dmax_a`` issued actions.
       episode_obs_delay / episode_action_delay: int32 ``[]`` delays of ``per_episode`` mode.
       inbox: observation messages in flight or recently received.
-      pending: ``StepRecord`` with leading axis ``[dmax_o]``, records awaiting release, oldest first.
+      pending: ``StepRecord`` ring ``[dmax_o]``: slot ``τ mod dmax_o`` holds the record written at
+        time ``τ``, released ``dmax_o`` steps later.
       terminal_recorded: bool ``[]`` the record of the final observation has been written.
     """
 
     env: Any
     key: jax.Array
+    time: jax.Array
     k: jax.Array
     action_buffer: jax.Array
     action_delays: jax.Array
@@ -246,21 +255,21 @@ def _where(cond: jax.Array, x: Any, y: Any) -> Any:
     return jax.tree.map(lambda a, b: jnp.where(cond, a, b), x, y)
 
 
-def _push(buffer: Any, item: Any) -> Any:
-    """Appends ``item`` to ``buffer`` (leading axis); returns ``(buffer + [item])``."""
-    return jax.tree.map(lambda b, x: jnp.concatenate([b, x[None]]), buffer, item)
+def _get(tree: Any, i: jax.Array) -> Any:
+    return jax.tree.map(lambda x: x[i], tree)
 
 
-def _newest(mask: jax.Array) -> jax.Array:
-    """Index of the last true entry of ``mask`` (``-1`` if none)."""
-    return jnp.max(jnp.where(mask, jnp.arange(mask.shape[0]), -1))
+def _set(tree: Any, i: jax.Array, item: Any) -> Any:
+    return jax.tree.map(lambda x, v: x.at[i].set(v), tree, item)
 
 
 class DelayedEnv:
     """Random observation and action delays around ``env`` (see the module docstring).
 
     ``reset`` and ``step`` are pure and act on one environment; ``jax.vmap`` them over a batch.
-    ``env`` follows ``delayjax.envs.protocol.Env`` and must not reset itself.
+    ``env`` follows ``delayjax.envs.protocol.Env`` and must not reset itself. Per step the
+    wrapper writes one slot of each ring (observations, pending records) and reads one, so its
+    cost does not grow with the observation size times ``dmax_o``.
     """
 
     def __init__(self, env: Env, config: DelayConfig) -> None:
@@ -289,54 +298,6 @@ class DelayedEnv:
     def dmax_action(self) -> int:
         return self.config.dmax_action
 
-    # -- episode start ------------------------------------------------------------------------
-
-    def _start_episode(
-        self, key: jax.Array, next_key: jax.Array, pending: StepRecord, record: StepRecord,
-        info: GroundTruth,
-    ) -> DelayedState:
-        """A new episode from ``key``; ``next_key`` becomes the state's key."""
-        cfg = self.config
-        k_env, k_obs, k_act = jax.random.split(key, 3)
-        env_state = self.env.reset(k_env)
-        zero_i = jnp.zeros((), jnp.int32)
-        n_inbox = cfg.dmax_obs + 1
-        inbox = Inbox(
-            obs=jax.tree.map(
-                lambda o: jnp.zeros((n_inbox, *o.shape), o.dtype).at[-1].set(o), env_state.obs
-            ),
-            delay=jnp.zeros(n_inbox, jnp.int32),
-            sent=jnp.zeros(n_inbox, bool).at[-1].set(True),
-            reward=jnp.zeros(n_inbox, jnp.float32),
-            last=jnp.zeros(n_inbox, bool).at[-1].set(env_state.done),
-            terminal=jnp.zeros(n_inbox, bool),
-            executed_age=jnp.zeros(n_inbox, jnp.int32),
-        )
-        buffer = jnp.zeros((cfg.buffer_size, self.action_size), jnp.float32)
-        core = DelayCore(
-            env=env_state,
-            key=next_key,
-            k=zero_i,
-            action_buffer=buffer,
-            action_delays=jnp.zeros(cfg.dmax_action, jnp.int32),
-            episode_obs_delay=sample(k_obs, self._obs_pmf),
-            episode_action_delay=sample(k_act, self._action_pmf),
-            inbox=inbox,
-            pending=pending,
-            terminal_recorded=jnp.zeros((), bool),
-        )
-        return DelayedState(
-            obs=AgentObservation(
-                latest=env_state.obs, age=zero_i, action_buffer=buffer, executed_age=zero_i
-            ),
-            reward=jnp.zeros((), jnp.float32),
-            done=jnp.zeros((), bool),
-            first=jnp.ones((), bool),
-            record=record,
-            info=info.replace(true_obs=env_state.obs),
-            core=core,
-        )
-
     def _empty_record(self, obs: Any) -> StepRecord:
         zero_i, false = jnp.zeros((), jnp.int32), jnp.zeros((), bool)
         return StepRecord(
@@ -354,26 +315,65 @@ class DelayedEnv:
             valid=false,
         )
 
+    def _episode_delays(self, u: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Delays of ``per_episode`` mode (observation, action) from two uniforms."""
+        return quantile(self._obs_pmf, u[0]), quantile(self._action_pmf, u[1])
+
     def reset(self, key: jax.Array) -> DelayedState:
         """Starts the first episode. The stream releases invalid records for ``dmax_o`` steps."""
-        obs = jax.eval_shape(self.env.reset, key).obs
-        obs = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), obs)
-        empty = self._empty_record(obs)
-        pending = jax.tree.map(
-            lambda x: jnp.zeros((self.dmax_obs, *x.shape), x.dtype), empty
+        cfg = self.config
+        k_env, k_draw, key = jax.random.split(key, 3)
+        env_state = self.env.reset(k_env)
+        obs_delay, action_delay = self._episode_delays(jax.random.uniform(k_draw, (2,)))
+        empty = self._empty_record(env_state.obs)
+        zero_i = jnp.zeros((), jnp.int32)
+        n_inbox = cfg.dmax_obs + 1
+        # The first observation counts as sent at time 0 with no delay (slot 0 of the ring).
+        inbox = Inbox(
+            obs=jax.tree.map(
+                lambda o: jnp.zeros((n_inbox, *o.shape), o.dtype).at[0].set(o), env_state.obs
+            ),
+            sent_at=jnp.full(n_inbox, -1, jnp.int32).at[0].set(0),
+            delay=jnp.zeros(n_inbox, jnp.int32),
+            valid=jnp.zeros(n_inbox, bool).at[0].set(True),
+            reward=jnp.zeros(n_inbox, jnp.float32),
+            last=jnp.zeros(n_inbox, bool).at[0].set(env_state.done),
+            terminal=jnp.zeros(n_inbox, bool),
+            executed_age=jnp.zeros(n_inbox, jnp.int32),
+        )
+        buffer = jnp.zeros((cfg.buffer_size, self.action_size), jnp.float32)
+        core = DelayCore(
+            env=env_state,
+            key=key,
+            time=zero_i,
+            k=zero_i,
+            action_buffer=buffer,
+            action_delays=jnp.zeros(cfg.dmax_action, jnp.int32),
+            episode_obs_delay=obs_delay,
+            episode_action_delay=action_delay,
+            inbox=inbox,
+            pending=jax.tree.map(lambda x: jnp.zeros((cfg.dmax_obs, *x.shape), x.dtype), empty),
+            terminal_recorded=jnp.zeros((), bool),
         )
         info = GroundTruth(
             executed_action=jnp.zeros(self.action_size, jnp.float32),
-            executed_age=jnp.zeros((), jnp.int32),
-            action_delay=jnp.zeros((), jnp.int32),
-            obs_delay=jnp.zeros((), jnp.int32),
+            executed_age=zero_i,
+            action_delay=zero_i,
+            obs_delay=zero_i,
             env_stepped=jnp.zeros((), bool),
-            true_obs=obs,
+            true_obs=env_state.obs,
         )
-        k_start, k_next = jax.random.split(key)
-        return self._start_episode(k_start, k_next, pending, empty, info)
-
-    # -- one agent step -----------------------------------------------------------------------
+        return DelayedState(
+            obs=AgentObservation(
+                latest=env_state.obs, age=zero_i, action_buffer=buffer, executed_age=zero_i
+            ),
+            reward=jnp.zeros((), jnp.float32),
+            done=jnp.zeros((), bool),
+            first=jnp.ones((), bool),
+            record=empty,
+            info=info,
+            core=core,
+        )
 
     def step(self, state: DelayedState, action: jax.Array) -> DelayedState:
         """Issues ``action`` (float32 ``[A]``) and advances one agent step; see module docstring."""
@@ -384,19 +384,21 @@ class DelayedEnv:
                 f"{action.shape}; vmap the step over a batch"
             )
         cfg, core = self.config, state.core
-        key, k_act, k_obs, k_reset = jax.random.split(core.key, 4)
         dmax_o, dmax_a, n = cfg.dmax_obs, cfg.dmax_action, cfg.buffer_size
+        key, k_draw, k_reset = jax.random.split(core.key, 3)
+        u = jax.random.uniform(k_draw, (4,))
+        now = core.time + 1  # the agent's clock after this step
+        start = state.done  # the agent saw the episode's end: this call starts the next one
 
         # Issue a_t; the executor applies the newest-issued action that has arrived.
-        delta = (
-            core.episode_action_delay
-            if cfg.action_mode == "per_episode"
-            else sample(k_act, self._action_pmf)
-        )
+        if cfg.action_mode == "per_episode":
+            delta = core.episode_action_delay
+        else:
+            delta = quantile(self._action_pmf, u[0])
         actions = jnp.concatenate([core.action_buffer, action[None]])  # [N + 1, A], ages N..0
         delays = jnp.concatenate([core.action_delays, delta[None]])  # [dmax_a + 1], ages dmax_a..0
         arrived = delays <= dmax_a - jnp.arange(dmax_a + 1)
-        executed_age = dmax_a - _newest(arrived)
+        executed_age = dmax_a - jnp.max(jnp.where(arrived, jnp.arange(dmax_a + 1), -1))
         executed = actions[n - executed_age]
 
         # Physics, unless the environment's episode is over (then it stays frozen).
@@ -418,67 +420,74 @@ class DelayedEnv:
             past_action_delay_valid=core.k >= dmax_a,
             valid=~core.terminal_recorded,
         )
-        queue = _push(core.pending, record)
-        released = jax.tree.map(lambda x: x[0], queue)
-        pending = jax.tree.map(lambda x: x[1:], queue)
+        if dmax_o > 0:
+            slot = core.time % dmax_o
+            released = _get(core.pending, slot)
+            pending = _set(core.pending, slot, record)
+        else:
+            released, pending = record, core.pending
 
-        # Emit o_{t+1} (if the env stepped) and receive the newest observation that has arrived.
-        omega = (
-            core.episode_obs_delay
-            if cfg.obs_mode == "per_episode"
-            else sample(k_obs, self._obs_pmf)
-        )
+        # A new episode replaces the environment and the agent's per-episode state.
+        fresh_env = self.env.reset(k_reset)
+        next_env = _where(start, fresh_env, env_state)
+        obs_delay_ep, action_delay_ep = self._episode_delays(u[2:])
+
+        # Send o_{t+1} (or, for a new episode, its first observation with no delay).
+        if cfg.obs_mode == "per_episode":
+            omega = core.episode_obs_delay
+        else:
+            omega = quantile(self._obs_pmf, u[1])
         message = Inbox(
-            obs=env_state.obs,
-            delay=omega,
-            sent=~env_over,
-            reward=jnp.asarray(env_state.reward, jnp.float32),
-            last=env_state.done,
-            terminal=env_state.done & ~truncated(env_state),
-            executed_age=executed_age,
+            obs=next_env.obs,
+            sent_at=now,
+            delay=jnp.where(start, 0, omega),
+            valid=start | ~env_over,
+            reward=jnp.where(start, 0.0, env_state.reward).astype(jnp.float32),
+            last=next_env.done,
+            terminal=next_env.done & ~truncated(next_env),
+            executed_age=jnp.where(start, 0, executed_age),
         )
-        inbox = jax.tree.map(lambda x: x[1:], _push(core.inbox, message))
-        ages = dmax_o - jnp.arange(dmax_o + 1)
-        held = _newest(inbox.sent & (inbox.delay <= ages))
-        age = dmax_o - held
-        newly = inbox.sent & (ages >= age) & (ages <= state.obs.age)
+        inbox = core.inbox.replace(valid=core.inbox.valid & ~start)
+        inbox = _set(inbox, now % (dmax_o + 1), message)
 
-        info = GroundTruth(
-            executed_action=executed,
-            executed_age=executed_age,
-            action_delay=delta,
-            obs_delay=omega,
-            env_stepped=~env_over,
-            true_obs=env_state.obs,
-        )
-        continued = DelayedState(
+        # Receive: the newest-sent observation that has arrived.
+        got = inbox.valid & (inbox.sent_at + inbox.delay <= now)
+        held = jnp.argmax(jnp.where(got, inbox.sent_at, -1))
+        held_at = inbox.sent_at[held]
+        prev_at = core.time - state.obs.age
+        newly = inbox.valid & (inbox.sent_at > prev_at) & (inbox.sent_at <= held_at)
+        buffer = jnp.where(start, 0.0, actions[1:])
+
+        return DelayedState(
             obs=AgentObservation(
-                latest=jax.tree.map(lambda x: x[held], inbox.obs),
-                age=age,
-                action_buffer=actions[1:],
+                latest=_get(inbox.obs, held),
+                age=now - held_at,
+                action_buffer=buffer,
                 executed_age=inbox.executed_age[held],
             ),
-            reward=jnp.sum(jnp.where(newly, inbox.reward, 0.0)),
+            reward=jnp.where(start, 0.0, jnp.sum(jnp.where(newly, inbox.reward, 0.0))),
             done=inbox.last[held],
-            first=jnp.zeros((), bool),
+            first=start,
             record=released,
-            info=info,
+            info=GroundTruth(
+                executed_action=executed,
+                executed_age=executed_age,
+                action_delay=delta,
+                obs_delay=omega,
+                env_stepped=~env_over,
+                true_obs=next_env.obs,
+            ),
             core=DelayCore(
-                env=env_state,
+                env=next_env,
                 key=key,
-                k=core.k + 1,
-                action_buffer=actions[1:],
-                action_delays=delays[1:],
-                episode_obs_delay=core.episode_obs_delay,
-                episode_action_delay=core.episode_action_delay,
+                time=now,
+                k=jnp.where(start, 0, core.k + 1),
+                action_buffer=buffer,
+                action_delays=jnp.where(start, 0, delays[1:]),
+                episode_obs_delay=jnp.where(start, obs_delay_ep, core.episode_obs_delay),
+                episode_action_delay=jnp.where(start, action_delay_ep, core.episode_action_delay),
                 inbox=inbox,
                 pending=pending,
-                terminal_recorded=core.terminal_recorded | env_over,
+                terminal_recorded=~start & (core.terminal_recorded | env_over),
             ),
-        )
-        # The call after the agent saw `done` starts the next episode (its action is ignored).
-        return jax.lax.cond(
-            state.done,
-            lambda: self._start_episode(k_reset, key, pending, released, info),
-            lambda: continued,
         )
