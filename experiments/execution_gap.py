@@ -14,6 +14,10 @@ from delayjax.delays.montecarlo import simulate_executed_ages
 
 
 def gap_table(dmaxes: list[int], num_envs: int, seed: int) -> str:
+    per_age = [
+        "| delay law | law | " + " | ".join(f"e={i}" for i in range(max(dmaxes) + 1)) + " |",
+        "|---|---|" + "---|" * (max(dmaxes) + 1),
+    ]
     rows = [
         "| delay law | paper mass (Eq. 7-8 unnormalised) | TV(paper, MC) | max abs(paper - MC) "
         "| TV(exact, MC) | max abs(exact - MC) | MC standard error (max) |",
@@ -34,7 +38,9 @@ def gap_table(dmaxes: list[int], num_envs: int, seed: int) -> str:
             f"| {np.abs(paper - freq).max():.4f} | {0.5 * np.abs(exact - freq).sum():.4f} "
             f"| {np.abs(exact - freq).max():.4f} | {se:.4f} |"
         )
-    return "\n".join(rows)
+        for name, law in (("paper", paper), ("exact", exact), ("Monte Carlo", freq)):
+            per_age.append(f"| U[0, {d}] | {name} | " + " | ".join(f"{x:.4f}" for x in law) + " |")
+    return "\n".join(rows) + "\n\nPer-age laws:\n\n" + "\n".join(per_age)
 
 
 def main(argv: list[str] | None = None) -> int:
