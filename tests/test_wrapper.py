@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -198,3 +200,43 @@ def test_wrong_action_shape_is_a_clear_error():
 def test_env_without_protocol_is_rejected():
     with pytest.raises(TypeError, match="Env protocol"):
         DelayedEnv(object(), DelayConfig())
+
+
+@dataclass(frozen=True)
+class DictObsEnv:
+    """``LinearEnv`` with a dict observation: the vector plus a tiny uint8 image of its state."""
+
+    inner: LinearEnv
+
+    @property
+    def action_size(self) -> int:
+        return self.inner.action_size
+
+    def _dict(self, s):
+        level = jnp.clip(128 + 50 * s.obs[0], 0, 255).astype(jnp.uint8)
+        return s.replace(obs={"vec": s.obs, "pixels": jnp.full((4, 4, 3), level, jnp.uint8)})
+
+    def reset(self, key):
+        return self._dict(self.inner.reset(key))
+
+    def step(self, state, action):
+        return self._dict(self.inner.step(state.replace(obs=state.obs["vec"]), action))
+
+
+@pytest.mark.parametrize("x64", [False, True])
+def test_dict_observations_and_x64_keep_structure_and_dtypes(x64):
+    with jax.enable_x64(x64):
+        inner = LinearEnv(action_size=2, episode_length=6, init_scale=0.0)
+        env = DelayedEnv(
+            DictObsEnv(inner),
+            DelayConfig(obs_delay=delays.uniform(2), action_delay=delays.uniform(2)),
+        )
+        actions = np.random.default_rng(3).uniform(-1, 1, (40, 2)).astype(np.float32)
+        _, s = run_wrapper(env, actions, seed=0)
+        assert s.obs.latest["pixels"].dtype == np.uint8
+        assert s.obs.latest["pixels"].shape == (40, 4, 4, 3)
+        assert s.record.obs["pixels"].dtype == np.uint8
+        # The vector part behaves exactly as the plain env under the same key.
+        _, plain = run_wrapper(DelayedEnv(inner, env.config), actions, seed=0)
+        np.testing.assert_allclose(s.obs.latest["vec"], plain.obs.latest)
+        np.testing.assert_array_equal(s.record.valid, plain.record.valid)

@@ -251,6 +251,34 @@ class DelayedState:
     core: DelayCore
 
 
+def executed_age_of(delays: jax.Array) -> jax.Array:
+    """Age of the action the executor applies: ``e = min{i : δ_{t-i} <= i}``.
+
+    Args:
+      delays: int ``[dmax_a + 1]``, delays of the actions of ages ``dmax_a, ..., 0`` (oldest
+        first); the oldest has surely arrived, so the minimum exists.
+    Returns:
+      int32 ``[]`` in ``0..dmax_a``.
+    """
+    dmax_a = delays.shape[0] - 1
+    index = jnp.arange(dmax_a + 1)
+    arrived = delays <= dmax_a - index
+    return (dmax_a - jnp.max(jnp.where(arrived, index, -1))).astype(jnp.int32)
+
+
+def receive(inbox: Inbox, now: jax.Array, prev_sent_at: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The agent's pick: the newest-sent message that has arrived by ``now``.
+
+    Returns ``(held, newly)``: the slot of that message (int ``[]``), and a ``[dmax_o + 1]`` mask
+    of the messages sent after ``prev_sent_at`` (the previous pick) up to it, whose rewards the
+    agent collects now.
+    """
+    got = inbox.valid & (inbox.sent_at + inbox.delay <= now)
+    held = jnp.argmax(jnp.where(got, inbox.sent_at, -1))
+    sent = inbox.sent_at
+    return held, inbox.valid & (sent > prev_sent_at) & (sent <= sent[held])
+
+
 def _where(cond: jax.Array, x: Any, y: Any) -> Any:
     return jax.tree.map(lambda a, b: jnp.where(cond, a, b), x, y)
 
@@ -397,8 +425,7 @@ class DelayedEnv:
             delta = quantile(self._action_pmf, u[0])
         actions = jnp.concatenate([core.action_buffer, action[None]])  # [N + 1, A], ages N..0
         delays = jnp.concatenate([core.action_delays, delta[None]])  # [dmax_a + 1], ages dmax_a..0
-        arrived = delays <= dmax_a - jnp.arange(dmax_a + 1)
-        executed_age = dmax_a - jnp.max(jnp.where(arrived, jnp.arange(dmax_a + 1), -1))
+        executed_age = executed_age_of(delays)
         executed = actions[n - executed_age]
 
         # Physics, unless the environment's episode is over (then it stays frozen).
@@ -451,11 +478,8 @@ class DelayedEnv:
         inbox = _set(inbox, now % (dmax_o + 1), message)
 
         # Receive: the newest-sent observation that has arrived.
-        got = inbox.valid & (inbox.sent_at + inbox.delay <= now)
-        held = jnp.argmax(jnp.where(got, inbox.sent_at, -1))
+        held, newly = receive(inbox, now, prev_sent_at=core.time - state.obs.age)
         held_at = inbox.sent_at[held]
-        prev_at = core.time - state.obs.age
-        newly = inbox.valid & (inbox.sent_at > prev_at) & (inbox.sent_at <= held_at)
         buffer = jnp.where(start, 0.0, actions[1:])
 
         return DelayedState(
