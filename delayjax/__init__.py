@@ -2,7 +2,16 @@
 
 from delayjax import delays, envs
 from delayjax.delays import DelayConfig, DelayedEnv
+from delayjax.expected import expected_latent, expected_latent_plan
 
 __version__ = "0.1.0"
 
-__all__ = ["DelayConfig", "DelayedEnv", "__version__", "delays", "envs"]
+__all__ = [
+    "DelayConfig",
+    "DelayedEnv",
+    "__version__",
+    "delays",
+    "envs",
+    "expected_latent",
+    "expected_latent_plan",
+]

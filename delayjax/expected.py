@@ -1,0 +1,367 @@
+r"""The expected latent over action-execution paths (paper Sec. 4.2-4.4, DESIGN.md §4).
+
+Imagination step ``k = 0..T-1`` applies ``state_{k+1} = step(state_k, issued[k + dmax_a - e_k])``
+where ``e_k`` is the (unknown) executed action's age. The expected state after step ``k`` is
+
+    s̄_{k+1} = merge({state_{k+1}(τ)}, {p(τ)})    over age paths τ = (e_0..e_k),
+
+with ``merge`` the probability-weighted mean (Eq. 2) or a caller's rebuild of the state from it
+(Eq. 3). Three execution models give ``p(τ)`` and the set of paths:
+
+* ``paper``: ages independent across steps with the normalised Eq. 7-8 law (Eq. 4); every one of
+  the ``(dmax_a + 1)^L`` paths of a block of ``L`` steps is expanded.
+* ``exact``: the Markov chain of ``delays.executed_age_transition``; only monotone, reachable
+  paths (``e_{k+1} <= e_k + 1``) are expanded, through parent indices precomputed in numpy.
+* ``collapsed`` (ours): one branch per current age, ``E[state_k | e_k = b]``, rebuilt every step
+  from the ``(a -> b)`` transitions (an interacting-multiple-model filter); ``K`` is not used.
+  Cost ``O(T (dmax_a + 1)^2)`` steps. Exact for linear (affine) transitions with the default merge.
+
+Merge period ``K`` (``paper``/``exact``): the tree is expanded level by level, ``vmap`` over the
+nodes; after every ``K`` steps the frontier is replaced by its merged mean and expansion restarts
+from it (Fig. 4, "balanced"), with the executed age's marginal law carried across the merge.
+``K >= T`` expands the full tree; ``K = 1`` is the per-step expectation.
+
+``init_age`` is the executed age at the step *before* imagination step 0 (the executor's report
+that came with the observation imagination starts from, ``AgentObservation.executed_age``); the
+ages then follow the chain from it. Without it, ``e_{-1}`` follows the stationary law. The
+``paper`` model treats steps as independent and ignores ``init_age``.
+"""
+
+from __future__ import annotations
+
+import functools
+import numbers
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from delayjax.delays import execution
+from delayjax.delays.distributions import check_dmax
+
+ExpectedModel = Literal["paper", "exact", "collapsed"]
+EXPECTED_MODELS = ("paper", "exact", "collapsed")
+DEFAULT_MEMORY_LIMIT = 4 * 2**30  # bytes of branch states alive at once
+
+Step = Callable[[Any, jax.Array], Any]
+Merge = Callable[[Any, jax.Array], Any]
+
+
+def weighted_mean(states: Any, weights: jax.Array) -> Any:
+    """The default merge: leaf-wise ``Σ_n weights[n] · states[n]`` over the leading axis ``[n]``."""
+    return jax.tree.map(lambda x: jnp.tensordot(weights.astype(x.dtype), x, axes=1), states)
+
+
+# -- the static plan --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Level:
+    """One level of a merge block's tree: ``ages[i]`` of node ``i`` and its ``parent`` index."""
+
+    ages: np.ndarray
+    parent: np.ndarray
+
+
+@dataclass(frozen=True)
+class BranchPlan:
+    """The static shape of one ``expected_latent`` configuration (computed before tracing).
+
+    Attributes:
+      model, dmax, horizon, K: the configuration.
+      blocks: ``(start, length)`` of each merge block.
+      branch_counts: ``[T]`` branches alive after each step.
+      total_nodes: transition evaluations per call (per batch element).
+      widest: branches of the widest step.
+      peak_states: states alive at once at the widest step (parents, gathered parents, children),
+        the basis of the memory check.
+    """
+
+    model: str
+    dmax: int
+    horizon: int
+    K: int
+    blocks: tuple[tuple[int, int], ...]
+    branch_counts: np.ndarray
+    total_nodes: int
+    widest: int
+    peak_states: int
+
+
+@functools.lru_cache(maxsize=256)
+def _block_levels(model: str, dmax: int, length: int) -> tuple[Level, ...]:
+    if model == "exact":
+        return tuple(Level(lv.ages, lv.parent) for lv in execution.age_tree(dmax, length))
+    width = dmax + 1
+    return tuple(
+        Level(
+            ages=np.tile(np.arange(width, dtype=np.int32), width**j),
+            parent=np.repeat(np.arange(width**j, dtype=np.int32), width)
+            if j
+            else np.full(width, -1, np.int32),
+        )
+        for j in range(length)
+    )
+
+
+def expected_latent_plan(dmax: int, *, horizon: int, K: int, model: ExpectedModel) -> BranchPlan:
+    """Branch counts of a configuration, without tracing anything. Validates the arguments."""
+    dmax = check_dmax(dmax, "dmax_a")
+    for name, value in (("horizon", horizon), ("K", K)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if model not in EXPECTED_MODELS:
+        raise ValueError(
+            f"unknown execution model {model!r}; valid choices: {', '.join(EXPECTED_MODELS)}"
+        )
+    if model == "collapsed":
+        pairs = sum(min(a + 1, dmax) + 1 for a in range(dmax + 1))
+        return BranchPlan(
+            model=model,
+            dmax=dmax,
+            horizon=horizon,
+            K=K,
+            blocks=((0, horizon),),
+            branch_counts=np.full(horizon, dmax + 1, np.int64),
+            total_nodes=(dmax + 1) + (horizon - 1) * pairs,
+            widest=dmax + 1,
+            peak_states=(dmax + 1) + 2 * pairs,
+        )
+    blocks = tuple((s, min(K, horizon - s)) for s in range(0, horizon, K))
+    per_block = [[lv.ages.size for lv in _block_levels(model, dmax, n)] for _, n in blocks]
+    counts = np.concatenate(per_block).astype(np.int64)
+    peak = max(
+        c[0] + 1 if j == 0 else c[j - 1] + 2 * c[j] for c in per_block for j in range(len(c))
+    )
+    return BranchPlan(
+        model=model,
+        dmax=dmax,
+        horizon=horizon,
+        K=K,
+        blocks=blocks,
+        branch_counts=counts,
+        total_nodes=int(counts.sum()),
+        widest=int(counts.max()),
+        peak_states=int(peak),
+    )
+
+
+def _check_memory(plan: BranchPlan, bytes_per_state: int, limit: int) -> None:
+    need = plan.peak_states * bytes_per_state
+    if need <= limit:
+        return
+    fits = [
+        k
+        for k in range(1, plan.K)
+        if expected_latent_plan(plan.dmax, horizon=plan.horizon, K=k, model=plan.model).peak_states
+        * bytes_per_state
+        <= limit
+    ]
+    hint = f"K={max(fits)} fits" if fits else "no K fits; reduce the batch or use 'collapsed'"
+    raise ValueError(
+        f"expected_latent: model {plan.model!r} with dmax_a={plan.dmax}, horizon={plan.horizon}, "
+        f"K={plan.K} keeps {plan.widest} branches at its widest step ({plan.total_nodes} "
+        f"transitions per call), about {need / 2**30:.2f} GiB of branch states, over the "
+        f"memory_limit of {limit / 2**30:.2f} GiB. Use a smaller K ({hint}), the 'exact' or "
+        f"'collapsed' model, or raise memory_limit."
+    )
+
+
+# -- the computation (one batch element) --------------------------------------------------------
+
+
+def branch_probabilities(
+    pmf: jax.Array, plan: BranchPlan, init_age: jax.Array | None = None
+) -> list[jax.Array]:
+    """Path probabilities of the branches after each step of a tree plan (``paper``/``exact``).
+
+    Entry ``k`` is ``[branch_counts[k]]``. Within a block
+    ``p(e_0..e_k) = p(e_0..e_{k-1}) · p(e_k | e_{k-1})``, with the Eq. 7-8 marginal for ``paper``
+    and the chain for ``exact`` (started at each block from the age marginal carried across
+    merges). Every entry sums to one.
+    """
+    dmax = plan.dmax
+    if plan.model == "paper":
+        marginal = execution.executed_age_marginal(pmf, "paper")
+    else:
+        trans = execution.executed_age_transition(pmf)
+        if init_age is None:
+            before = execution.executed_age_marginal(pmf, "exact")
+        else:
+            before = jax.nn.one_hot(init_age, dmax + 1, dtype=trans.dtype)
+    out = []
+    for _, length in plan.blocks:
+        levels = _block_levels(plan.model, dmax, length)
+        for j, level in enumerate(levels):
+            if plan.model == "paper":
+                p_step = marginal[level.ages]
+            elif j == 0:
+                p_step = (before @ trans)[level.ages]
+            else:
+                p_step = trans[levels[j - 1].ages[level.parent], level.ages]
+            out.append(p_step if j == 0 else out[-1][level.parent] * p_step)
+        if plan.model == "exact":
+            before = before @ jnp.linalg.matrix_power(trans, length)
+    return out
+
+
+def _expand_tree(step, merge, state, issued, pmf, plan: BranchPlan, init_age):
+    """Tree models: returns the expected state after every step, stacked ``[T, ...]``."""
+    probs = branch_probabilities(pmf, plan, init_age)
+    outputs = []
+    for start, length in plan.blocks:
+        frontier = state  # one merged state at the block start
+        for j, level in enumerate(_block_levels(plan.model, plan.dmax, length)):
+            actions = issued[start + j + plan.dmax - level.ages]  # static: each node's action
+            if j == 0:
+                frontier = jax.vmap(step, in_axes=(None, 0))(frontier, actions)
+            else:
+                parents = jax.tree.map(lambda x, idx=level.parent: x[idx], frontier)
+                frontier = jax.vmap(step)(parents, actions)
+            outputs.append(merge(frontier, probs[start + j]))
+        state = outputs[-1]
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *outputs)
+
+
+def _collapse(step, merge, state, issued, pmf, plan: BranchPlan, init_age):
+    """``collapsed``: one branch per current age, rebuilt every step. Returns ``[T, ...]``."""
+    dmax = plan.dmax
+    ages = np.arange(dmax + 1)
+    trans = execution.executed_age_transition(pmf)
+    if init_age is None:
+        before = execution.executed_age_marginal(pmf, "exact")
+    else:
+        before = jax.nn.one_hot(init_age, dmax + 1, dtype=trans.dtype)
+    # Step 0: every branch starts from the one state; branch b executes the action of age b.
+    q = before @ trans
+    branches = jax.vmap(step, in_axes=(None, 0))(state, issued[dmax - ages])
+    first = merge(branches, q)
+    # Later steps: reachable transitions a -> b (b <= a + 1), merged by their new age b.
+    src = np.concatenate([np.full(min(a + 1, dmax) + 1, a) for a in ages]).astype(np.int32)
+    dst = np.concatenate([np.arange(min(a + 1, dmax) + 1) for a in ages]).astype(np.int32)
+    onto = jnp.asarray(dst[None, :] == ages[:, None])  # [dmax + 1, pairs]
+
+    def one_step(carry, k):
+        branches, q = carry
+        w = q[src] * trans[src, dst]  # joint P(e_{k-1} = a, e_k = b) per pair
+        q_new = jnp.zeros_like(q).at[dst].add(w)
+        actions = jax.vmap(lambda b: jax.lax.dynamic_index_in_dim(issued, k + dmax - b, 0, False))(
+            jnp.asarray(dst)
+        )
+        candidates = jax.vmap(step)(jax.tree.map(lambda x: x[src], branches), actions)
+        cond = jnp.where(onto, w[None, :], 0.0)
+        mass = cond.sum(axis=1, keepdims=True)
+        # Ages of zero probability get uniform weights over their pairs (their states are unused).
+        cond = jnp.where(
+            mass > 0, cond / jnp.where(mass > 0, mass, 1.0), onto / onto.sum(1, keepdims=True)
+        )
+        new_branches = jax.vmap(merge, in_axes=(None, 0))(candidates, cond)
+        return (new_branches, q_new), merge(new_branches, q_new)
+
+    if plan.horizon == 1:
+        return jax.tree.map(lambda x: x[None], first)
+    _, rest = jax.lax.scan(one_step, (branches, q), jnp.arange(1, plan.horizon))
+    return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
+
+
+# -- the public entry point --------------------------------------------------------------------
+
+
+def _state_bytes(state: Any, batched: bool) -> int:
+    leaves = jax.tree.leaves(state)
+    return sum(
+        int(np.prod(leaf.shape[1:] if batched else leaf.shape)) * np.dtype(leaf.dtype).itemsize
+        for leaf in leaves
+    )
+
+
+def expected_latent(
+    step: Step,
+    state: Any,
+    issued: jax.Array,
+    pmf: jax.Array,
+    *,
+    horizon: int,
+    K: int,
+    model: ExpectedModel = "paper",
+    merge: Merge | None = None,
+    init_age: jax.Array | int | None = None,
+    memory_limit: int = DEFAULT_MEMORY_LIMIT,
+) -> tuple[Any, Any, jax.Array]:
+    """The expected state after each of ``horizon`` imagination steps under random execution.
+
+    Args:
+      step: transition ``step(state, action) -> state`` on one (unbatched) state pytree; it may
+        close over parameters (``jax.grad`` flows through it).
+      state: start state pytree; leaves ``[...]``, or ``[B, ...]`` when ``issued`` is batched.
+      issued: ``[dmax_a + horizon, A]`` or ``[B, dmax_a + horizon, A]`` issued actions, oldest
+        first: step ``k`` executes ``issued[k + dmax_a - e]`` when the executed age is ``e``.
+      pmf: ``[dmax_a + 1]`` action-delay pmf (e.g. ``delays.stats.pmf`` of the online estimate).
+      horizon: ``T >= 1`` steps.
+      K: merge period (``paper``/``exact``); ``K >= T`` expands the full tree.
+      model: ``"paper"``, ``"exact"`` or ``"collapsed"`` (see the module docstring).
+      merge: ``merge(states, weights) -> state`` rebuilding a state from branches ``[n, ...]``
+        and their probabilities ``[n]`` (summing to one); default ``weighted_mean``.
+      init_age: executed age at the step before step 0 (int, or ``[B]``); ``None``: stationary.
+      memory_limit: bytes of branch states allowed alive at once; checked before tracing.
+
+    Returns:
+      ``(per_step, last, branch_counts)``: the expected states stacked ``[T, ...]`` (``[B, T, ...]``
+      if batched), the last of them (``[...]`` / ``[B, ...]``), and int32 ``[T]`` branches alive
+      after each step.
+
+    Raises:
+      ValueError: for a bad configuration, mismatched shapes, or a tree over ``memory_limit``.
+    """
+    pmf = jnp.asarray(pmf)
+    if pmf.ndim != 1:
+        raise ValueError(f"pmf must be [dmax_a + 1], got shape {pmf.shape}")
+    dmax = pmf.shape[0] - 1
+    plan = expected_latent_plan(dmax, horizon=horizon, K=K, model=model)
+    issued = jnp.asarray(issued)
+    if issued.ndim not in (2, 3) or issued.shape[-2] != dmax + horizon:
+        raise ValueError(
+            f"issued must be [dmax_a + horizon, A] = [{dmax + horizon}, A] (or batched "
+            f"[B, {dmax + horizon}, A]) for dmax_a={dmax}, horizon={horizon}; got {issued.shape}"
+        )
+    batched = issued.ndim == 3
+    if batched:
+        bad = [
+            x.shape for x in jax.tree.leaves(state) if x.ndim == 0 or x.shape[0] != issued.shape[0]
+        ]
+        if bad:
+            raise ValueError(
+                f"batched issued [B={issued.shape[0]}, ...] needs state leaves [B, ...]; got {bad}"
+            )
+    batch = issued.shape[0] if batched else 1
+    _check_memory(plan, _state_bytes(state, batched) * batch, memory_limit)
+    if init_age is not None:
+        init_age = jnp.asarray(init_age, jnp.int32)
+    merge = weighted_mean if merge is None else merge
+    body = _collapse if model == "collapsed" else _expand_tree
+
+    def one(s, acts, age):
+        return body(step, merge, s, acts, pmf, plan, age)
+
+    if batched:
+        age_axis = None if init_age is None or init_age.ndim == 0 else 0
+        per_step = jax.vmap(one, in_axes=(0, 0, age_axis))(state, issued, init_age)
+        last = jax.tree.map(lambda x: x[:, -1], per_step)
+    else:
+        per_step = one(state, issued, init_age)
+        last = jax.tree.map(lambda x: x[-1], per_step)
+    return per_step, last, jnp.asarray(plan.branch_counts, jnp.int32)
+
+
+__all__ = [
+    "DEFAULT_MEMORY_LIMIT",
+    "EXPECTED_MODELS",
+    "BranchPlan",
+    "branch_probabilities",
+    "expected_latent",
+    "expected_latent_plan",
+    "weighted_mean",
+]

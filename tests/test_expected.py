@@ -1,0 +1,359 @@
+"""expected_latent against a float64 numpy enumeration of every execution path."""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import delayjax as dj
+from delayjax import delays
+from delayjax.expected import branch_probabilities
+
+S, A = 3, 2  # state and action sizes of the test transitions
+
+
+# -- independent numpy references ----------------------------------------------------------------
+
+
+def np_paper_marginal(pmf):
+    raw = np.array([pmf[i] * np.prod(1 - pmf[:i]) for i in range(pmf.size)])
+    return raw / raw.sum()
+
+
+def np_transition(pmf):
+    d = pmf.size - 1
+    F = np.cumsum(pmf)
+    P = np.zeros((d + 1, d + 1))
+    for a in range(d + 1):
+        P[a, : a + 1] = pmf[: a + 1]
+        if a < d:
+            P[a, a + 1] = 1 - F[a]
+    return P
+
+
+def np_stationary(pmf):
+    F = np.cumsum(pmf)
+    return np.array([F[i] * np.prod(1 - F[:i]) for i in range(pmf.size)])
+
+
+def np_mean(states, weights):
+    return {k: np.tensordot(weights, np.stack([s[k] for s in states]), axes=1) for k in states[0]}
+
+
+def reference_tree(step, s0, issued, pmf, T, K, model, init_age, merge):
+    """Every age path of every merge block enumerated, rolled out and averaged."""
+    d = pmf.size - 1
+    P, marg = np_transition(pmf), np_paper_marginal(pmf)
+    before = np_stationary(pmf) if init_age is None else np.eye(d + 1)[init_age]
+    outs, state = [], s0
+    for start in range(0, T, K):
+        length = min(K, T - start)
+        first = before @ P
+        for j in range(length):
+            states, probs = [], []
+            for path in itertools.product(range(d + 1), repeat=j + 1):
+                if model == "paper":
+                    p = np.prod(marg[list(path)])
+                else:
+                    p = first[path[0]] * np.prod([P[a, b] for a, b in itertools.pairwise(path)])
+                s = state
+                for i, e in enumerate(path):
+                    s = step(s, issued[start + i + d - e])
+                states.append(s)
+                probs.append(p)
+            outs.append(merge(states, np.array(probs)))
+        state = outs[-1]
+        before = before @ np.linalg.matrix_power(P, length)
+    return outs
+
+
+def reference_collapsed(step, s0, issued, pmf, T, init_age, merge):
+    """One branch per age: E[s_k | e_k = b] from the joint of (e_{k-1}, e_k), step by step."""
+    d = pmf.size - 1
+    P = np_transition(pmf)
+    q = (np_stationary(pmf) if init_age is None else np.eye(d + 1)[init_age]) @ P
+    branches = [step(s0, issued[d - b]) for b in range(d + 1)]
+    outs = [merge(branches, q)]
+    for k in range(1, T):
+        joint = q[:, None] * P  # [a, b]
+        new = []
+        for b in range(d + 1):
+            cands = [step(branches[a], issued[k + d - b]) for a in range(d + 1)]
+            w = (
+                joint[:, b] / joint[:, b].sum()
+                if joint[:, b].sum() > 0
+                else np.ones(d + 1) / (d + 1)
+            )
+            new.append(merge(cands, w))
+        branches, q = new, joint.sum(axis=0)
+        outs.append(merge(branches, q))
+    return outs
+
+
+# -- transitions: the same maths in numpy and in JAX ------------------------------------------
+
+
+def make_params(rng, kind):
+    if kind == "linear":
+        return dict(
+            A=rng.normal(size=(S, S)) * 0.5, B=rng.normal(size=(S, A)), c=rng.normal(size=S)
+        )
+    return dict(
+        W1=rng.normal(size=(8, S + A)),
+        b1=rng.normal(size=8),
+        W2=rng.normal(size=(S, 8)) * 0.7,
+        b2=rng.normal(size=S),
+        G=rng.normal(size=(S, S)),
+    )
+
+
+def transition(params, kind, xp):
+    """``step({"h", "z"}, a)``: ``h`` is deterministic, ``z = tanh(G h)`` is re-derived from it."""
+
+    def step(s, a):
+        if kind == "linear":
+            h = params["A"] @ s["h"] + params["B"] @ a + params["c"]
+            return {"h": h, "z": h * 2.0}
+        x = xp.concatenate([s["h"], a])
+        h = xp.tanh(params["W2"] @ xp.tanh(params["W1"] @ x + params["b1"]) + params["b2"])
+        return {"h": h, "z": xp.tanh(params["G"] @ h)}
+
+    def merge(states, weights):  # Eq. 2-3: average h, re-derive z from the merged h
+        if xp is np:
+            h = np.tensordot(weights, np.stack([s["h"] for s in states]), axes=1)
+        else:
+            h = jnp.tensordot(weights, states["h"], axes=1)
+        return {"h": h, "z": h * 2.0 if kind == "linear" else xp.tanh(params["G"] @ h)}
+
+    return step, merge
+
+
+def setup(seed, d, T, kind):
+    rng = np.random.default_rng(seed)
+    pmf = rng.gamma(0.8, size=d + 1)
+    pmf = pmf / pmf.sum()
+    params = make_params(rng, kind)
+    s0 = {"h": rng.normal(size=S), "z": rng.normal(size=S)}
+    issued = rng.normal(size=(d + T, A))
+    return pmf, params, s0, issued
+
+
+# K dividing T (4/2), not dividing it (4/3, 5/2, 5/3), K = T (full tree), K > T, K = 1.
+CASES = [
+    (d, T, K)
+    for d in (1, 2, 3)
+    for T, K in [(1, 1), (4, 1), (4, 2), (4, 3), (5, 2), (5, 3), (5, 5), (4, 6)]
+]
+MODEL_AGE = [("paper", None), ("exact", None), ("exact", "known")]  # paper ignores init_age
+
+
+@pytest.mark.parametrize("kind", ["linear", "tanh_mlp"])
+@pytest.mark.parametrize("model, init_age", MODEL_AGE)
+@pytest.mark.parametrize("d, T, K", CASES)
+def test_tree_models_equal_enumeration(kind, model, d, T, K, init_age):
+    with jax.enable_x64(True):
+        pmf, params, s0, issued = setup(d * 100 + T * 10 + K, d, T, kind)
+        age = None if init_age is None else d - 1
+        np_step, np_merge = transition(params, kind, np)
+        want = reference_tree(np_step, s0, issued, pmf, T, K, model, age, np_merge)
+        jparams = jax.tree.map(jnp.asarray, params)
+        step, merge = transition(jparams, kind, jnp)
+        per_step, last, counts = jax.jit(
+            lambda s, i, p: dj.expected_latent(
+                step, s, i, p, horizon=T, K=K, model=model, merge=merge, init_age=age
+            )
+        )(s0, issued, pmf)
+        assert per_step["h"].dtype == jnp.float64
+        for k in range(T):
+            for name in ("h", "z"):
+                np.testing.assert_allclose(per_step[name][k], want[k][name], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(last["h"], want[-1]["h"], rtol=1e-10, atol=1e-12)
+        assert counts.shape == (T,)
+
+
+@pytest.mark.parametrize("kind", ["linear", "tanh_mlp"])
+@pytest.mark.parametrize("d", [1, 2, 3])
+@pytest.mark.parametrize("T", [1, 3, 5])
+@pytest.mark.parametrize("init_age", [None, 0])
+def test_collapsed_equals_its_reference(kind, d, T, init_age):
+    with jax.enable_x64(True):
+        pmf, params, s0, issued = setup(7 + d + T, d, T, kind)
+        np_step, np_merge = transition(params, kind, np)
+        want = reference_collapsed(np_step, s0, issued, pmf, T, init_age, np_merge)
+        step, merge = transition(jax.tree.map(jnp.asarray, params), kind, jnp)
+        per_step, _, counts = dj.expected_latent(
+            step, s0, issued, pmf, horizon=T, K=1, model="collapsed", merge=merge, init_age=init_age
+        )
+        for k in range(T):
+            np.testing.assert_allclose(per_step["h"][k], want[k]["h"], rtol=1e-10, atol=1e-12)
+        np.testing.assert_array_equal(counts, np.full(T, d + 1))
+
+
+@pytest.mark.parametrize("d, T", [(1, 5), (2, 4), (3, 4)])
+def test_linear_transition_collapsed_and_exact_are_the_exact_expectation(d, T):
+    """Exact expectation = exact model, full tree; collapsed and merged exact match it if linear."""
+    with jax.enable_x64(True):
+        pmf, params, s0, issued = setup(d, d, T, "linear")
+        np_step, np_merge = transition(params, "linear", np)
+        truth = reference_tree(np_step, s0, issued, pmf, T, T, "exact", None, np_merge)
+        step, merge = transition(jax.tree.map(jnp.asarray, params), "linear", jnp)
+        for model, K in [("collapsed", 1), ("exact", T)]:
+            per_step, _, _ = dj.expected_latent(
+                step, s0, issued, pmf, horizon=T, K=K, model=model, merge=merge
+            )
+            for k in range(T):
+                np.testing.assert_allclose(per_step["h"][k], truth[k]["h"], rtol=1e-10)
+
+
+@pytest.mark.parametrize("model", ["paper", "exact", "collapsed"])
+@pytest.mark.parametrize("K", [1, 2, 4])
+def test_zero_delays_are_the_plain_rollout(model, K):
+    """No approximation is left: equal to the rollout of issued[k + dmax] up to float64 rounding
+    (XLA may contract or vectorise the same maths differently in the batched and plain graphs)."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(0)
+        d, T = 3, 5
+        params = jax.tree.map(jnp.asarray, make_params(rng, "tanh_mlp"))
+        step, _ = transition(params, "tanh_mlp", jnp)
+        s0 = {"h": jnp.asarray(rng.normal(size=S)), "z": jnp.ones(S)}
+        issued = jnp.asarray(rng.normal(size=(d + T, A)))
+        per_step, last, _ = dj.expected_latent(
+            step, s0, issued, delays.constant(0, d), horizon=T, K=K, model=model
+        )
+        s = s0
+        for k in range(T):
+            s = step(s, issued[k + d])
+            np.testing.assert_allclose(per_step["h"][k], s["h"], rtol=1e-14, atol=1e-15)
+        np.testing.assert_allclose(last["z"], s["z"], rtol=1e-14, atol=1e-15)
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    st.integers(1, 4),
+    st.integers(1, 6),
+    st.integers(1, 6),
+    st.sampled_from(["paper", "exact"]),
+    st.one_of(st.none(), st.integers(0, 4)),
+    st.integers(0, 2**31 - 1),
+)
+def test_branch_mass_sums_to_one_at_every_step(d, T, K, model, init_age, seed):
+    pmf = np.random.default_rng(seed).dirichlet(np.full(d + 1, 0.5))
+    plan = dj.expected_latent_plan(d, horizon=T, K=K, model=model)
+    age = None if init_age is None else min(init_age, d)
+    probs = branch_probabilities(jnp.asarray(pmf, jnp.float32), plan, age)
+    assert [p.shape[0] for p in probs] == plan.branch_counts.tolist()
+    for p in probs:
+        np.testing.assert_allclose(float(p.sum()), 1.0, rtol=1e-5)
+        assert float(p.min()) >= 0
+
+
+def test_batched_equals_per_element_with_per_element_init_age():
+    rng = np.random.default_rng(4)
+    d, T, B = 2, 4, 3
+    params = jax.tree.map(jnp.asarray, make_params(rng, "tanh_mlp"))
+    step, merge = transition(params, "tanh_mlp", jnp)
+    s0 = {
+        "h": jnp.asarray(rng.normal(size=(B, S)), jnp.float32),
+        "z": jnp.asarray(rng.normal(size=(B, S)), jnp.float32),
+    }
+    issued = jnp.asarray(rng.normal(size=(B, d + T, A)), jnp.float32)
+    ages = jnp.array([0, 2, 1])
+    pmf = delays.uniform(d)
+    for model in ("paper", "exact", "collapsed"):
+        per_step, last, _ = jax.jit(
+            lambda s, i, a, m=model: dj.expected_latent(
+                step, s, i, pmf, horizon=T, K=2, model=m, merge=merge, init_age=a
+            )
+        )(s0, issued, ages)
+        assert per_step["h"].shape == (B, T, S) and last["h"].shape == (B, S)
+        for b in range(B):
+            one, _, _ = dj.expected_latent(
+                step,
+                jax.tree.map(lambda x, b=b: x[b], s0),
+                issued[b],
+                pmf,
+                horizon=T,
+                K=2,
+                model=model,
+                merge=merge,
+                init_age=int(ages[b]),
+            )
+            np.testing.assert_allclose(per_step["h"][b], one["h"], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("model", ["paper", "exact", "collapsed"])
+def test_gradients_match_finite_differences(model):
+    with jax.enable_x64(True):
+        d, T = 2, 4
+        pmf, params, s0, issued = setup(11, d, T, "tanh_mlp")
+        params = jax.tree.map(jnp.asarray, params)
+        probe = np.random.default_rng(5).normal(size=(T, S))
+
+        def loss(p):
+            step, merge = transition(p, "tanh_mlp", jnp)
+            per_step, _, _ = dj.expected_latent(
+                step, s0, issued, pmf, horizon=T, K=2, model=model, merge=merge, init_age=1
+            )
+            return jnp.sum(per_step["h"] * probe) + jnp.sum(per_step["z"] ** 2)
+
+        grads = jax.jit(jax.grad(loss))(params)
+        loss = jax.jit(loss)
+        rng = np.random.default_rng(6)
+        for name in ("W1", "b2", "G"):
+            for _ in range(3):
+                idx = tuple(rng.integers(0, n) for n in params[name].shape)
+                eps = 1e-6
+                up = jax.tree.map(lambda x: x, params)
+                up[name] = params[name].at[idx].add(eps)
+                down = dict(params)
+                down[name] = params[name].at[idx].add(-eps)
+                fd = (loss(up) - loss(down)) / (2 * eps)
+                np.testing.assert_allclose(grads[name][idx], fd, rtol=1e-6, atol=1e-9)
+
+
+def test_memory_limit_fails_early_with_the_count_and_a_smaller_K():
+    step = lambda s, a: s + a.sum()  # noqa: E731
+    state = jnp.zeros((1024, 512))
+    issued = jnp.zeros((1024, 8 + 16, 6))
+    with pytest.raises(ValueError, match=r"531441 branches.*K=\d fits"):
+        dj.expected_latent(step, state, issued, delays.uniform(8), horizon=16, K=6, model="paper")
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(K=0), "K must be a positive integer"),
+        (dict(horizon=0), "horizon must be a positive integer"),
+        (dict(model="sampled"), "valid choices: paper, exact, collapsed"),
+        (dict(issued=jnp.zeros((3, 2))), r"issued must be \[dmax_a \+ horizon, A\] = \[6, A\]"),
+        (dict(state=jnp.zeros((4, 3)), issued=jnp.zeros((5, 6, 2))), "needs state leaves"),
+    ],
+)
+def test_bad_arguments_are_clear_errors(kwargs, message):
+    args = dict(
+        step=lambda s, a: s,
+        state=jnp.zeros(3),
+        issued=jnp.zeros((6, 2)),
+        pmf=delays.uniform(2),
+        horizon=4,
+        K=2,
+        model="exact",
+    )
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        dj.expected_latent(**args)
+
+
+def test_exact_expands_fewer_nodes_than_paper():
+    for d, K in [(2, 4), (4, 4), (8, 3)]:
+        paper = dj.expected_latent_plan(d, horizon=K, K=K, model="paper")
+        exact = dj.expected_latent_plan(d, horizon=K, K=K, model="exact")
+        assert exact.total_nodes < paper.total_nodes
+        assert paper.branch_counts.tolist() == [(d + 1) ** (j + 1) for j in range(K)]
+        assert exact.branch_counts[-1] == delays.reachable_age_paths(d, K).shape[0]
