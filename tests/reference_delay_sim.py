@@ -62,7 +62,7 @@ class Episode:
     executing: Message | None = None
     holding: Message | None = None
     issued: list[np.ndarray] = field(default_factory=list)
-    action_delay_of: dict[int, int] = field(default_factory=dict)
+    t0: int = 0  # global time of the episode's step 0
     final_step: int | None = None  # L, once the environment has ended
     k: int = 0
 
@@ -88,7 +88,9 @@ class ReferenceDelaySim:
         first = Message(
             sent_at=0,
             arrives_at=0,
-            payload=dict(obs=env["obs"], cum_reward=0.0, last=env["done"], report=0),
+            payload=dict(
+                obs=env["obs"], cum_reward=0.0, last=env["done"], terminal=False, report=0
+            ),
         )
         ep.obs_sent.append(first)
         ep.holding = first
@@ -116,7 +118,6 @@ class ReferenceDelaySim:
         buffer_before = self.buffer()
         # The agent sends a_k.
         ep.actions_sent.append(Message(k, k + action_delay, dict(action=np.asarray(action))))
-        ep.action_delay_of[k] = action_delay
         ep.issued.append(np.asarray(action, dtype=np.float64))
         # The executor takes every message that has arrived and keeps the newest-issued one.
         for msg in ep.actions_sent:
@@ -128,7 +129,6 @@ class ReferenceDelaySim:
         env_running = not env_before["done"]
         # Record k (DreamerV3 convention), valid while the env still has an observation o_k.
         valid = ep.final_step is None or k <= ep.final_step
-        past = k - self.dmax_action
         record = dict(
             valid=valid,
             obs=env_before["obs"],
@@ -140,21 +140,29 @@ class ReferenceDelaySim:
             executed_age=executed_age,
             obs_age=obs_before["age"],
             action_buffer=buffer_before,
-            past_action_delay=ep.action_delay_of.get(past, 0),
-            past_action_delay_valid=past >= 0,
+            step=k,
         )
+        # When the agent has every message this record is made of (global time): o_k here,
+        # o_{k+1} (carrying the executor's report e_k) below.
+        sent_k = [m.arrives_at for m in ep.obs_sent if m.sent_at == k]
+        record["_known_at"] = ep.t0 + (sent_k[0] if sent_k else k)
         self.history.append(record)
         if env_running:
             ep.env = self.system.step(env_before, executed)
             if ep.env["done"]:
                 ep.final_step = k + 1
             cum = ep.obs_sent[-1].payload["cum_reward"] + ep.env["reward"]
+            record["_known_at"] = max(record["_known_at"], ep.t0 + k + 1 + obs_delay)
             ep.obs_sent.append(
                 Message(
                     k + 1,
                     k + 1 + obs_delay,
                     dict(
-                        obs=ep.env["obs"], cum_reward=cum, last=ep.env["done"], report=executed_age
+                        obs=ep.env["obs"],
+                        cum_reward=cum,
+                        last=ep.env["done"],
+                        terminal=ep.env["done"] and not ep.env["truncated"],
+                        report=executed_age,
                     ),
                 )
             )
@@ -167,6 +175,8 @@ class ReferenceDelaySim:
         ep.k = k + 1
         n = len(self.history) - 1
         released = self.history[n - self.dmax_obs] if n - self.dmax_obs >= 0 else None
+        if released is not None and released["valid"]:
+            assert released["_known_at"] <= n + 1, "a record is released before it could arrive"
         truth = dict(
             executed_action=executed,
             executed_age=executed_age,
@@ -175,11 +185,16 @@ class ReferenceDelaySim:
         )
         if self.done:  # this call starts the next episode; its action is ignored
             self._new_episode()
-            out = dict(obs=self.observation(), reward=0.0, done=False, first=True)
+            self.ep.t0 = n + 1
+            out = dict(obs=self.observation(), reward=0.0, done=False, terminal=False, first=True)
             truth["true_obs"] = self.ep.env["obs"]
         else:
             out = dict(
-                obs=self.observation(), reward=reward, done=ep.holding.payload["last"], first=False
+                obs=self.observation(),
+                reward=reward,
+                done=ep.holding.payload["last"],
+                terminal=ep.holding.payload["terminal"],
+                first=False,
             )
         self.done = out["done"]
         out.update(record=released, info=truth)

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from delayjax import delays
+from tests.mc import assert_frequencies_match
 
 
 @pytest.mark.parametrize("dmax", [0, 1, 4, 8])
@@ -69,7 +70,7 @@ def test_sample_frequencies_match_the_pmf():
     assert draws.dtype == np.int32 and draws.min() >= 0 and draws.max() <= 4
     freq = np.bincount(draws, minlength=5) / n
     p = np.asarray(pmf)
-    assert np.all(np.abs(freq - p) <= 4 * np.sqrt(p * (1 - p) / n) + 1e-12)
+    assert_frequencies_match(freq, p, n)
 
 
 def test_sample_vmaps_over_keys_and_pmfs():

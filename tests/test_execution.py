@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from delayjax import delays
 from delayjax.delays.montecarlo import simulate_executed_ages
+from tests.mc import assert_frequencies_match
 
 # rlrd's WiFi delay law (notes-delays.md §1.1) on delays 1..6, as a skewed empirical pmf.
 WIFI = np.array([0.0, 0.3082, 0.5927, 0.0829, 0.0075, 0.0031, 0.0056])
@@ -80,6 +81,37 @@ def test_exact_marginal_matches_enumeration(dmax):
             want[a] += p
         got = np.asarray(delays.executed_age_marginal(pmf, "exact"))
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+
+
+def episode_start_law_brute(pmf: np.ndarray, t: int) -> np.ndarray:
+    """Law of e_t in an episode: actions 0..t have random delays, the defaults before the episode
+    have delay 0 (so the default issued at -1 is executed until a real action arrives)."""
+    dmax = pmf.size - 1
+    law = np.zeros(dmax + 1)
+    for combo in itertools.product(range(dmax + 1), repeat=t + 1):  # combo[j]: delay of action j
+        prob = float(np.prod(pmf[list(combo)]))
+        arrived = [j for j in range(t + 1) if j + combo[j] <= t]
+        law[t - max(arrived, default=-1)] += prob
+    return law
+
+
+@pytest.mark.parametrize("dmax", [1, 2, 3, 4])
+def test_episode_start_law_matches_enumeration(dmax):
+    with jax.enable_x64(True):
+        pmf = random_pmf(np.random.default_rng(30 + dmax), dmax)
+        pmf[1] = 0.0  # an exact zero
+        pmf /= pmf.sum()
+        law = np.asarray(delays.executed_age_from_start(pmf, dmax + 2))
+        for t in range(dmax + 2):
+            np.testing.assert_allclose(law[t], episode_start_law_brute(pmf, t), atol=1e-14)
+        stationary = np.asarray(delays.executed_age_marginal(pmf, "exact"))
+        np.testing.assert_allclose(
+            law[max(dmax - 1, 0) :],
+            stationary[None].repeat(law.shape[0] - max(dmax - 1, 0), 0),
+            atol=1e-14,
+        )
+        if dmax >= 2:
+            assert np.abs(law[0] - stationary).max() > 0.01, "the early law is not the stationary"
 
 
 @pytest.mark.parametrize("dmax", [1, 2, 3])
@@ -234,14 +266,6 @@ def mc_ages():
     return out
 
 
-def within_4_se(freq: np.ndarray, p: np.ndarray, n: int) -> None:
-    """Counts within 4 binomial standard errors of the model, plus one count of continuity
-    correction (cells of probability ~1/n would otherwise fail on a single draw)."""
-    se = np.sqrt(p * (1 - p) / n)
-    bad = np.abs(freq - p) > 4 * se + 1.0 / n
-    assert not np.any(bad), f"frequencies {freq[bad]} vs model {p[bad]} (4 SE = {4 * se[bad]})"
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(MC_PMFS))
 def test_exact_marginal_matches_monte_carlo(mc_ages, name):
@@ -250,7 +274,7 @@ def test_exact_marginal_matches_monte_carlo(mc_ages, name):
     for t in (ages.shape[1] - 3, ages.shape[1] - 1):  # t >= dmax_a
         freq = np.bincount(ages[:, t], minlength=pmf.shape[0]) / ages.shape[0]
         p = np.asarray(delays.executed_age_marginal(pmf, "exact"), np.float64)
-        within_4_se(freq, p, ages.shape[0])
+        assert_frequencies_match(freq, p, ages.shape[0])
 
 
 @pytest.mark.slow
@@ -266,7 +290,18 @@ def test_exact_path_probabilities_match_monte_carlo(mc_ages, name):
 
     freq = np.bincount(code(ages), minlength=paths.shape[0])[code(paths)] / ages.shape[0]
     p = np.asarray(delays.age_path_probability(pmf, paths, "exact"), np.float64)
-    within_4_se(freq, p, ages.shape[0])
+    assert_frequencies_match(freq, p, ages.shape[0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(MC_PMFS))
+def test_episode_start_law_matches_monte_carlo(mc_ages, name):
+    pmf = MC_PMFS[name]
+    ages = mc_ages[name]
+    law = np.asarray(delays.executed_age_from_start(pmf, ages.shape[1]), np.float64)
+    for t in range(ages.shape[1]):
+        freq = np.bincount(ages[:, t], minlength=pmf.shape[0]) / ages.shape[0]
+        assert_frequencies_match(freq, law[t], ages.shape[0])
 
 
 @pytest.mark.slow

@@ -6,10 +6,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from delayjax import delays
 from delayjax.delays import DelayConfig, DelayedEnv, stats
 from delayjax.envs import LinearEnv
+from tests.mc import assert_frequencies_match
 
 
 def test_counts_match_numpy_with_mask():
@@ -56,12 +59,28 @@ def test_bad_prior_and_bins_are_rejected():
         stats.update(stats.init(2), jnp.ones(4))
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 8), st.integers(0, 2**31 - 1), st.booleans())
+def test_delay_pmf_from_ages_inverts_the_exact_marginal(dmax, seed, sparse):
+    rng = np.random.default_rng(seed)
+    p = rng.dirichlet(np.full(dmax + 1, 0.6))
+    if sparse:  # exact zeros, including a zero tail
+        p = p * (rng.random(dmax + 1) < 0.6)
+        p[rng.integers(0, dmax + 1)] += 0.3
+        p = p / p.sum()
+    with jax.enable_x64(True):
+        ages = delays.executed_age_marginal(jnp.asarray(p), "exact")
+        back = np.asarray(stats.delay_pmf_from_ages(ages))
+    np.testing.assert_allclose(back, p, atol=1e-10)
+
+
 @pytest.mark.slow
-def test_estimate_from_the_relabelled_stream_is_unbiased():
-    """Eq. 9 over the stream's `past_action_delay` recovers a skewed true pmf within 4 SE."""
+def test_delay_estimate_from_executed_age_reports():
+    """Counting the stream's executed ages and inverting recovers a skewed true pmf."""
     true = delays.from_pmf([0.5, 0.05, 0.05, 0.1, 0.3])
+    dmax = 4
     env = DelayedEnv(
-        LinearEnv(action_size=1, episode_length=12),
+        LinearEnv(action_size=1, episode_length=30),
         DelayConfig(obs_delay=delays.uniform(3), action_delay=true),
     )
 
@@ -70,17 +89,19 @@ def test_estimate_from_the_relabelled_stream_is_unbiased():
             state, s = carry
             state = env.step(state, jnp.ones(1))
             rec = state.record
-            s = stats.update(
-                s,
-                stats.histogram(rec.past_action_delay, 4, rec.valid & rec.past_action_delay_valid),
-            )
+            use = rec.valid & ~rec.last & (rec.step >= dmax)
+            s = stats.update(s, stats.histogram(rec.executed_age, dmax, use))
             return (state, s), None
 
-        (_, s), _ = jax.lax.scan(body, (env.reset(key), stats.init(4)), None, length=200)
+        (_, s), _ = jax.lax.scan(body, (env.reset(key), stats.init(dmax)), None, length=300)
         return s.counts
 
-    counts = np.asarray(jax.jit(jax.vmap(run))(jax.random.split(jax.random.key(0), 2000))).sum(0)
+    counts = np.asarray(jax.jit(jax.vmap(run))(jax.random.split(jax.random.key(0), 1000))).sum(0)
     n = counts.sum()
-    assert n > 100_000
-    p = np.asarray(true)
-    np.testing.assert_array_less(np.abs(counts / n - p), 4 * np.sqrt(p * (1 - p) / n))
+    assert n > 200_000
+    # The age law itself is the exact stationary marginal...
+    pi = np.asarray(delays.executed_age_marginal(true, "exact"))
+    assert_frequencies_match(counts / n, pi, int(n))
+    # ...and its inversion is the delay pmf, to within the propagated sampling error.
+    est = np.asarray(stats.delay_pmf_from_ages(counts / n))
+    np.testing.assert_allclose(est, np.asarray(true), atol=0.01)

@@ -12,6 +12,7 @@ import pytest
 from delayjax import delays
 from delayjax.delays import DelayConfig, DelayedEnv
 from delayjax.envs import LinearEnv
+from tests.mc import assert_frequencies_match
 from tests.reference_delay_sim import LinearSystem, ReferenceDelaySim
 
 SETTINGS = [
@@ -80,6 +81,8 @@ def test_wrapper_matches_reference(setting, seed):
         assert_observation(s.obs, want["obs"], where)
         np.testing.assert_allclose(s.reward, want["reward"], rtol=1e-5, atol=1e-5, err_msg=where)
         assert bool(s.done) == want["done"], where
+        assert bool(s.terminal) == want["terminal"], where
+        assert bool(s.truncated) == (want["done"] and not want["terminal"]), where
         assert bool(s.first) == want["first"], where
         n_episodes += want["first"]
         truth = want["info"]
@@ -91,12 +94,10 @@ def test_wrapper_matches_reference(setting, seed):
         assert bool(rec.valid) == (want_rec is not None and want_rec["valid"]), where
         if rec.valid:
             n_records += 1
-            for name in ("first", "last", "terminal", "past_action_delay_valid"):
+            for name in ("first", "last", "terminal"):
                 assert bool(getattr(rec, name)) == want_rec[name], (where, name)
-            for name in ("executed_age", "obs_age"):
+            for name in ("executed_age", "obs_age", "step"):
                 assert int(getattr(rec, name)) == want_rec[name], (where, name)
-            if want_rec["past_action_delay_valid"]:
-                assert int(rec.past_action_delay) == want_rec["past_action_delay"], where
             for name in ("obs", "reward", "action", "action_buffer"):
                 np.testing.assert_allclose(
                     getattr(rec, name),
@@ -240,3 +241,64 @@ def test_dict_observations_and_x64_keep_structure_and_dtypes(x64):
         _, plain = run_wrapper(DelayedEnv(inner, env.config), actions, seed=0)
         np.testing.assert_allclose(s.obs.latest["vec"], plain.obs.latest)
         np.testing.assert_array_equal(s.record.valid, plain.record.valid)
+
+
+def assert_frequencies(samples: np.ndarray, p: np.ndarray) -> None:
+    freq = np.bincount(samples.ravel(), minlength=p.size) / samples.size
+    assert_frequencies_match(freq, p, samples.size)
+
+
+OBS_LAW = np.array([0.1, 0.2, 0.3, 0.4])
+ACT_LAW = np.array([0.5, 0.0, 0.25, 0.25])
+
+
+def delay_draws(mode: str, episode_length: int, steps: int, envs: int):
+    cfg = DelayConfig(obs_delay=OBS_LAW, action_delay=ACT_LAW, obs_mode=mode, action_mode=mode)
+    env = DelayedEnv(LinearEnv(action_size=1, episode_length=episode_length), cfg)
+
+    def one(key):
+        def body(state, _):
+            state = env.step(state, jnp.ones(1))
+            info = state.info
+            return state, (info.obs_delay, info.action_delay, info.env_stepped, state.first)
+
+        return jax.lax.scan(body, env.reset(key), None, length=steps)[1]
+
+    keys = jax.random.split(jax.random.key(11), envs)
+    return jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(keys))
+
+
+@pytest.mark.slow
+def test_per_message_delays_follow_their_laws_independently():
+    obs, act, stepped, _ = delay_draws("per_message", 10_000, 100, 2000)
+    assert stepped.all()
+    assert_frequencies(obs, OBS_LAW)
+    assert_frequencies(act, ACT_LAW)
+    joint = obs * 4 + act  # the two channels are independent: the joint is the product law
+    assert_frequencies(joint, np.outer(OBS_LAW, ACT_LAW).ravel())
+    lagged = act[:, 1:] * 4 + act[:, :-1]  # and successive messages are independent
+    assert_frequencies(lagged, np.outer(ACT_LAW, ACT_LAW).ravel())
+
+
+@pytest.mark.slow
+def test_per_episode_delays_follow_their_laws_independently():
+    obs, act, _, first = delay_draws("per_episode", 3, 200, 1000)
+    # The first call of each episode (after a state with `first`) carries that episode's draws.
+    starts = np.zeros_like(first)
+    starts[:, 1:] = first[:, :-1]
+    o, a = obs[starts], act[starts]
+    assert o.size > 30_000
+    assert_frequencies(o, OBS_LAW)
+    assert_frequencies(a, ACT_LAW)
+    assert_frequencies(o * 4 + a, np.outer(OBS_LAW, ACT_LAW).ravel())
+
+
+def test_every_episode_starts_from_a_fresh_random_state():
+    env = DelayedEnv(
+        LinearEnv(action_size=2, episode_length=3, init_scale=1.0),
+        DelayConfig(obs_delay=delays.uniform(1)),
+    )
+    _, s = run_wrapper(env, np.zeros((60, 2), np.float32), seed=2)
+    starts = s.info.true_obs[s.first][:, :2]
+    assert starts.shape[0] >= 10
+    assert np.unique(starts.round(6), axis=0).shape[0] == starts.shape[0]

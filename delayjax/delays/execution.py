@@ -30,8 +30,10 @@ not (``δ_{t-c} > c``, probability ``1 - F(c)``). The delays are independent, so
     P(e_t = i) = F(i) · Π_{c < i} (1 - F(c)),
 
 which sums to one because ``F(dmax) = 1`` (telescoping: ``Σ_i F(i) Π_{c<i}(1-F(c)) =
-1 - Π_{c<=dmax}(1-F(c))``). It holds for every ``t >= dmax``; for ``t < dmax`` the default actions
-(zero delay) make it hold as well, since they fill the ages beyond ``t``.
+1 - Π_{c<=dmax}(1-F(c))``). It is the law of ``e_t`` once the action of age ``dmax`` is a real one
+or the first default, i.e. for ``t >= dmax - 1`` of an episode. Earlier, the defaults (zero delay,
+always arrived) cap the age at ``t + 1``: the law is the chain below started from ``e_{-1} = 0``
+(``executed_age_from_start``), e.g. ``[p(0), 1 - p(0), 0, ...]`` at ``t = 0``.
 
 Derivation of the chain. Given ``e_t = a`` we know ``δ_{t-c} > c`` for ``c < a`` and that
 ``a_{t-a}`` has arrived; the past adds nothing about actions newer than ``t - a`` (not having
@@ -121,6 +123,22 @@ def executed_age_transition(pmf: jax.Array) -> jax.Array:
     b = jnp.arange(n)[None, :]
     stay_old = (1.0 - cdf(pmf))[:, None]
     return jnp.where(b <= a, pmf[None, :], 0.0) + jnp.where(b == a + 1, stay_old, 0.0)
+
+
+def executed_age_from_start(pmf: jax.Array, num_steps: int) -> jax.Array:
+    """Law of ``e_t`` for ``t = 0..num_steps-1`` of an episode, ``[num_steps, dmax + 1]``.
+
+    The chain started from ``e_{-1} = 0`` (the default actions): row ``t`` is
+    ``one_hot(0) P^(t+1)``; it equals the stationary marginal for ``t >= dmax - 1``.
+    """
+    trans = executed_age_transition(pmf)
+
+    def body(law, _):
+        law = law @ trans
+        return law, law
+
+    start = jax.nn.one_hot(0, trans.shape[0], dtype=trans.dtype)
+    return jax.lax.scan(body, start, None, length=check_dmax(num_steps, "num_steps"))[1]
 
 
 def age_path_probability(
@@ -214,6 +232,7 @@ __all__ = [
     "age_path_probability",
     "age_tree",
     "all_age_paths",
+    "executed_age_from_start",
     "executed_age_marginal",
     "executed_age_transition",
     "paper_execution",

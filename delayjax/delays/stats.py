@@ -5,13 +5,16 @@ prior with concentration ``alpha`` turns the estimate into the posterior mean
 ``(N(k) + alpha_k) / (N + sum(alpha))``, which is defined before any data arrives. With no prior
 and no data the estimate is the uniform law (stated, not hidden: ``pmf`` documents it).
 
-Typical use with the delayed environment's relabelled stream::
+Where delays are observed (timestamped arrivals) count them directly. The delayed environment's
+executor reports only *which* action it applied (DESIGN.md §2), so the delays of overtaken actions
+are never seen; what is seen is the executed age ``e_k`` of every step. Count those and invert the
+exact model's stationary law with ``delay_pmf_from_ages``::
 
-    stats = delays.stats.init(dmax_a, prior=1.0)
-    rec = state.record
-    stats = delays.stats.update(stats, delays.stats.histogram(
-        rec.past_action_delay, dmax_a, mask=rec.valid & rec.past_action_delay_valid))
-    pmf = delays.stats.pmf(stats)
+    ages = delays.stats.init(dmax_a, prior=1.0)
+    rec = state.record  # the relabelled stream of DelayedEnv
+    use = rec.valid & ~rec.last & (rec.step >= dmax_a)  # stationary from step dmax_a - 1 on
+    ages = delays.stats.update(ages, delays.stats.histogram(rec.executed_age, dmax_a, use))
+    pmf = delays.stats.delay_pmf_from_ages(delays.stats.pmf(ages))
 """
 
 from __future__ import annotations
@@ -94,3 +97,18 @@ def pmf(stats: DelayStats) -> jax.Array:
 def count(stats: DelayStats) -> jax.Array:
     """``N``: the number of delays observed so far (the prior excluded)."""
     return stats.counts.sum()
+
+
+def delay_pmf_from_ages(age_pmf: jax.Array) -> jax.Array:
+    """The action-delay pmf whose exact stationary executed-age law is ``age_pmf``. ``[dmax + 1]``.
+
+    Inverts ``executed_age_marginal(pmf, "exact")``: with ``π(i) = F(i) Π_{c<i} (1 - F(c))`` the
+    product telescopes to ``S(i) = Σ_{c>=i} π(c)``, so ``F(i) = π(i) / S(i)`` is the hazard of the
+    age law (``F = 1`` once ``S = 0``). For an estimated ``π`` the hazard is made non-decreasing
+    (running maximum) so that ``p = ΔF`` is a pmf; for an exact ``π`` this changes nothing.
+    """
+    age_pmf = jnp.asarray(age_pmf)
+    survival = jnp.cumsum(age_pmf[::-1])[::-1]  # S(i) = P(e >= i)
+    hazard = jnp.where(survival > 0, age_pmf / jnp.where(survival > 0, survival, 1.0), 1.0)
+    big_f = jax.lax.cummax(jnp.clip(hazard, 0.0, 1.0)).at[-1].set(1.0)
+    return jnp.diff(big_f, prepend=0.0)

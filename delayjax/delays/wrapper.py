@@ -49,18 +49,30 @@ MODES = ("per_message", "per_episode")
 DelaySpec = int | Sequence[float] | np.ndarray | jax.Array
 
 
+MAX_DELAY = 1000  # agent steps; a larger dmax is almost surely a units mistake
+
+
 def _as_pmf(spec: DelaySpec, dmax: int | None, channel: str) -> tuple[float, ...]:
-    """A constant delay (int) or a pmf, validated, as a hashable tuple."""
-    if isinstance(spec, numbers.Number) and not isinstance(spec, bool):
-        if not isinstance(spec, numbers.Integral) and not float(spec).is_integer():
+    """A constant delay (an integer, also a 0-d array) or a pmf, validated, as a hashable tuple."""
+    if np.ndim(spec) == 0:
+        value = np.asarray(spec).item()
+        if isinstance(value, bool) or not float(value).is_integer():
             raise ValueError(f"{channel} delay must be a whole number of steps, got {spec!r}")
-        if spec < 0:
-            raise ValueError(f"{channel} delay must be non-negative, got {spec}")
-        spec = np.asarray(constant(int(spec), dmax))
+        value = int(value)
+        if value < 0:
+            raise ValueError(f"{channel} delay must be non-negative, got {value}")
+        if dmax is not None and value > dmax:
+            raise ValueError(f"{channel} delay: constant delay {value} exceeds dmax={dmax}")
+        if value > MAX_DELAY:
+            raise ValueError(f"{channel} delay: {value} exceeds {MAX_DELAY} agent steps")
+        spec = constant(value, dmax)
     try:
-        return tuple(float(p) for p in validate_pmf(spec, dmax))
+        pmf = tuple(float(p) for p in validate_pmf(spec, dmax))
     except ValueError as err:
         raise ValueError(f"{channel} delay: {err}") from None
+    if len(pmf) - 1 > MAX_DELAY:
+        raise ValueError(f"{channel} delay: dmax={len(pmf) - 1} exceeds {MAX_DELAY} agent steps")
+    return pmf
 
 
 @dataclass(frozen=True)
@@ -138,9 +150,7 @@ class StepRecord:
         (reported with ``o_{k+1}``; the executor's choice with no physics when ``last``).
       obs_age: int32 ``[]`` age of the observation the agent held when it issued ``a_k``.
       action_buffer: ``[N, A]`` the ``N`` actions issued before ``a_k``, oldest first.
-      past_action_delay: int32 ``[]`` delay of ``a_{k - dmax_a}``, which has reached the executor by
-        step ``k`` and is therefore known; these feed ``delays.stats`` without bias.
-      past_action_delay_valid: bool ``[]`` ``k >= dmax_a`` (older actions are the defaults).
+      step: int32 ``[]`` ``k``, steps since the episode began.
       valid: bool ``[]``: this is a real record (false while the stream fills and after ``last``).
     """
 
@@ -153,8 +163,7 @@ class StepRecord:
     executed_age: jax.Array
     obs_age: jax.Array
     action_buffer: jax.Array
-    past_action_delay: jax.Array
-    past_action_delay_valid: jax.Array
+    step: jax.Array
     valid: jax.Array
 
 
@@ -165,8 +174,10 @@ class GroundTruth:
     Attributes:
       executed_action: ``[A]`` the action applied (``ã_t``).
       executed_age: int32 ``[]`` ``e_t``.
-      action_delay: int32 ``[]`` delay drawn for the action issued by this call.
-      obs_delay: int32 ``[]`` delay drawn for the observation emitted by this call.
+      action_delay: int32 ``[]`` delay drawn for the action issued by this call (on a call that
+        starts an episode the action is ignored and the draw unused).
+      obs_delay: int32 ``[]`` delay drawn for the observation emitted by this call (unused when
+        ``env_stepped`` is false: the drain, or a call that starts an episode).
       env_stepped: bool ``[]`` the environment stepped (false once its episode has ended).
       true_obs: the undelayed current observation ``o_{t+1}`` of the underlying environment.
     """
@@ -236,6 +247,8 @@ class DelayedState:
       obs: ``AgentObservation``.
       reward: float32 ``[]`` rewards carried by the observations received this step.
       done: bool ``[]`` the held observation is the episode's last.
+      terminal: bool ``[]`` ``done`` in a terminal state (bootstrapping stops).
+      truncated: bool ``[]`` ``done`` by a time limit (``done & ~terminal``).
       first: bool ``[]`` this state begins an episode.
       record: ``StepRecord`` released by this step (check ``record.valid``).
       info: ``GroundTruth``.
@@ -245,6 +258,8 @@ class DelayedState:
     obs: AgentObservation
     reward: jax.Array
     done: jax.Array
+    terminal: jax.Array
+    truncated: jax.Array
     first: jax.Array
     record: StepRecord
     info: GroundTruth
@@ -338,8 +353,7 @@ class DelayedEnv:
             executed_age=zero_i,
             obs_age=zero_i,
             action_buffer=jnp.zeros((self.config.buffer_size, self.action_size), jnp.float32),
-            past_action_delay=zero_i,
-            past_action_delay_valid=false,
+            step=zero_i,
             valid=false,
         )
 
@@ -397,6 +411,8 @@ class DelayedEnv:
             ),
             reward=jnp.zeros((), jnp.float32),
             done=jnp.zeros((), bool),
+            terminal=jnp.zeros((), bool),
+            truncated=jnp.zeros((), bool),
             first=jnp.ones((), bool),
             record=empty,
             info=info,
@@ -412,7 +428,7 @@ class DelayedEnv:
                 f"{action.shape}; vmap the step over a batch"
             )
         cfg, core = self.config, state.core
-        dmax_o, dmax_a, n = cfg.dmax_obs, cfg.dmax_action, cfg.buffer_size
+        dmax_o, n = cfg.dmax_obs, cfg.buffer_size
         key, k_draw, k_reset = jax.random.split(core.key, 3)
         u = jax.random.uniform(k_draw, (4,))
         now = core.time + 1  # the agent's clock after this step
@@ -443,8 +459,7 @@ class DelayedEnv:
             executed_age=executed_age,
             obs_age=state.obs.age,
             action_buffer=core.action_buffer,
-            past_action_delay=delays[0],
-            past_action_delay_valid=core.k >= dmax_a,
+            step=core.k,
             valid=~core.terminal_recorded,
         )
         if dmax_o > 0:
@@ -491,6 +506,8 @@ class DelayedEnv:
             ),
             reward=jnp.where(start, 0.0, jnp.sum(jnp.where(newly, inbox.reward, 0.0))),
             done=inbox.last[held],
+            terminal=inbox.terminal[held],
+            truncated=inbox.last[held] & ~inbox.terminal[held],
             first=start,
             record=released,
             info=GroundTruth(
