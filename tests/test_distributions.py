@@ -91,3 +91,14 @@ def test_parse_specs():
         delays.parse("uniform:-1")
     with pytest.raises(ValueError, match="sums to"):
         delays.parse("pmf:0.2,0.2")
+
+
+def test_quantile_never_returns_a_zero_probability_tail():
+    """A float32 CDF one ulp short of one must not leak mass into a zero tail."""
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        w = np.concatenate([rng.random(30), [0.0, 0.0]])
+        pmf = jnp.asarray(w / w.sum(), jnp.float32)
+        u = jnp.asarray([0.0, 0.5, np.nextafter(np.float32(1), np.float32(0))], jnp.float32)
+        assert int(jnp.max(delays.quantile(pmf, u))) <= 29
+        np.testing.assert_array_equal(delays.cdf(pmf)[29:], 1.0)

@@ -20,7 +20,10 @@ WIFI = WIFI / WIFI.sum()
 
 
 def random_pmf(rng: np.random.Generator, dmax: int) -> np.ndarray:
+    """A random pmf; from dmax = 2 on, one delay other than dmax has probability exactly 0."""
     p = rng.gamma(0.7, size=dmax + 1)
+    if dmax >= 2:
+        p[rng.integers(0, dmax)] = 0.0
     return p / p.sum()
 
 
@@ -135,16 +138,14 @@ def test_exact_path_probability_matches_enumeration(dmax):
         got = np.asarray(delays.age_path_probability(pmf, paths, "exact"))
         want = np.array([law.get(tuple(p), 0.0) for p in paths])
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
-        # Given the age before the path, the law is the chain started there.
+        # Given the age one step before the path: the enumerated conditional law.
+        law4 = brute_path_law(pmf, 4)
         for init in range(dmax + 1):
+            joint = np.array([law4.get((init, *p), 0.0) for p in paths])
+            if joint.sum() == 0:
+                continue
             got = np.asarray(delays.age_path_probability(pmf, paths, "exact", init_age=init))
-            trans = np.asarray(delays.executed_age_transition(pmf))
-            want = (
-                trans[init, paths[:, 0]]
-                * trans[paths[:, 0], paths[:, 1]]
-                * trans[paths[:, 1], paths[:, 2]]
-            )
-            np.testing.assert_allclose(got, want, rtol=1e-12)
+            np.testing.assert_allclose(got, joint / joint.sum(), rtol=1e-12, atol=1e-14)
 
 
 def test_paper_model_is_eq_7_8_as_written():
@@ -195,8 +196,11 @@ def test_probability_laws(pmf):
     np.testing.assert_allclose(pi.sum(), 1.0, atol=1e-6)
     np.testing.assert_allclose(pi @ trans, pi, atol=1e-6)  # stationary
     paper = delays.paper_execution(pmf)
-    np.testing.assert_allclose(np.sum(paper.probs), 1.0, atol=1e-6)
-    assert 0.0 < float(paper.mass) <= 1.0 + 1e-6
+    # Eq. 7-8 telescope: their mass is the chance that some buffered action "is received".
+    np.testing.assert_allclose(float(paper.mass), 1 - np.prod(1 - pmf), atol=1e-6)
+    np.testing.assert_allclose(
+        float(delays.paper_execution(pmf, "older").mass), 1 - np.prod(1 - pmf), atol=1e-6
+    )
 
 
 @settings(max_examples=60, deadline=None)

@@ -137,18 +137,30 @@ def test_per_episode_delays_are_constant_within_an_episode(obs_mode, act_mode):
 def test_zero_delays_are_the_undelayed_environment():
     inner = LinearEnv(action_size=2, episode_length=20, init_scale=1.0)
     env = DelayedEnv(inner, DelayConfig())
-    actions = np.random.default_rng(0).normal(size=(19, 2)).astype(np.float32)
-    first = env.reset(jax.random.key(5))
-    _, s = run_wrapper(env, actions, seed=5)
+    actions = np.random.default_rng(0).normal(size=(45, 2)).astype(np.float32)
+    first, s = run_wrapper(env, actions, seed=5)
     x = first.core.env
     assert float(jnp.abs(x.x).sum()) > 0, "start from a random state"
-    for t in range(19):
+    for t in range(45):
+        if s.first[t]:  # the call after `done` starts the next episode: the plain env resets
+            assert s.done[t - 1] and t in (20, 41)
+            np.testing.assert_allclose(s.obs.latest[t], s.info.true_obs[t])
+            x = inner.reset(jax.random.key(0)).replace(
+                x=jnp.asarray(s.obs.latest[t][:2]), obs=jnp.asarray(s.obs.latest[t])
+            )
+            continue
         x = inner.step(x, actions[t])
         np.testing.assert_allclose(s.obs.latest[t], x.obs, rtol=1e-6)
         np.testing.assert_allclose(s.reward[t], x.reward, rtol=1e-6)
-    assert np.all(s.obs.age == 0) and np.all(s.info.executed_age == 0)
-    np.testing.assert_allclose(s.info.executed_action, actions)
-    assert np.all(s.record.valid) and np.all(s.record.action == actions)
+        assert bool(s.done[t]) == bool(x.done) and bool(s.truncated[t]) == bool(x.done)
+    assert np.all(s.obs.age == 0)
+    stepped = s.info.env_stepped
+    assert np.all(s.info.executed_age[stepped] == 0)
+    np.testing.assert_allclose(s.info.executed_action[stepped], actions[stepped])
+    # Without delays every call releases its own record: 21 per 20-step episode, none lost.
+    assert np.all(s.record.valid)
+    np.testing.assert_allclose(s.record.action, actions)
+    np.testing.assert_array_equal(np.flatnonzero(s.record.last), [20, 41])
 
 
 def test_seeded_runs_are_reproducible_and_seeds_differ():

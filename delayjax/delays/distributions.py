@@ -106,9 +106,13 @@ def dmax_of(pmf: jax.Array | np.ndarray) -> int:
 
 
 def cdf(pmf: jax.Array) -> jax.Array:
-    """``F(d) = P(delay <= d)`` for ``d = 0..dmax``, clipped to ``[0, 1]`` against rounding; the
-    last entry is exactly one."""
-    return jnp.clip(jnp.cumsum(pmf, axis=-1), 0.0, 1.0).at[..., -1].set(1.0)
+    """``F(d) = P(delay <= d)`` for ``d = 0..dmax``, clipped to ``[0, 1]`` against rounding and
+    exactly one from the largest delay of positive probability on (so a float32 sum one ulp short
+    of one cannot put mass on a zero-probability tail)."""
+    pmf = jnp.asarray(pmf)
+    index = jnp.arange(pmf.shape[-1])
+    top = jnp.max(jnp.where(pmf > 0, index, 0), axis=-1, keepdims=True)
+    return jnp.where(index >= top, 1.0, jnp.clip(jnp.cumsum(pmf, axis=-1), 0.0, 1.0))
 
 
 def quantile(pmf: jax.Array, u: jax.Array) -> jax.Array:

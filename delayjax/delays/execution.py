@@ -76,6 +76,16 @@ def _exclusive_cumprod(x: jax.Array) -> jax.Array:
     return jnp.concatenate([ones, jnp.cumprod(x[..., :-1], axis=-1)], axis=-1)
 
 
+def _single_pmf(pmf: jax.Array) -> jax.Array:
+    pmf = jnp.asarray(pmf)
+    if pmf.ndim != 1:
+        raise ValueError(f"expected one delay pmf of shape [dmax + 1], got shape {pmf.shape}")
+    return pmf
+
+
+MAX_TREE_NODES = 10_000_000
+
+
 class PaperExecution(NamedTuple):
     """The paper's execution probabilities (Eq. 7-8).
 
@@ -90,10 +100,22 @@ class PaperExecution(NamedTuple):
     mass: jax.Array
 
 
-def paper_execution(pmf: jax.Array) -> PaperExecution:
-    """Eq. 7-8 of the paper over ages ``0..dmax`` for a delay pmf ``[..., dmax + 1]``."""
+def paper_execution(
+    pmf: jax.Array, product_over: Literal["newer", "older"] = "newer"
+) -> PaperExecution:
+    """Eq. 7-8 of the paper over ages ``0..dmax`` for a delay pmf ``[..., dmax + 1]``.
+
+    ``product_over="newer"`` (used by the ``paper`` model) multiplies ``1 - p`` over newer actions,
+    as the text explaining Eq. 7 says; ``"older"`` is the subscript ``i' > i`` as printed, read
+    in the age convention, kept to report how much the reading matters.
+    """
     pmf = jnp.asarray(pmf)
-    raw = pmf * _exclusive_cumprod(1.0 - pmf)
+    if product_over == "newer":
+        raw = pmf * _exclusive_cumprod(1.0 - pmf)
+    elif product_over == "older":
+        raw = pmf * _exclusive_cumprod((1.0 - pmf)[..., ::-1])[..., ::-1]
+    else:
+        raise ValueError(f"product_over must be 'newer' or 'older', got {product_over!r}")
     mass = raw.sum(axis=-1)
     return PaperExecution(probs=raw / mass[..., None], unnormalised=raw, mass=mass)
 
@@ -117,7 +139,7 @@ def executed_age_transition(pmf: jax.Array) -> jax.Array:
 
     ``P[a, b] = p(b)`` for ``b <= a``, ``P[a, a + 1] = 1 - F(a)``, zero elsewhere; rows sum to one.
     """
-    pmf = jnp.asarray(pmf)
+    pmf = _single_pmf(pmf)
     n = pmf.shape[-1]
     a = jnp.arange(n)[:, None]
     b = jnp.arange(n)[None, :]
@@ -152,6 +174,7 @@ def age_path_probability(
     Returns ``[...]``.
     """
     _check_model(model)
+    pmf = _single_pmf(pmf)
     path = jnp.asarray(path, jnp.int32)
     if model == "paper":
         return jnp.prod(executed_age_marginal(pmf, "paper")[path], axis=-1)
@@ -196,6 +219,21 @@ def age_tree(dmax: int, K: int, init_age: int | None = None) -> list[AgeTreeLeve
     if K == 0:
         return []
     ages = np.asarray(list(_first_ages(dmax, init_age)), np.int32)
+    # Nodes grow by at most (dmax + 1) per level; count exactly before building.
+    count = np.ones(dmax + 1, np.int64)  # paths ending at each age, one level
+    count[ages.size :] = 0
+    total = int(count.sum())
+    for _ in range(1, K):
+        grown = np.zeros_like(count)
+        for a in range(dmax + 1):
+            grown[: min(a + 1, dmax) + 1] += count[a]
+        count = grown
+        total += int(count.sum())
+        if total > MAX_TREE_NODES:
+            raise ValueError(
+                f"the reachable age tree for dmax={dmax}, K={K} has over {MAX_TREE_NODES} nodes; "
+                "use a smaller K"
+            )
     levels = [AgeTreeLevel(ages=ages, parent=np.full(ages.shape, -1, np.int32))]
     for _ in range(1, K):
         prev = levels[-1].ages
@@ -222,6 +260,8 @@ def reachable_age_paths(dmax: int, K: int, init_age: int | None = None) -> np.nd
 def all_age_paths(dmax: int, K: int) -> np.ndarray:
     """Every one of the ``(dmax + 1)^K`` age paths (the paper's full tree), ``[n, K]`` int32."""
     dmax, K = check_dmax(dmax), check_dmax(K, "K")
+    if (dmax + 1) ** K > MAX_TREE_NODES:
+        raise ValueError(f"(dmax + 1)^K = {(dmax + 1) ** K} paths is over {MAX_TREE_NODES}")
     return np.asarray(list(itertools.product(range(dmax + 1), repeat=K)), np.int32).reshape(-1, K)
 
 

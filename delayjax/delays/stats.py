@@ -69,7 +69,10 @@ def init(dmax: int, prior: float | np.ndarray | jax.Array | None = None) -> Dela
 
 
 def histogram(delays: jax.Array, dmax: int, mask: jax.Array | None = None) -> jax.Array:
-    """Counts of ``delays`` (ints, any shape, ``0..dmax``) where ``mask`` holds. ``[dmax + 1]``."""
+    """Counts of ``delays`` (ints, any shape) where ``mask`` holds. ``[dmax + 1]``.
+
+    Values outside ``0..dmax`` are not counted (no error can be raised inside ``jit``).
+    """
     one_hot = jax.nn.one_hot(delays, dmax + 1, dtype=jnp.float32)
     if mask is not None:
         one_hot = one_hot * jnp.asarray(mask, jnp.float32)[..., None]
