@@ -20,8 +20,9 @@ def gap_table(dmaxes: list[int], num_envs: int, seed: int) -> str:
     ]
     rows = [
         "| delay law | paper mass (Eq. 7-8 unnormalised) | TV(paper, MC) | max abs(paper - MC) "
-        "| TV(exact, MC) | max abs(exact - MC) | MC standard error (max) |",
-        "|---|---|---|---|---|---|---|",
+        "| TV(paper as printed, MC) | TV(exact, MC) | max abs(exact - MC) "
+        "| MC standard error (max) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for i, d in enumerate(dmaxes):
         pmf = delays.uniform(d)
@@ -33,9 +34,11 @@ def gap_table(dmaxes: list[int], num_envs: int, seed: int) -> str:
         paper = np.asarray(delays.executed_age_marginal(pmf, "paper"), np.float64)
         exact = np.asarray(delays.executed_age_marginal(pmf, "exact"), np.float64)
         mass = float(delays.paper_execution(pmf).mass)
+        printed = np.asarray(delays.paper_execution(pmf, "older").probs, np.float64)
         rows.append(
             f"| U[0, {d}] | {mass:.4f} | {0.5 * np.abs(paper - freq).sum():.4f} "
-            f"| {np.abs(paper - freq).max():.4f} | {0.5 * np.abs(exact - freq).sum():.4f} "
+            f"| {np.abs(paper - freq).max():.4f} | {0.5 * np.abs(printed - freq).sum():.4f} "
+            f"| {0.5 * np.abs(exact - freq).sum():.4f} "
             f"| {np.abs(exact - freq).max():.4f} | {se:.4f} |"
         )
         for name, law in (("paper", paper), ("exact", exact), ("Monte Carlo", freq)):
