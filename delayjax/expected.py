@@ -22,9 +22,12 @@ from it (Fig. 4, "balanced"), with the executed age's marginal law carried acros
 ``K >= T`` expands the full tree; ``K = 1`` is the per-step expectation.
 
 ``init_age`` is the executed age at the step *before* imagination step 0 (the executor's report
-that came with the observation imagination starts from, ``AgentObservation.executed_age``); the
-ages then follow the chain from it. Without it, ``e_{-1}`` follows the stationary law. The
-``paper`` model treats steps as independent and ignores ``init_age``.
+that came with the observation imagination starts from, ``AgentObservation.executed_age``; for a
+replay window, the previous record's ``executed_age``; 0 at an episode's first step, where the
+default action is held). The ages then follow the chain from it. Without it, ``e_{-1}`` follows
+the stationary law, which is wrong within ``dmax_a - 1`` steps of an episode start
+(``delays.executed_age_from_start``). The ``paper`` model treats steps as independent and
+ignores ``init_age``.
 """
 
 from __future__ import annotations
