@@ -90,7 +90,7 @@ def test_expected_latent_cost(benchmark, model, dmax, K):
     if need > MEMORY_LIMIT:
         pytest.skip(
             f"{model} dmax_a={dmax} K={K}: {plan.widest} branches at the widest step need "
-            f"{need / 2**30:.1f} GiB of branch states (budget {MEMORY_LIMIT / 2**30:.0f} GiB)"
+            f"{need / 2**30:.1f} GiB of branch states (budget {MEMORY_LIMIT / 2**30:.1f} GiB)"
         )
     step, merge, state, key = gru_rssm(jax.random.key(0))
     issued = jax.random.normal(key, (BATCH, dmax + HORIZON, ACTIONS))
