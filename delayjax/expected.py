@@ -163,17 +163,25 @@ def _check_memory(plan: BranchPlan, bytes_per_state: int, limit: int) -> None:
         * bytes_per_state
         <= limit
     ]
-    hint = f"K={max(fits)} fits" if fits else "no K fits; reduce the batch or use 'collapsed'"
+    hint = f"K={max(fits)} fits" if fits else "no K fits: reduce the batch"
+    others = " or ".join(repr(m) for m in ("exact", "collapsed") if m != plan.model)
     raise ValueError(
         f"expected_latent: model {plan.model!r} with dmax_a={plan.dmax}, horizon={plan.horizon}, "
         f"K={plan.K} keeps {plan.widest} branches at its widest step ({plan.total_nodes} "
         f"transitions per call), about {need / 2**30:.2f} GiB of branch states, over the "
-        f"memory_limit of {limit / 2**30:.2f} GiB. Use a smaller K ({hint}), the 'exact' or "
-        f"'collapsed' model, or raise memory_limit."
+        f"memory_limit of {limit / 2**30:.2f} GiB. Use a smaller K ({hint}), the {others} "
+        f"model, or raise memory_limit."
     )
 
 
 # -- the computation (one batch element) --------------------------------------------------------
+
+
+def _age_law_before_start(pmf: jax.Array, init_age: jax.Array | None) -> jax.Array:
+    """Law of ``e_{-1}``: a point mass at the reported age, else the stationary marginal."""
+    if init_age is None:
+        return execution.executed_age_marginal(pmf, "exact")
+    return jax.nn.one_hot(init_age, pmf.shape[-1], dtype=jnp.asarray(pmf).dtype)
 
 
 def branch_probabilities(
@@ -191,10 +199,7 @@ def branch_probabilities(
         marginal = execution.executed_age_marginal(pmf, "paper")
     else:
         trans = execution.executed_age_transition(pmf)
-        if init_age is None:
-            before = execution.executed_age_marginal(pmf, "exact")
-        else:
-            before = jax.nn.one_hot(init_age, dmax + 1, dtype=trans.dtype)
+        before = _age_law_before_start(pmf, init_age)
     out = []
     for _, length in plan.blocks:
         levels = _block_levels(plan.model, dmax, length)
@@ -234,10 +239,7 @@ def _collapse(step, merge, state, issued, pmf, plan: BranchPlan, init_age):
     dmax = plan.dmax
     ages = np.arange(dmax + 1)
     trans = execution.executed_age_transition(pmf)
-    if init_age is None:
-        before = execution.executed_age_marginal(pmf, "exact")
-    else:
-        before = jax.nn.one_hot(init_age, dmax + 1, dtype=trans.dtype)
+    before = _age_law_before_start(pmf, init_age)
     # Step 0: every branch starts from the one state; branch b executes the action of age b.
     q = before @ trans
     branches = jax.vmap(step, in_axes=(None, 0))(state, issued[dmax - ages])
