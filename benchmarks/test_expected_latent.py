@@ -108,6 +108,7 @@ def test_expected_latent_cost(benchmark, model, dmax, K):
             model=model,
             merge=merge,
             memory_limit=MEMORY_LIMIT,
+            for_gradients=False,
         )
         return per_step["deter"].sum() + last["stoch"].sum()
 

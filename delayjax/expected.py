@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from delayjax.delays import execution
-from delayjax.delays.distributions import check_dmax
+from delayjax.delays.distributions import check_dmax, validate_pmf
 
 ExpectedModel = Literal["paper", "exact", "collapsed"]
 EXPECTED_MODELS = ("paper", "exact", "collapsed")
@@ -54,8 +54,18 @@ Merge = Callable[[Any, jax.Array], Any]
 
 
 def weighted_mean(states: Any, weights: jax.Array) -> Any:
-    """The default merge: leaf-wise ``Σ_n weights[n] · states[n]`` over the leading axis ``[n]``."""
-    return jax.tree.map(lambda x: jnp.tensordot(weights.astype(x.dtype), x, axes=1), states)
+    """The default merge: leaf-wise ``Σ_n weights[n] · states[n]`` over the leading axis ``[n]``.
+
+    Integer and boolean leaves (counters, flags) cannot be averaged: they take the value of the
+    most probable branch.
+    """
+
+    def mean(x: jax.Array) -> jax.Array:
+        if jnp.issubdtype(x.dtype, jnp.inexact):
+            return jnp.tensordot(weights.astype(x.dtype), x, axes=1)
+        return x[jnp.argmax(weights)]
+
+    return jax.tree.map(mean, states)
 
 
 # -- the static plan --------------------------------------------------------------------------
@@ -79,8 +89,10 @@ class BranchPlan:
       branch_counts: ``[T]`` branches alive after each step.
       total_nodes: transition evaluations per call (per batch element).
       widest: branches of the widest step.
-      peak_states: states alive at once at the widest step (parents, gathered parents, children),
-        the basis of the memory check.
+      peak_states: states alive at once at the widest step of a forward pass (parents,
+        gathered parents, children).
+      stored_states: states a reverse-mode gradient keeps (every level's gathered parents and
+        children); the memory check uses this unless ``for_gradients=False``.
     """
 
     model: str
@@ -92,6 +104,25 @@ class BranchPlan:
     total_nodes: int
     widest: int
     peak_states: int
+    stored_states: int
+
+
+MAX_NODES = 10_000_000  # transitions per call and element; beyond this even the plan is too big
+
+
+def _level_counts(model: str, dmax: int, length: int) -> list[int]:
+    """Branches after each step of a block, counted without building the tree."""
+    if model == "paper":
+        return [(dmax + 1) ** (j + 1) for j in range(length)]
+    ending = np.ones(dmax + 1, dtype=object)  # reachable prefixes ending at each age
+    counts = [dmax + 1]
+    for _ in range(1, length):
+        grown = np.zeros(dmax + 1, dtype=object)
+        for a in range(dmax + 1):
+            grown[: min(a + 1, dmax) + 1] += ending[a]
+        ending = grown
+        counts.append(int(ending.sum()))
+    return counts
 
 
 @functools.lru_cache(maxsize=256)
@@ -132,9 +163,17 @@ def expected_latent_plan(dmax: int, *, horizon: int, K: int, model: ExpectedMode
             total_nodes=(dmax + 1) + (horizon - 1) * pairs,
             widest=dmax + 1,
             peak_states=(dmax + 1) + 2 * pairs,
+            stored_states=(dmax + 1) + (horizon - 1) * (2 * pairs + dmax + 1),
         )
     blocks = tuple((s, min(K, horizon - s)) for s in range(0, horizon, K))
-    per_block = [[lv.ages.size for lv in _block_levels(model, dmax, n)] for _, n in blocks]
+    per_block = [_level_counts(model, dmax, n) for _, n in blocks]
+    total = sum(sum(c) for c in per_block)
+    if total > MAX_NODES:
+        raise ValueError(
+            f"expected_latent: model {model!r} with dmax_a={dmax}, K={K}, horizon={horizon} "
+            f"needs {total:.3g} transitions per call (limit {MAX_NODES:.0e}); use a smaller K, "
+            "or the 'exact' or 'collapsed' model"
+        )
     counts = np.concatenate(per_block).astype(np.int64)
     peak = max(
         c[0] + 1 if j == 0 else c[j - 1] + 2 * c[j] for c in per_block for j in range(len(c))
@@ -149,28 +188,38 @@ def expected_latent_plan(dmax: int, *, horizon: int, K: int, model: ExpectedMode
         total_nodes=int(counts.sum()),
         widest=int(counts.max()),
         peak_states=int(peak),
+        stored_states=int(sum(2 * sum(c) - c[0] for c in per_block)),
     )
 
 
-def _check_memory(plan: BranchPlan, bytes_per_state: int, limit: int) -> None:
-    need = plan.peak_states * bytes_per_state
-    if need <= limit:
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.2f} GiB" if n >= 2**28 else f"{n / 2**20:.1f} MiB"
+
+
+def _check_memory(plan: BranchPlan, bytes_per_state: int, limit: int, for_gradients: bool) -> None:
+    def need(p: BranchPlan) -> int:
+        return (p.stored_states if for_gradients else p.peak_states) * bytes_per_state
+
+    if need(plan) <= limit:
         return
-    fits = [
-        k
-        for k in range(1, plan.K)
-        if expected_latent_plan(plan.dmax, horizon=plan.horizon, K=k, model=plan.model).peak_states
-        * bytes_per_state
-        <= limit
-    ]
-    hint = f"K={max(fits)} fits" if fits else "no K fits: reduce the batch"
-    others = " or ".join(repr(m) for m in ("exact", "collapsed") if m != plan.model)
+    what = "kept for the gradient" if for_gradients else "alive at once"
+    if plan.model == "collapsed":
+        hint = "reduce the batch or the horizon"
+    else:
+        fits = [
+            k
+            for k in range(1, min(plan.K, plan.horizon))
+            if need(expected_latent_plan(plan.dmax, horizon=plan.horizon, K=k, model=plan.model))
+            <= limit
+        ]
+        others = " or ".join(repr(m) for m in ("exact", "collapsed") if m != plan.model)
+        smaller = f"K={max(fits)} fits" if fits else "no K fits: reduce the batch"
+        hint = f"use a smaller K ({smaller}) or the {others} model"
     raise ValueError(
         f"expected_latent: model {plan.model!r} with dmax_a={plan.dmax}, horizon={plan.horizon}, "
-        f"K={plan.K} keeps {plan.widest} branches at its widest step ({plan.total_nodes} "
-        f"transitions per call), about {need / 2**30:.2f} GiB of branch states, over the "
-        f"memory_limit of {limit / 2**30:.2f} GiB. Use a smaller K ({hint}), the {others} "
-        f"model, or raise memory_limit."
+        f"K={plan.K} has {plan.widest} branches at its widest step ({plan.total_nodes} "
+        f"transitions per call); about {_gib(need(plan))} of branch states {what}, over the "
+        f"memory_limit of {_gib(limit)}. To fit, {hint}, or raise memory_limit."
     )
 
 
@@ -260,9 +309,8 @@ def _collapse(step, merge, state, issued, pmf, plan: BranchPlan, init_age):
         cond = jnp.where(onto, w[None, :], 0.0)
         mass = cond.sum(axis=1, keepdims=True)
         # Ages of zero probability get uniform weights over their pairs (their states are unused).
-        cond = jnp.where(
-            mass > 0, cond / jnp.where(mass > 0, mass, 1.0), onto / onto.sum(1, keepdims=True)
-        )
+        uniform = (onto / onto.sum(1, keepdims=True)).astype(w.dtype)
+        cond = jnp.where(mass > 0, cond / jnp.where(mass > 0, mass, 1.0), uniform)
         new_branches = jax.vmap(merge, in_axes=(None, 0))(candidates, cond)
         return (new_branches, q_new), merge(new_branches, q_new)
 
@@ -275,12 +323,35 @@ def _collapse(step, merge, state, issued, pmf, plan: BranchPlan, init_age):
 # -- the public entry point --------------------------------------------------------------------
 
 
+def _check_init_age(init_age: Any, dmax: int, batch: int | None) -> jax.Array:
+    age = jnp.asarray(init_age)
+    allowed = [()] if batch is None else [(), (batch,)]
+    if age.shape not in allowed:
+        raise ValueError(
+            f"init_age must have shape {' or '.join(map(str, allowed))}, got {age.shape}"
+        )
+    if not jnp.issubdtype(age.dtype, jnp.integer):
+        raise ValueError(f"init_age must be an integer age, got dtype {age.dtype}")
+    if (concrete := _concrete(age)) is not None and (concrete.min() < 0 or concrete.max() > dmax):
+        raise ValueError(f"init_age must be in 0..{dmax} (dmax_a), got {concrete.tolist()}")
+    return age.astype(jnp.int32)
+
+
 def _state_bytes(state: Any, batched: bool) -> int:
-    leaves = jax.tree.leaves(state)
-    return sum(
-        int(np.prod(leaf.shape[1:] if batched else leaf.shape)) * np.dtype(leaf.dtype).itemsize
-        for leaf in leaves
-    )
+    """Bytes of one (unbatched) state."""
+    total = 0
+    for leaf in jax.tree.leaves(state):
+        shape = np.shape(leaf)[1:] if batched else np.shape(leaf)
+        total += int(np.prod(shape)) * np.dtype(jnp.result_type(leaf)).itemsize
+    return total
+
+
+def _concrete(x: Any) -> np.ndarray | None:
+    """``x`` as numpy if it is a concrete value, ``None`` if it is traced."""
+    try:
+        return np.asarray(x)
+    except jax.errors.TracerArrayConversionError:
+        return None
 
 
 def expected_latent(
@@ -295,6 +366,7 @@ def expected_latent(
     merge: Merge | None = None,
     init_age: jax.Array | int | None = None,
     memory_limit: int = DEFAULT_MEMORY_LIMIT,
+    for_gradients: bool = True,
 ) -> tuple[Any, Any, jax.Array]:
     """The expected state after each of ``horizon`` imagination steps under random execution.
 
@@ -310,8 +382,13 @@ def expected_latent(
       model: ``"paper"``, ``"exact"`` or ``"collapsed"`` (see the module docstring).
       merge: ``merge(states, weights) -> state`` rebuilding a state from branches ``[n, ...]``
         and their probabilities ``[n]`` (summing to one); default ``weighted_mean``.
-      init_age: executed age at the step before step 0 (int, or ``[B]``); ``None``: stationary.
-      memory_limit: bytes of branch states allowed alive at once; checked before tracing.
+      init_age: executed age at the step before step 0, in ``0..dmax_a`` (int, or ``[B]`` when
+        batched); ``None``: stationary. Checked when concrete; a traced value must be in range.
+      memory_limit: bytes of branch states allowed; checked before tracing. The estimate counts
+        the states reverse-mode differentiation keeps (``for_gradients=True``, the training use)
+        or those alive at once in a forward pass (``False``). A ``jax.vmap`` applied on top hides
+        the batch from it: pass the batch in ``issued`` instead.
+      for_gradients: which of the two estimates ``memory_limit`` applies to.
 
     Returns:
       ``(per_step, last, branch_counts)``: the expected states stacked ``[T, ...]`` (``[B, T, ...]``
@@ -324,6 +401,8 @@ def expected_latent(
     pmf = jnp.asarray(pmf)
     if pmf.ndim != 1:
         raise ValueError(f"pmf must be [dmax_a + 1], got shape {pmf.shape}")
+    if (concrete := _concrete(pmf)) is not None:
+        validate_pmf(concrete)
     dmax = pmf.shape[0] - 1
     plan = expected_latent_plan(dmax, horizon=horizon, K=K, model=model)
     issued = jnp.asarray(issued)
@@ -342,9 +421,9 @@ def expected_latent(
                 f"batched issued [B={issued.shape[0]}, ...] needs state leaves [B, ...]; got {bad}"
             )
     batch = issued.shape[0] if batched else 1
-    _check_memory(plan, _state_bytes(state, batched) * batch, memory_limit)
+    _check_memory(plan, _state_bytes(state, batched) * batch, memory_limit, for_gradients)
     if init_age is not None:
-        init_age = jnp.asarray(init_age, jnp.int32)
+        init_age = _check_init_age(init_age, dmax, issued.shape[0] if batched else None)
     merge = weighted_mean if merge is None else merge
     body = _collapse if model == "collapsed" else _expand_tree
 

@@ -357,3 +357,93 @@ def test_exact_expands_fewer_nodes_than_paper():
         assert exact.total_nodes < paper.total_nodes
         assert paper.branch_counts.tolist() == [(d + 1) ** (j + 1) for j in range(K)]
         assert exact.branch_counts[-1] == delays.reachable_age_paths(d, K).shape[0]
+
+
+def test_init_age_is_checked_when_concrete():
+    args = dict(
+        step=lambda s, a: s + a[0],
+        state=jnp.zeros(3),
+        issued=jnp.ones((6, 2)),
+        pmf=delays.uniform(2),
+        horizon=4,
+        K=2,
+        model="exact",
+    )
+    for bad, message in [
+        (3, r"in 0..2"),
+        (-1, r"in 0..2"),
+        (1.0, "integer"),
+        (jnp.array([0, 1]), r"shape \(\)"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            dj.expected_latent(**args, init_age=bad)
+    with pytest.raises(ValueError, match="sums to"):
+        dj.expected_latent(**{**args, "pmf": jnp.array([0.5, 0.2, 0.2])})
+
+
+def test_integer_leaves_take_the_most_probable_branch():
+    def step(s, a):
+        return {"h": s["h"] + a[0], "n": s["n"] + 1}
+
+    state = {"h": jnp.zeros(2), "n": jnp.asarray(5, jnp.int32)}
+    pmf = delays.from_pmf([0.7, 0.2, 0.1])
+    per_step, last, _ = dj.expected_latent(
+        step, state, jnp.ones((2 + 3, 2)), pmf, horizon=3, K=3, model="exact"
+    )
+    np.testing.assert_array_equal(per_step["n"], [6, 7, 8])
+    assert last["n"].dtype == jnp.int32
+
+
+@pytest.mark.parametrize("model", ["paper", "exact", "collapsed"])
+def test_x64_enabled_keeps_float32_inputs_float32(model):
+    with jax.enable_x64(True):
+        state = jnp.ones(3, jnp.float32)
+        issued = jnp.ones((2 + 4, 2), jnp.float32)
+        pmf = jnp.asarray([0.6, 0.4, 0.0], jnp.float32)  # a zero-mass age for collapsed
+
+        def merge(states, weights):  # a merge that does not cast its weights
+            return jnp.tensordot(weights, states, axes=1)
+
+        per_step, _, _ = jax.jit(
+            lambda s: dj.expected_latent(
+                lambda x, a: jnp.tanh(x + a.sum()),
+                s,
+                issued,
+                pmf,
+                horizon=4,
+                K=2,
+                model=model,
+                merge=merge,
+            )
+        )(state)
+        assert per_step.dtype == jnp.float32
+
+
+@pytest.mark.parametrize("model", ["paper", "exact", "collapsed"])
+def test_gradient_with_respect_to_the_pmf_matches_finite_differences(model):
+    """Also with an exact zero in the last delay, where the CDF is corrected."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(3)
+        w = jnp.asarray(rng.normal(size=(3, 3)))
+        issued = jnp.asarray(rng.normal(size=(3 + 4, 3)))
+        s0 = jnp.asarray(rng.normal(size=3))
+
+        def loss(pmf):
+            per_step, _, _ = dj.expected_latent(
+                lambda x, a: jnp.tanh(w @ x + a),
+                s0,
+                issued,
+                pmf,
+                horizon=4,
+                K=2,
+                model=model,
+                init_age=2,
+            )
+            return jnp.sum(per_step**2)
+
+        pmf = jnp.asarray([0.3, 0.45, 0.25, 0.0])
+        grad = jax.grad(loss)(pmf)
+        direction = jnp.asarray([0.2, -0.3, 0.1, 0.0])  # stays on the simplex, keeps the zero
+        eps = 1e-6
+        fd = (loss(pmf + eps * direction) - loss(pmf - eps * direction)) / (2 * eps)
+        np.testing.assert_allclose(jnp.dot(grad, direction), fd, rtol=1e-6, atol=1e-9)

@@ -112,7 +112,10 @@ def cdf(pmf: jax.Array) -> jax.Array:
     pmf = jnp.asarray(pmf)
     index = jnp.arange(pmf.shape[-1])
     top = jnp.max(jnp.where(pmf > 0, index, 0), axis=-1, keepdims=True)
-    return jnp.where(index >= top, 1.0, jnp.clip(jnp.cumsum(pmf, axis=-1), 0.0, 1.0))
+    summed = jnp.cumsum(pmf, axis=-1)
+    fixed = jnp.where(index >= top, 1.0, jnp.clip(summed, 0.0, 1.0))
+    # The corrected values, with the gradient of the plain sum (d F / d pmf stays exact).
+    return summed + jax.lax.stop_gradient(fixed - summed)
 
 
 def quantile(pmf: jax.Array, u: jax.Array) -> jax.Array:
