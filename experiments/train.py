@@ -58,8 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("executed-action age law (exact model): " + " ".join(f"{p:.3f}" for p in exact.tolist()))
     print(
-        "Not built yet: the MJX DMC tasks (issue 4), expected_latent (issue 3), DreamerV3 and "
-        "its training loop (issues 5-7). Nothing to train; exiting cleanly."
+        "Built: the delay core and delayjax.expected_latent. Not built yet: the MJX DMC tasks "
+        "(issue 4), DreamerV3 and its training loop (issues 5-7). Nothing to train; exiting "
+        "cleanly."
     )
     return 0
 
