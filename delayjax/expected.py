@@ -44,6 +44,7 @@ import numpy as np
 
 from delayjax.delays import execution
 from delayjax.delays.distributions import check_dmax, validate_pmf
+from delayjax.delays.execution import AgeTreeLevel
 
 ExpectedModel = Literal["paper", "exact", "collapsed"]
 EXPECTED_MODELS = ("paper", "exact", "collapsed")
@@ -69,14 +70,6 @@ def weighted_mean(states: Any, weights: jax.Array) -> Any:
 
 
 # -- the static plan --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Level:
-    """One level of a merge block's tree: ``ages[i]`` of node ``i`` and its ``parent`` index."""
-
-    ages: np.ndarray
-    parent: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -114,24 +107,25 @@ def _level_counts(model: str, dmax: int, length: int) -> list[int]:
     """Branches after each step of a block, counted without building the tree."""
     if model == "paper":
         return [(dmax + 1) ** (j + 1) for j in range(length)]
-    ending = np.ones(dmax + 1, dtype=object)  # reachable prefixes ending at each age
-    counts = [dmax + 1]
-    for _ in range(1, length):
-        grown = np.zeros(dmax + 1, dtype=object)
-        for a in range(dmax + 1):
-            grown[: min(a + 1, dmax) + 1] += ending[a]
-        ending = grown
-        counts.append(int(ending.sum()))
-    return counts
+    return execution.age_tree_counts(dmax, length)
+
+
+def _collapsed_pairs(dmax: int) -> tuple[np.ndarray, np.ndarray]:
+    """The reachable age transitions ``a -> b`` (``b <= a + 1``) as ``(src, dst)`` int32 arrays."""
+    ages = range(dmax + 1)
+    src = np.concatenate([np.full(min(a + 1, dmax) + 1, a) for a in ages]).astype(np.int32)
+    dst = np.concatenate([np.arange(min(a + 1, dmax) + 1) for a in ages]).astype(np.int32)
+    return src, dst
 
 
 @functools.lru_cache(maxsize=256)
-def _block_levels(model: str, dmax: int, length: int) -> tuple[Level, ...]:
+def _block_levels(model: str, dmax: int, length: int) -> tuple[AgeTreeLevel, ...]:
+    """One block's tree: ``exact`` from ``delays.age_tree``, ``paper`` the full product."""
     if model == "exact":
-        return tuple(Level(lv.ages, lv.parent) for lv in execution.age_tree(dmax, length))
+        return tuple(execution.age_tree(dmax, length))
     width = dmax + 1
     return tuple(
-        Level(
+        AgeTreeLevel(
             ages=np.tile(np.arange(width, dtype=np.int32), width**j),
             parent=np.repeat(np.arange(width**j, dtype=np.int32), width)
             if j
@@ -152,7 +146,7 @@ def expected_latent_plan(dmax: int, *, horizon: int, K: int, model: ExpectedMode
             f"unknown execution model {model!r}; valid choices: {', '.join(EXPECTED_MODELS)}"
         )
     if model == "collapsed":
-        pairs = sum(min(a + 1, dmax) + 1 for a in range(dmax + 1))
+        pairs = _collapsed_pairs(dmax)[0].size
         return BranchPlan(
             model=model,
             dmax=dmax,
@@ -294,8 +288,7 @@ def _collapse(step, merge, state, issued, pmf, plan: BranchPlan, init_age):
     branches = jax.vmap(step, in_axes=(None, 0))(state, issued[dmax - ages])
     first = merge(branches, q)
     # Later steps: reachable transitions a -> b (b <= a + 1), merged by their new age b.
-    src = np.concatenate([np.full(min(a + 1, dmax) + 1, a) for a in ages]).astype(np.int32)
-    dst = np.concatenate([np.arange(min(a + 1, dmax) + 1) for a in ages]).astype(np.int32)
+    src, dst = _collapsed_pairs(dmax)
     onto = jnp.asarray(dst[None, :] == ages[:, None])  # [dmax + 1, pairs]
 
     def one_step(carry, k):

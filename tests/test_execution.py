@@ -241,6 +241,9 @@ def test_age_tree_parents_are_prefixes():
         parent = levels[k].parent
         assert np.all(levels[k].ages <= levels[k - 1].ages[parent] + 1)
     assert levels[-1].ages.size == paths.shape[0] < 4**4
+    for dmax, K, init in [(3, 4, 1), (0, 3, None), (8, 4, None), (4, 5, 4)]:
+        sizes = [lv.ages.size for lv in delays.age_tree(dmax, K, init)]
+        assert delays.age_tree_counts(dmax, K, init) == sizes
 
 
 def test_unknown_model_is_a_clear_error():

@@ -208,6 +208,22 @@ def _first_ages(dmax: int, init_age: int | None) -> range:
     return range(min(init_age + 1, dmax) + 1)
 
 
+def age_tree_counts(dmax: int, K: int, init_age: int | None = None) -> list[int]:
+    """Nodes at each level of ``age_tree(dmax, K, init_age)``, counted without building it."""
+    dmax, K = check_dmax(dmax), check_dmax(K, "K")
+    ending = np.zeros(dmax + 1, dtype=object)  # reachable prefixes ending at each age (exact ints)
+    ending[list(_first_ages(dmax, init_age))] = 1
+    counts = []
+    for level in range(K):
+        if level:
+            grown = np.zeros_like(ending)
+            for a in range(dmax + 1):
+                grown[: min(a + 1, dmax) + 1] += ending[a]
+            ending = grown
+        counts.append(int(ending.sum()))
+    return counts
+
+
 def age_tree(dmax: int, K: int, init_age: int | None = None) -> list[AgeTreeLevel]:
     """The monotone executed-age tree over ``K`` steps, built in numpy (static, for tracing).
 
@@ -218,22 +234,12 @@ def age_tree(dmax: int, K: int, init_age: int | None = None) -> list[AgeTreeLeve
     dmax, K = check_dmax(dmax), check_dmax(K, "K")
     if K == 0:
         return []
+    if sum(age_tree_counts(dmax, K, init_age)) > MAX_TREE_NODES:
+        raise ValueError(
+            f"the reachable age tree for dmax={dmax}, K={K} has over {MAX_TREE_NODES} nodes; "
+            "use a smaller K"
+        )
     ages = np.asarray(list(_first_ages(dmax, init_age)), np.int32)
-    # Nodes grow by at most (dmax + 1) per level; count exactly before building.
-    count = np.ones(dmax + 1, np.int64)  # paths ending at each age, one level
-    count[ages.size :] = 0
-    total = int(count.sum())
-    for _ in range(1, K):
-        grown = np.zeros_like(count)
-        for a in range(dmax + 1):
-            grown[: min(a + 1, dmax) + 1] += count[a]
-        count = grown
-        total += int(count.sum())
-        if total > MAX_TREE_NODES:
-            raise ValueError(
-                f"the reachable age tree for dmax={dmax}, K={K} has over {MAX_TREE_NODES} nodes; "
-                "use a smaller K"
-            )
     levels = [AgeTreeLevel(ages=ages, parent=np.full(ages.shape, -1, np.int32))]
     for _ in range(1, K):
         prev = levels[-1].ages
@@ -271,6 +277,7 @@ __all__ = [
     "PaperExecution",
     "age_path_probability",
     "age_tree",
+    "age_tree_counts",
     "all_age_paths",
     "executed_age_from_start",
     "executed_age_marginal",
