@@ -27,25 +27,21 @@ def main(paths: list[str]) -> None:
             continue
         rate = info["env_steps"] / bench["stats"]["median"]
         rows.append((info["task"], info["obs"], info["kind"], info["num_envs"], rate, info))
-    reference = {
-        (task, obs): rate for task, obs, kind, _, rate, _ in rows if kind == "dm_control"
-    }
+    reference = {(task, obs): rate for task, obs, kind, _, rate, _ in rows if kind == "dm_control"}
     machine = header.get("machine_info", {})
     print(
         f"Machine: {machine.get('node', '?')}, {machine.get('cpu', {}).get('brand_raw', '?')}; "
         f"commit {header.get('commit_info', {}).get('id', '?')[:7]}; {header.get('datetime', '?')}"
     )
     print()
-    print("| task | obs | env | num_envs | env steps / s | × one dm_control process | compile s |")
+    print("| task | obs | env | num_envs | env steps / s | x one dm_control process | compile s |")
     print("|---|---|---|---|---|---|---|")
     for task, obs, kind, num_envs, rate, info in sorted(rows, key=lambda r: r[:4]):
         ref = reference.get((task, obs))
-        ratio = f"{rate / ref:,.1f}" if ref else "–"
-        compile_s = f"{info['compile_s']:.1f}" if "compile_s" in info else "–"
+        ratio = f"{rate / ref:,.1f}" if ref else "-"
+        compile_s = f"{info['compile_s']:.1f}" if "compile_s" in info else "-"
         name = f"{kind} ({info['physics']})" if info.get("physics") else kind
-        print(
-            f"| {task} | {obs} | {name} | {num_envs} | {rate:,.0f} | {ratio} | {compile_s} |"
-        )
+        print(f"| {task} | {obs} | {name} | {num_envs} | {rate:,.0f} | {ratio} | {compile_s} |")
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -112,7 +111,12 @@ def test_dm_control_throughput(benchmark, task, render):
 
     benchmark.group = f"{task} {'pixels' if render else 'proprio'}"
     benchmark.extra_info.update(
-        kind="dm_control", task=task, obs="pixels" if render else "proprio", num_envs=1,
-        steps=DM_STEPS, env_steps=DM_STEPS, gl=os.environ.get("MUJOCO_GL", ""),
+        kind="dm_control",
+        task=task,
+        obs="pixels" if render else "proprio",
+        num_envs=1,
+        steps=DM_STEPS,
+        env_steps=DM_STEPS,
+        gl=os.environ.get("MUJOCO_GL", ""),
     )
     benchmark.pedantic(run, rounds=3, warmup_rounds=1)

@@ -1,9 +1,33 @@
-"""Functional environments: the protocol, a linear test system, dm_control-style rewards (MJX DMC
-tasks: issue 4)."""
+"""Functional environments: the protocol, a linear test system, dm_control-style rewards and the
+DeepMind Control tasks on MJX (``make``, ``DMCEnv``)."""
 
+from delayjax.envs.dmc import (
+    BatchedDMCEnv,
+    DMCConfig,
+    DMCEnv,
+    DMCState,
+    get_task,
+    make,
+    observation_layout,
+)
 from delayjax.envs.linear import LinearEnv, LinearState
 from delayjax.envs.protocol import Env
 from delayjax.envs.rewards import tolerance
 from delayjax.envs.tasks import PAPER_TASKS, TASKS, check_task
 
-__all__ = ["PAPER_TASKS", "TASKS", "Env", "LinearEnv", "LinearState", "check_task", "tolerance"]
+__all__ = [
+    "PAPER_TASKS",
+    "TASKS",
+    "BatchedDMCEnv",
+    "DMCConfig",
+    "DMCEnv",
+    "DMCState",
+    "Env",
+    "LinearEnv",
+    "LinearState",
+    "check_task",
+    "get_task",
+    "make",
+    "observation_layout",
+    "tolerance",
+]

@@ -66,11 +66,12 @@ class Task:
         return data
 
     def observation(self, model: mjx.Model, data: mjx.Data, target: jax.Array) -> dict:
-        """dm_control's observation dict, same keys, order and values (float32 arrays)."""
+        """dm_control's observation dict, same keys, order and values (arrays of the data's
+        float dtype, each at least 1-d)."""
         raise NotImplementedError
 
     def reward(self, model: mjx.Model, data: mjx.Data, target: jax.Array) -> jax.Array:
-        """dm_control's reward for the state in ``data`` (float32 ``[]``)."""
+        """dm_control's reward for the state in ``data`` (``[]``, the data's float dtype)."""
         raise NotImplementedError
 
 

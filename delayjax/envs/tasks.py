@@ -1,4 +1,4 @@
-"""Names of the DeepMind Control tasks delayjax targets (the MJX ports land with issue 4)."""
+"""Names of the DeepMind Control tasks delayjax targets (their MJX ports: ``delayjax.envs.dmc``)."""
 
 from __future__ import annotations
 
