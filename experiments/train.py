@@ -1,7 +1,7 @@
 """``python -m experiments.train --task finger_spin``: train an agent on a randomly delayed task.
 
-Today this validates the task and the delay configuration and states what is built; the MJX
-tasks, the world model and the training loop arrive with later issues (see the README).
+Today this validates the task and the delay configuration, builds the MJX environment and states
+what is built; the world model and the training loop arrive with later issues (see the README).
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from delayjax import __version__, delays
+from delayjax import __version__, delays, envs
 from delayjax.delays import DelayConfig
 from delayjax.envs import TASKS
 
@@ -36,6 +36,18 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("per_message", "per_episode"),
         help="draw a delay for every message (default) or once per episode.",
     )
+    parser.add_argument(
+        "--obs", default="pixels", choices=envs.dmc.OBS, help="64x64 RGB pixels or proprio."
+    )
+    parser.add_argument(
+        "--physics",
+        default=None,
+        choices=envs.physics.PHYSICS,
+        help="MJX solver settings (default: per domain, see the README's Decisions).",
+    )
+    parser.add_argument(
+        "--action-repeat", type=int, default=2, help="control steps per agent step."
+    )
     return parser
 
 
@@ -48,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
             obs_mode=args.delay_mode,
             action_mode=args.delay_mode,
         )
+        env = envs.DMCEnv(
+            args.task, obs=args.obs, action_repeat=args.action_repeat, physics=args.physics
+        )
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -58,9 +73,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("executed-action age law (exact model): " + " ".join(f"{p:.3f}" for p in exact.tolist()))
     print(
-        "Built: the delay core and delayjax.expected_latent. Not built yet: the MJX DMC tasks "
-        "(issue 4), DreamerV3 and its training loop (issues 5-7). Nothing to train; exiting "
-        "cleanly."
+        f"environment: MJX {args.task}, {env.physics} physics, obs {args.obs} "
+        f"{env.observation_shape}, {env.action_size} actions, repeat {env.action_repeat}, "
+        f"{env.agent_steps_per_episode} agent steps per episode."
+    )
+    print(
+        "Built: the delay core, delayjax.expected_latent and the MJX DMC tasks with on-device "
+        "pixels. Not built yet: DreamerV3 and its training loop (issues 5-7). Nothing to train; "
+        "exiting cleanly."
     )
     return 0
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import warnings
 from types import MappingProxyType
 
 import jax
@@ -126,7 +127,11 @@ def check_domain(domain: str) -> str:
 
 def load_model(domain: str) -> mujoco.MjModel:
     """The dm_control suite model of ``domain``, exactly as dm_control compiles it."""
-    module = importlib.import_module(f"dm_control.suite.{check_domain(domain)}")
+    check_domain(domain)
+    with warnings.catch_warnings():
+        # dm_control's import probes GLFW, which warns without a display; no window is opened.
+        warnings.filterwarnings("ignore", message=".*DISPLAY environment variable")
+        module = importlib.import_module(f"dm_control.suite.{domain}")
     xml, assets = module.get_model_and_assets()
     if isinstance(xml, bytes):
         xml = xml.decode()
