@@ -25,18 +25,10 @@ import numpy as np
 from dm_control import suite
 from mujoco import mjx
 
+from delayjax import envs
 from delayjax.envs import render
 
-TASKS = [
-    ("finger", "spin"),
-    ("finger", "turn_easy"),
-    ("finger", "turn_hard"),
-    ("walker", "stand"),
-    ("walker", "walk"),
-    ("walker", "run"),
-    ("cartpole", "balance"),
-    ("cartpole", "swingup"),
-]
+TASKS = [tuple(task.split("_", 1)) for task in envs.TASKS]  # (domain, name) pairs
 SIZE, UPSCALE, STEPS = 64, 4, 20
 OUT = pathlib.Path(__file__).parent / "results" / "pixels"
 

@@ -1,21 +1,12 @@
 """Turns pytest-benchmark JSON of ``test_env_throughput.py`` into the markdown table of
-``benchmarks/results/env_throughput.md``: ``python benchmarks/report_env.py ENV.json [...]``."""
+``benchmarks/results/env_throughput.md``: ``python benchmarks/report_env.py ENV.json [...]``
+(pytest-benchmark JSON or the ``DELAYJAX_BENCH_JSONL`` stream)."""
 
 from __future__ import annotations
 
-import json
 import sys
 
-
-def load(paths: list[str]) -> tuple[list[dict], dict]:
-    """The benchmarks of every file (later files win on equal names) and the first's header."""
-    benches, header = {}, {}
-    for path in paths:
-        with open(path) as f:
-            data = json.load(f)
-        header = header or data
-        benches.update({b["fullname"]: b for b in data["benchmarks"]})
-    return list(benches.values()), header
+from results_io import header_line, load
 
 
 def main(paths: list[str]) -> None:
@@ -28,11 +19,7 @@ def main(paths: list[str]) -> None:
         rate = info["env_steps"] / bench["stats"]["median"]
         rows.append((info["task"], info["obs"], info["kind"], info["num_envs"], rate, info))
     reference = {(task, obs): rate for task, obs, kind, _, rate, _ in rows if kind == "dm_control"}
-    machine = header.get("machine_info", {})
-    print(
-        f"Machine: {machine.get('node', '?')}, {machine.get('cpu', {}).get('brand_raw', '?')}; "
-        f"commit {header.get('commit_info', {}).get('id', '?')[:7]}; {header.get('datetime', '?')}"
-    )
+    print(header_line(header, benches))
     print()
     print("| task | obs | env | num_envs | env steps / s | x one dm_control process | compile s |")
     print("|---|---|---|---|---|---|---|")

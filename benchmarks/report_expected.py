@@ -1,28 +1,24 @@
 """Turns pytest-benchmark JSON of ``test_expected_latent.py`` into the markdown of
-``benchmarks/results/expected_latent.md``: ``python benchmarks/report_expected.py BENCH.json``."""
+``benchmarks/results/expected_latent.md``: ``python benchmarks/report_expected.py BENCH.json [...]``
+(pytest-benchmark JSON or the ``DELAYJAX_BENCH_JSONL`` stream)."""
 
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
+from results_io import header_line, load
 
 
-def main(path: str) -> None:
-    with open(path) as f:
-        data = json.load(f)
+def main(paths: list[str]) -> None:
+    benches, header = load(paths)
     rows = {}
-    for bench in data["benchmarks"]:
+    for bench in benches:
         if not bench["name"].startswith("test_expected_latent_cost"):
             continue
         info = bench["extra_info"]
         rows[(info["model"], info["dmax"], info["K"])] = (info, bench["stats"]["median"])
-    machine = data.get("machine_info", {})
-    print(
-        f"Machine: {machine.get('node', '?')}, {machine.get('cpu', {}).get('brand_raw', '?')}; "
-        f"commit {data.get('commit_info', {}).get('id', '?')[:7]}; {data.get('datetime', '?')}"
-    )
+    print(header_line(header, benches))
     print()
     print(
         "| model | dmax_a | K | nodes / element | predicted T/K·(d+1)^K | widest "
@@ -53,4 +49,4 @@ def main(path: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    main(sys.argv[1:])

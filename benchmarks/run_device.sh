@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Every accelerator number in benchmarks/results/, in one go. Run from the repository root on a
-# GPU machine where delayjax's dependencies import (MuJoCo included); JSON lands in $OUT
-# (default ./bench-out). Parts: expected (issue 3), env (issue 4), render (issue 4), or all.
-#   benchmarks/run_device.sh [all|expected|env|render]
-# Then, here: python benchmarks/report_expected.py $OUT/expected_*.json, and likewise
-# report_env.py $OUT/env.json; render throughput is in the JSON's extra_info.
+# GPU machine where delayjax's dependencies import (MuJoCo included). Each finished benchmark is
+# appended at once to $OUT/<part>.jsonl (DELAYJAX_BENCH_JSONL, see benchmarks/conftest.py), so a
+# part cut short by its time cap keeps what it measured.
+#   benchmarks/run_device.sh [all|expected|env|render]      (OUT defaults to ./bench-out)
+# Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
+# python benchmarks/report_env.py $OUT/env.jsonl; render rates are in render.jsonl's extra_info.
 set -u
 out=${OUT:-bench-out}
 mkdir -p "$out"
@@ -13,19 +14,23 @@ export PYTHONUNBUFFERED=1 MUJOCO_GL=${MUJOCO_GL:-egl}
 bench=(python3 -m pytest --benchmark-only -q -rs -p no:cacheprovider)
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$out/gpu.txt" 2>&1
 python3 -c "import jax; print(jax.__version__, jax.devices())" >>"$out/gpu.txt" 2>&1
+git rev-parse HEAD >>"$out/gpu.txt" 2>/dev/null
 cat "$out/gpu.txt"
 
 if [[ $part == all || $part == expected ]]; then
-  for model in collapsed exact paper; do
-    timeout 170 "${bench[@]}" benchmarks/test_expected_latent.py -k "$model" \
-      --benchmark-json "$out/expected_$model.json" 2>&1 | tail -4
-  done
-fi
-if [[ $part == all || $part == render ]]; then
-  DELAYJAX_BENCH_RENDER_BATCH=1024 timeout 200 "${bench[@]}" benchmarks/test_render_throughput.py \
-    --benchmark-json "$out/render.json" 2>&1 | tail -4
+  DELAYJAX_BENCH_JSONL="$out/expected.jsonl" timeout 200 "${bench[@]}" \
+    benchmarks/test_expected_latent.py 2>&1 | tail -2
 fi
 if [[ $part == all || $part == env ]]; then
-  timeout 420 "${bench[@]}" benchmarks/test_env_throughput.py \
-    --benchmark-json "$out/env.json" 2>&1 | tail -6
+  export DELAYJAX_BENCH_JSONL="$out/env.jsonl"
+  timeout 60 "${bench[@]}" benchmarks/test_env_throughput.py -k dm_control 2>&1 | tail -2
+  for n in 4096 1024 64 1; do  # largest first: the numbers the goal is about
+    DELAYJAX_BENCH_NUM_ENVS=$n timeout 200 "${bench[@]}" benchmarks/test_env_throughput.py \
+      -k "mjx_throughput or delayed" 2>&1 | tail -2
+  done
+  unset DELAYJAX_BENCH_JSONL
+fi
+if [[ $part == all || $part == render ]]; then
+  DELAYJAX_BENCH_JSONL="$out/render.jsonl" DELAYJAX_BENCH_RENDER_BATCH=1024 timeout 200 \
+    "${bench[@]}" benchmarks/test_render_throughput.py 2>&1 | tail -2
 fi

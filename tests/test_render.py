@@ -16,18 +16,10 @@ import pytest
 from dm_control import suite
 from mujoco import mjx
 
+from delayjax import envs
 from delayjax.envs import render
 
-TASKS = [
-    ("finger", "spin"),
-    ("finger", "turn_easy"),
-    ("finger", "turn_hard"),
-    ("walker", "stand"),
-    ("walker", "walk"),
-    ("walker", "run"),
-    ("cartpole", "balance"),
-    ("cartpole", "swingup"),
-]
+TASKS = [tuple(task.split("_", 1)) for task in envs.TASKS]  # (domain, name) pairs
 STATES = 4  # per task: an episode reset, then the same episode after 10, 20, 30 random steps
 SIZE = 64
 
