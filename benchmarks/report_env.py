@@ -25,7 +25,7 @@ def main(paths: list[str]) -> None:
     print("|---|---|---|---|---|---|---|")
     for task, obs, kind, num_envs, rate, info in sorted(rows, key=lambda r: r[:4]):
         ref = reference.get((task, obs))
-        ratio = f"{rate / ref:,.1f}" if ref else "-"
+        ratio = f"{rate / ref:,.3g}" if ref else "-"
         compile_s = f"{info['compile_s']:.1f}" if "compile_s" in info else "-"
         name = f"{kind} ({info['physics']})" if info.get("physics") else kind
         print(f"| {task} | {obs} | {name} | {num_envs} | {rate:,.0f} | {ratio} | {compile_s} |")
