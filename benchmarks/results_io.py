@@ -7,7 +7,7 @@ import json
 
 
 def load(paths: list[str]) -> tuple[list[dict], dict]:
-    """The benchmark entries of every file (later entries win on equal names) and a header
+    """The benchmark entries of every file (later entries win on equal name and batch) and a header
     (machine, commit, date) from the first JSON file, empty for streams."""
     benches, header = {}, {}
     for path in paths:
@@ -19,7 +19,8 @@ def load(paths: list[str]) -> tuple[list[dict], dict]:
             data = json.loads(text)
             header = header or data
             entries = data["benchmarks"]
-        benches.update({b["fullname"]: b for b in entries})
+        # one benchmark name may be run at several batch sizes (DELAYJAX_BENCH_NUM_ENVS)
+        benches.update({(b["fullname"], b["extra_info"].get("num_envs")): b for b in entries})
     return list(benches.values()), header
 
 

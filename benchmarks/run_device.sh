@@ -22,10 +22,24 @@ if [[ $part == all || $part == expected ]]; then
     benchmarks/test_expected_latent.py 2>&1 | tail -2
 fi
 if [[ $part == all || $part == env ]]; then
+  # Compiling MJX steps dominates a cold run (about a minute a case): compile every case in
+  # parallel processes into JAX's persistent cache first, then time them one at a time.
+  export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/delayjax-jax-cache}
+  export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
+  tasks=${DELAYJAX_BENCH_TASKS:-finger_spin,walker_walk}
+  sizes=${DELAYJAX_BENCH_SIZES:-4096 1024 64 1}
+  for n in $sizes; do
+    for t in ${tasks//,/ }; do
+      DELAYJAX_BENCH_COMPILE_ONLY=1 DELAYJAX_BENCH_NUM_ENVS=$n DELAYJAX_BENCH_TASKS=$t \
+        XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 300 "${bench[@]}" \
+        benchmarks/test_env_throughput.py -k "mjx" >"$out/compile_${t}_$n.log" 2>&1 &
+    done
+  done
+  wait
   export DELAYJAX_BENCH_JSONL="$out/env.jsonl"
   timeout 60 "${bench[@]}" benchmarks/test_env_throughput.py -k dm_control 2>&1 | tail -2
-  for n in 4096 1024 64 1; do  # largest first: the numbers the goal is about
-    DELAYJAX_BENCH_NUM_ENVS=$n timeout 200 "${bench[@]}" benchmarks/test_env_throughput.py \
+  for n in $sizes; do  # largest first: the numbers the goal is about
+    DELAYJAX_BENCH_NUM_ENVS=$n timeout 150 "${bench[@]}" benchmarks/test_env_throughput.py \
       -k "mjx_throughput or delayed" 2>&1 | tail -2
   done
   unset DELAYJAX_BENCH_JSONL

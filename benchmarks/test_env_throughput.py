@@ -7,7 +7,10 @@ step is one control step and (for pixels) one rendered 64x64 frame per environme
 which dm_control's ``env.step`` (+ ``physics.render(64, 64, camera_id=0)``) is timed in the same
 run. ``DELAYJAX_BENCH_NUM_ENVS`` (comma separated, default ``1,64,1024,4096``),
 ``DELAYJAX_BENCH_TASKS`` (default ``finger_spin,walker_walk``) and ``DELAYJAX_BENCH_STEPS``
-(default 50) shrink the grid on a CPU. ``delayed`` cases wrap the single-instance env in
+(default 50) shrink the grid on a CPU. With ``DELAYJAX_BENCH_COMPILE_ONLY=1`` the MJX cases only
+compile (into JAX's persistent cache when ``JAX_COMPILATION_CACHE_DIR`` is set) and skip, so
+``benchmarks/run_device.sh`` can compile every case in parallel before timing them one by one.
+``delayed`` cases wrap the single-instance env in
 ``DelayedEnv`` (uniform 0..2 observation and action delays) to show the wrapper's cost on MJX.
 """
 
@@ -54,6 +57,9 @@ def _rollout(reset, step, action_size: int, num_envs: int):
 
 def _bench(benchmark, run, num_envs: int, **info) -> None:
     key = jax.random.key(0)
+    if os.environ.get("DELAYJAX_BENCH_COMPILE_ONLY"):
+        run.lower(key).compile()
+        pytest.skip("compile only (DELAYJAX_BENCH_COMPILE_ONLY)")
     start = time.perf_counter()
     jax.block_until_ready(run(key))
     compile_s = time.perf_counter() - start
@@ -94,6 +100,8 @@ def test_mjx_delayed_throughput(benchmark, task):
 @pytest.mark.parametrize("task", TASKS)
 def test_dm_control_throughput(benchmark, task, render):
     """One dm_control process: ``env.step`` per control step, optionally rendering 64x64."""
+    if os.environ.get("DELAYJAX_BENCH_COMPILE_ONLY"):
+        pytest.skip("nothing to compile")
     from dm_control import suite
 
     domain, name = task.split("_", 1)
