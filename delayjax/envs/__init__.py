@@ -1,6 +1,7 @@
 """Functional environments: the protocol, a linear test system, dm_control-style rewards and the
-DeepMind Control tasks on MJX (``make``, ``DMCEnv``)."""
+DeepMind Control tasks on MJX (``make``, ``DMCEnv``) and their on-device renderer (``render``)."""
 
+from delayjax.envs import _mjx, raycast, render  # noqa: F401  (_mjx first: quiet mjx import)
 from delayjax.envs.dmc import (
     BatchedDMCEnv,
     DMCConfig,
@@ -12,6 +13,7 @@ from delayjax.envs.dmc import (
 )
 from delayjax.envs.linear import LinearEnv, LinearState
 from delayjax.envs.protocol import Env
+from delayjax.envs.render import Scene, make_scene, render_ids, render_rgb
 from delayjax.envs.rewards import tolerance
 from delayjax.envs.tasks import PAPER_TASKS, TASKS, check_task
 
@@ -25,9 +27,15 @@ __all__ = [
     "Env",
     "LinearEnv",
     "LinearState",
+    "Scene",
     "check_task",
     "get_task",
     "make",
+    "make_scene",
     "observation_layout",
+    "raycast",
+    "render",
+    "render_ids",
+    "render_rgb",
     "tolerance",
 ]
