@@ -1,6 +1,6 @@
 """delayjax: world-model reinforcement learning under random observation and action delays."""
 
-from delayjax import delays, envs
+from delayjax import delays, dreamer, envs, replay
 from delayjax.delays import DelayConfig, DelayedEnv
 from delayjax.expected import expected_latent, expected_latent_plan
 
@@ -11,7 +11,9 @@ __all__ = [
     "DelayedEnv",
     "__version__",
     "delays",
+    "dreamer",
     "envs",
     "expected_latent",
     "expected_latent_plan",
+    "replay",
 ]
