@@ -79,6 +79,11 @@ def _tip_position(m: mjx.Model, d: mjx.Data) -> jax.Array:
     return sim.sensor(m, d, "tip")[::2] - sim.sensor(m, d, "spinner")[::2]
 
 
+def _target_position(m: mjx.Model, d: mjx.Data, target: jax.Array) -> jax.Array:
+    """The target's ``(x, z)`` relative to the spinner body (m), ``[2]``."""
+    return target[::2] - sim.sensor(m, d, "spinner")[::2]
+
+
 def _finger_observation(m: mjx.Model, d: mjx.Data) -> dict[str, jax.Array]:
     position = jnp.concatenate(
         [sim.sensor(m, d, "proximal"), sim.sensor(m, d, "distal"), _tip_position(m, d)]
@@ -182,7 +187,7 @@ class Turn(Task):
 
     def observation(self, model: mjx.Model, data: mjx.Data, target: jax.Array) -> dict:
         obs = _finger_observation(model, data)
-        obs["target_position"] = target[::2] - sim.sensor(model, data, "spinner")[::2]
+        obs["target_position"] = _target_position(model, data, target)
         obs["dist_to_target"] = self._dist_to_target(model, data, target)[None]
         return obs
 
@@ -191,7 +196,7 @@ class Turn(Task):
 
     def _dist_to_target(self, m: mjx.Model, d: mjx.Data, target: jax.Array) -> jax.Array:
         """Signed distance from the tip to the target circle (m, negative inside), ``[]``."""
-        to_target = target[::2] - sim.sensor(m, d, "spinner")[::2] - _tip_position(m, d)
+        to_target = _target_position(m, d, target) - _tip_position(m, d)
         return jnp.linalg.norm(to_target) - self.target_radius
 
 

@@ -33,12 +33,14 @@ _TINY = 1e-30  # stands in for a zero direction component; 1 / _TINY is still fi
 
 # Sums over the 3-vector axis are written out so that XLA fuses them with the elementwise work
 # around them instead of emitting small reductions.
-def _dot(a: jax.Array, b: jax.Array) -> jax.Array:
+def dot(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Dot products over the last axis (length 3) of ``a`` and ``b`` (broadcast)."""
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
-def _unit(v: jax.Array) -> jax.Array:
-    return v / jnp.sqrt(_dot(v, v))[..., None]
+def unit(v: jax.Array) -> jax.Array:
+    """``v`` [..., 3] scaled to unit length."""
+    return v / jnp.sqrt(dot(v, v))[..., None]
 
 
 def _keep(t: jax.Array, valid: jax.Array) -> jax.Array:
@@ -59,9 +61,9 @@ def _nearest(*ts: jax.Array) -> jax.Array:
 
 
 def _unit_sphere(origin: jax.Array, direction: jax.Array, radius: jax.Array) -> jax.Array:
-    a = _dot(direction, direction)
-    b = _dot(origin, direction)
-    c = _dot(origin, origin) - radius * radius
+    a = dot(direction, direction)
+    b = dot(origin, direction)
+    c = dot(origin, origin) - radius * radius
     t0, t1, real = _quadratic_roots(a, b, c)
     return _nearest(_keep(t0, real), _keep(t1, real))
 
@@ -106,9 +108,9 @@ def capsule_distance(origin: jax.Array, direction: jax.Array, size: jax.Array) -
         centre = jnp.stack([jnp.zeros_like(half), jnp.zeros_like(half), sign * half], -1)
         offset = origin - centre
         *roots, real = _quadratic_roots(
-            _dot(direction, direction),
-            _dot(offset, direction),
-            _dot(offset, offset) - radius * radius,
+            dot(direction, direction),
+            dot(offset, direction),
+            dot(offset, offset) - radius * radius,
         )
         for t in roots:
             # Only the cap's outer half lies on the capsule's surface.
@@ -148,16 +150,16 @@ def plane_normal(point: jax.Array, size: jax.Array) -> jax.Array:
 
 def sphere_normal(point: jax.Array, size: jax.Array) -> jax.Array:
     del size
-    return _unit(point)
+    return unit(point)
 
 
 def ellipsoid_normal(point: jax.Array, size: jax.Array) -> jax.Array:
-    return _unit(point / (size * size))
+    return unit(point / (size * size))
 
 
 def capsule_normal(point: jax.Array, size: jax.Array) -> jax.Array:
     axis_z = jnp.clip(point[..., 2], -size[..., 1], size[..., 1])
-    return _unit(point - jnp.stack([jnp.zeros_like(axis_z), jnp.zeros_like(axis_z), axis_z], -1))
+    return unit(point - jnp.stack([jnp.zeros_like(axis_z), jnp.zeros_like(axis_z), axis_z], -1))
 
 
 def cylinder_normal(point: jax.Array, size: jax.Array) -> jax.Array:

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from delayjax.envs.raycast import PRIMITIVES
+from delayjax.envs.raycast import PRIMITIVES, dot, unit
 
 if TYPE_CHECKING:
     from mujoco import mjx
@@ -343,14 +343,6 @@ def _f32(x: jax.Array) -> jax.Array:
     return jnp.asarray(x, jnp.float32)
 
 
-def _dot(a: jax.Array, b: jax.Array) -> jax.Array:
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
-def _unit(v: jax.Array) -> jax.Array:
-    return v / jnp.sqrt(_dot(v, v))[..., None]
-
-
 def _apply(mat: jax.Array, v: jax.Array) -> jax.Array:
     """``mat @ v`` for stacks of 3x3 matrices [..., 3, 3] and vectors [..., 3], elementwise."""
     return mat[..., 0] * v[..., :1] + mat[..., 1] * v[..., 1:2] + mat[..., 2] * v[..., 2:]
@@ -565,8 +557,8 @@ def _reflected(
 ) -> jax.Array:
     """Diffuse plus specular light [R, 3] toward the eye from one unit-intensity light of
     ``diffuse`` and ``shine`` (specular) colour [3], for unit vectors [R, 3]."""
-    cos_in = _dot(normal, to_light)
-    cos_half = jnp.maximum(_dot(normal, _unit(to_light + to_eye)), 0.0)
+    cos_in = dot(normal, to_light)
+    cos_half = jnp.maximum(dot(normal, unit(to_light + to_eye)), 0.0)
     highlight = jnp.where(cos_in > 0, _power(cos_half, shininess), 0.0) * specular
     return jnp.maximum(cos_in, 0.0)[:, None] * diffuse * albedo + highlight[:, None] * shine
 
@@ -577,9 +569,9 @@ def _incoming(light: Light, data: mjx.Data, point: jax.Array) -> tuple[jax.Array
     if light.directional:
         return jnp.broadcast_to(-direction, point.shape), jnp.ones(point.shape[0])
     offset = pos - point
-    dist = jnp.sqrt(_dot(offset, offset))
+    dist = jnp.sqrt(dot(offset, offset))
     to_light = offset / dist[:, None]
-    cos_axis = -_dot(to_light, direction)
+    cos_axis = -dot(to_light, direction)
     inside = cos_axis >= light.cos_cutoff
     spot = jnp.where(inside, _power(jnp.maximum(cos_axis, 0.0), light.exponent), 0.0)
     a0, a1, a2 = (float(a) for a in light.attenuation)
@@ -634,7 +626,7 @@ def render_rgb(scene: Scene, data: mjx.Data) -> jax.Array:
         rows = _rows(scene, hits)
         local = _apply_transposed(rows["mat"], point - rows["pos"])
         normal = _apply(rows["mat"], _surface_normals(scene, local, rows))
-        albedo = _albedo(scene, local, rows, distance, jnp.abs(_dot(normal, hits.rays)))
+        albedo = _albedo(scene, local, rows, distance, jnp.abs(dot(normal, hits.rays)))
         lit = _shade(scene, data, hits.rotation, point, normal, albedo, rows)
         colour = jnp.where(hit[:, None], lit, colour)
     pixels = jnp.round(jnp.clip(colour, 0.0, 1.0) * 255).astype(jnp.uint8)
