@@ -325,6 +325,20 @@ def test_memory_limit_fails_early_with_the_count_and_a_smaller_K():
         dj.expected_latent(step, state, issued, delays.uniform(8), horizon=16, K=6, model="paper")
 
 
+def _small_call(**overrides) -> dict:
+    """Keyword arguments of a small valid ``expected_latent`` call (dmax_a 2, horizon 4)."""
+    args = dict(
+        step=lambda s, a: s + a[0],
+        state=jnp.zeros(3),
+        issued=jnp.ones((6, 2)),
+        pmf=delays.uniform(2),
+        horizon=4,
+        K=2,
+        model="exact",
+    )
+    return {**args, **overrides}
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
@@ -336,16 +350,7 @@ def test_memory_limit_fails_early_with_the_count_and_a_smaller_K():
     ],
 )
 def test_bad_arguments_are_clear_errors(kwargs, message):
-    args = dict(
-        step=lambda s, a: s,
-        state=jnp.zeros(3),
-        issued=jnp.zeros((6, 2)),
-        pmf=delays.uniform(2),
-        horizon=4,
-        K=2,
-        model="exact",
-    )
-    args.update(kwargs)
+    args = _small_call(**{"step": lambda s, a: s, "issued": jnp.zeros((6, 2)), **kwargs})
     with pytest.raises(ValueError, match=message):
         dj.expected_latent(**args)
 
@@ -360,15 +365,7 @@ def test_exact_expands_fewer_nodes_than_paper():
 
 
 def test_init_age_is_checked_when_concrete():
-    args = dict(
-        step=lambda s, a: s + a[0],
-        state=jnp.zeros(3),
-        issued=jnp.ones((6, 2)),
-        pmf=delays.uniform(2),
-        horizon=4,
-        K=2,
-        model="exact",
-    )
+    args = _small_call()
     for bad, message in [
         (3, r"in 0..2"),
         (-1, r"in 0..2"),
