@@ -94,3 +94,44 @@ def return_norm_apply(state: ReturnNormState, x: jax.Array, limit: float = 1.0) 
     """``x / max(limit, hi - lo)``. DreamerV3 applies it to advantages ``R_t - v_t`` (no offset),
     after updating the state with the current batch of returns."""
     return x / return_norm_scale(state, limit)
+
+
+def replay_lambda_return(
+    rewards: jax.Array,
+    is_last: jax.Array,
+    is_terminal: jax.Array,
+    bootstrap: jax.Array,
+    lam: float,
+    discount: float,
+) -> jax.Array:
+    """λ-returns ``R [T-1]`` of a replayed sequence of records ``0 .. T-1`` (the replay critic).
+
+    Args:
+      rewards: ``r_t [T]``, the reward received on arriving at record ``t`` (DreamerV3's
+        record convention, so ``r_0`` is unused).
+      is_last, is_terminal: bool ``[T]`` flags of the records.
+      bootstrap: ``b_t [T]``, a value estimate of record ``t`` (in the recipe: the imagined
+        λ-return started from it).
+      lam, discount: λ and gamma.
+
+    The recursion (``danijar/dreamerv3`` HEAD ``agent.py lambda_return``), backwards::
+
+      R_{T-1} = b_{T-1}
+      R_t = r_{t+1} + g_t ((1 - l_t) b_{t+1} + l_t R_{t+1}),   t = T-2 .. 0
+      g_t = gamma (1 - terminal_{t+1}),   l_t = λ (1 - last_{t+1})
+
+    so the return never looks past an episode end: it bootstraps from ``b`` there. The
+    returned ``R_0 .. R_{T-2}`` are meaningful where ``is_last[t]`` is False (weight the loss
+    with ``1 - is_last[:-1]``).
+    """
+    live = discount * (1.0 - is_terminal[1:].astype(rewards.dtype))
+    cont = lam * (1.0 - is_last[1:].astype(rewards.dtype))
+
+    def step(carry: jax.Array, inputs: tuple[jax.Array, ...]) -> tuple[jax.Array, jax.Array]:
+        r, g, l, b = inputs
+        ret = r + g * ((1.0 - l) * b + l * carry)
+        return ret, ret
+
+    init = bootstrap[-1]
+    _, returns = jax.lax.scan(step, init, (rewards[1:], live, cont, bootstrap[1:]), reverse=True)
+    return returns

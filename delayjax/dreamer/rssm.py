@@ -1,0 +1,262 @@
+"""The recurrent state-space model of the 2024 DreamerV3 recipe, as pure functions over params.
+
+The latent state is ``s = (h, z)``: a deterministic ``h`` (``deter`` floats) and a stochastic
+``z`` of ``stoch`` one-hot categoricals with ``classes`` classes each. One step::
+
+    h_t = f(h_{t-1}, z_{t-1}, a_{t-1})          block GRU (``core``)
+    z_t ~ q(z_t | h_t, x_t)    posterior       (``obs_step``: ``x_t`` the encoder's tokens)
+    z_t ~ p(z_t | h_t)         prior           (``img_step``)
+
+Both categoricals are mixed with 1% uniform (unimix) before sampling; samples pass gradients
+straight through to the probabilities. ``f`` follows ``danijar/dreamerv3`` HEAD
+``dreamerv3/rssm.py RSSM._core``: ``h``, ``z`` and ``a / max(1, |a|)`` are each embedded by
+``silu(rmsnorm(linear(.)))``, the embeddings are appended to every one of ``blocks`` groups of
+``h``, and block-diagonal layers compute the GRU gates
+``h_t = u * tanh(r * c) + (1 - u) * h_{t-1}`` with ``u = sigmoid(. - 1)``.
+
+Shapes are batch-major at the boundaries: ``observe`` and ``imagine`` take and return
+``[B, T, ...]``; single steps take ``[B, ...]`` (or no batch axis at all).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from delayjax.dreamer.categorical import unimix
+from delayjax.dreamer.nets import MLP, BlockLinear, DenseNormAct, Linear, RMSNorm
+
+Params = Any
+sg = jax.lax.stop_gradient
+
+
+class RSSMState(NamedTuple):
+    """``deter`` ``[..., deter]`` and ``stoch`` ``[..., stoch, classes]`` (one-hot samples)."""
+
+    deter: jax.Array
+    stoch: jax.Array
+
+
+class RSSMNet(nn.Module):
+    """The RSSM's parameters and its three maps; called through :class:`RSSM`."""
+
+    deter: int
+    hidden: int
+    stoch: int
+    classes: int
+    blocks: int
+    imglayers: int = 2
+    obslayers: int = 1
+    dtype: jnp.dtype = jnp.float32
+
+    def setup(self) -> None:
+        d = self.dtype
+        self.embed = [DenseNormAct(self.hidden, dtype=d) for _ in range(3)]
+        self.dynhid = BlockLinear(self.deter, self.blocks, dtype=d)
+        self.dynhid_norm = RMSNorm(dtype=d)
+        self.dyngru = BlockLinear(3 * self.deter, self.blocks, dtype=d)
+        self.prior_mlp = MLP(self.imglayers, self.hidden, dtype=d)
+        self.prior_out = Linear(self.stoch * self.classes, dtype=d)
+        self.post_mlp = MLP(self.obslayers, self.hidden, dtype=d)
+        self.post_out = Linear(self.stoch * self.classes, dtype=d)
+
+    def __call__(self, deter: jax.Array, stoch: jax.Array, action: jax.Array, token: jax.Array):
+        """Touches every parameter (used by ``init``)."""
+        deter = self.core(deter, stoch, action)
+        return self.prior_logits(deter), self.post_logits(deter, token)
+
+    def core(self, deter: jax.Array, stoch: jax.Array, action: jax.Array) -> jax.Array:
+        """Block GRU ``h_t = f(h_{t-1}, z_{t-1}, a_{t-1})``: ``[B, deter]``."""
+        g = self.blocks
+        stoch = stoch.reshape((*stoch.shape[:-2], -1))
+        action = action / sg(jnp.maximum(1.0, jnp.abs(action)))
+        emb = jnp.concatenate([m(x) for m, x in zip(self.embed, (deter, stoch, action))], -1)
+        grouped = deter.reshape((*deter.shape[:-1], g, -1)).astype(emb.dtype)
+        emb = jnp.broadcast_to(emb[..., None, :], (*emb.shape[:-1], g, emb.shape[-1]))
+        x = jnp.concatenate([grouped, emb], -1).reshape((*deter.shape[:-1], -1))
+        x = jax.nn.silu(self.dynhid_norm(self.dynhid(x)))
+        gates = self.dyngru(x).reshape((*deter.shape[:-1], g, 3, -1))
+        reset, cand, update = (gates[..., i, :].reshape(deter.shape) for i in range(3))
+        reset = jax.nn.sigmoid(reset.astype(jnp.float32))
+        cand = jnp.tanh(reset * cand.astype(jnp.float32))
+        update = jax.nn.sigmoid(update.astype(jnp.float32) - 1.0)
+        return (update * cand + (1.0 - update) * deter.astype(jnp.float32)).astype(self.dtype)
+
+    def prior_logits(self, deter: jax.Array) -> jax.Array:
+        """``p(z_t | h_t)`` logits ``[B, stoch, classes]`` (float32)."""
+        x = self.prior_out(self.prior_mlp(deter))
+        return x.reshape((*x.shape[:-1], self.stoch, self.classes)).astype(jnp.float32)
+
+    def post_logits(self, deter: jax.Array, token: jax.Array) -> jax.Array:
+        """``q(z_t | h_t, x_t)`` logits ``[B, stoch, classes]`` (float32)."""
+        x = self.post_mlp(jnp.concatenate([deter, token.astype(deter.dtype)], -1))
+        x = self.post_out(x)
+        return x.reshape((*x.shape[:-1], self.stoch, self.classes)).astype(jnp.float32)
+
+
+def _mask(tree, keep: jax.Array):
+    """Zeros every leaf where ``keep`` (``[B]``) is False."""
+
+    def one(x: jax.Array) -> jax.Array:
+        k = keep.reshape(keep.shape + (1,) * (x.ndim - keep.ndim))
+        return jnp.where(k, x, jnp.zeros_like(x))
+
+    return jax.tree.map(one, tree)
+
+
+def _swap(tree):
+    """``[B, T, ...] <-> [T, B, ...]`` on every leaf."""
+    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), tree)
+
+
+@dataclass(frozen=True)
+class RSSM:
+    """Functional RSSM: ``init`` builds params; every other method is pure in ``params``.
+
+    Attributes:
+      deter: size of ``h``. hidden: width of the embeddings and MLPs. stoch, classes: ``z``
+      has ``stoch`` categoricals of ``classes`` classes. blocks: GRU blocks (divides ``deter``).
+      unimix: uniform mixture of the categoricals. dtype: compute dtype.
+    """
+
+    deter: int
+    hidden: int
+    stoch: int = 32
+    classes: int = 16
+    blocks: int = 8
+    unimix: float = 0.01
+    dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        for name in ("deter", "hidden", "stoch", "classes", "blocks"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"RSSM.{name} must be >= 1, got {getattr(self, name)}")
+        if self.deter % self.blocks:
+            raise ValueError(f"RSSM.deter ({self.deter}) must divide into blocks ({self.blocks})")
+        if not 0.0 <= self.unimix < 1.0:
+            raise ValueError(f"RSSM.unimix must be in [0, 1), got {self.unimix}")
+
+    @property
+    def net(self) -> RSSMNet:
+        return RSSMNet(
+            self.deter, self.hidden, self.stoch, self.classes, self.blocks, dtype=self.dtype
+        )
+
+    @property
+    def feature_size(self) -> int:
+        """Size of :meth:`features`: ``deter + stoch * classes``."""
+        return self.deter + self.stoch * self.classes
+
+    def init(self, key: jax.Array, action_size: int, token_size: int) -> Params:
+        s = self.initial(())
+        return self.net.init(key, s.deter, s.stoch, jnp.zeros(action_size), jnp.zeros(token_size))
+
+    def initial(self, batch_shape: tuple[int, ...] | int) -> RSSMState:
+        """The all-zeros state (the recipe's initial state) with batch shape ``batch_shape``."""
+        shape = (batch_shape,) if isinstance(batch_shape, int) else tuple(batch_shape)
+        return RSSMState(
+            deter=jnp.zeros((*shape, self.deter), self.dtype),
+            stoch=jnp.zeros((*shape, self.stoch, self.classes), self.dtype),
+        )
+
+    @staticmethod
+    def features(state: RSSMState) -> jax.Array:
+        """``concat(h, flatten(z))`` ``[..., deter + stoch * classes]``: what the heads see."""
+        z = state.stoch.reshape((*state.stoch.shape[:-2], -1))
+        return jnp.concatenate([state.deter, z.astype(state.deter.dtype)], -1)
+
+    def sample(self, logits: jax.Array, key: jax.Array) -> jax.Array:
+        """One-hot sample of ``unimix(logits)`` with straight-through gradients."""
+        probs = unimix(logits, self.unimix)
+        index = jax.random.categorical(key, jnp.log(probs))
+        onehot = jax.nn.one_hot(index, self.classes, dtype=probs.dtype)
+        return (onehot + probs - sg(probs)).astype(self.dtype)
+
+    def prior(self, params: Params, deter: jax.Array) -> jax.Array:
+        return self.net.apply(params, deter, method=RSSMNet.prior_logits)
+
+    def img_step(
+        self, params: Params, state: RSSMState, action: jax.Array, key: jax.Array
+    ) -> tuple[RSSMState, jax.Array]:
+        """Prior step ``s_{t-1}, a_{t-1} -> s_t``; returns ``(s_t, prior logits)``."""
+        deter = self.net.apply(params, state.deter, state.stoch, action, method=RSSMNet.core)
+        logits = self.prior(params, deter)
+        return RSSMState(deter, self.sample(logits, key)), logits
+
+    def obs_step(
+        self,
+        params: Params,
+        state: RSSMState,
+        action: jax.Array,
+        token: jax.Array,
+        reset: jax.Array,
+        key: jax.Array,
+    ) -> tuple[RSSMState, jax.Array]:
+        """Posterior step; ``reset`` (bool ``[B]``) starts an episode from the zero state and
+        zero action. Returns ``(s_t, posterior logits)``."""
+        keep = ~jnp.asarray(reset, bool)
+        state, action = _mask((state, action), keep)
+        deter = self.net.apply(params, state.deter, state.stoch, action, method=RSSMNet.core)
+        logits = self.net.apply(params, deter, token, method=RSSMNet.post_logits)
+        return RSSMState(deter, self.sample(logits, key)), logits
+
+    def observe(
+        self,
+        params: Params,
+        state: RSSMState,
+        tokens: jax.Array,
+        prev_actions: jax.Array,
+        resets: jax.Array,
+        key: jax.Array,
+    ) -> tuple[RSSMState, RSSMState, jax.Array]:
+        """Posterior states along a sequence.
+
+        Args: ``state`` ``[B, ...]`` before the first step; ``tokens`` ``[B, T, N]``;
+        ``prev_actions`` ``[B, T, A]`` (``a_{t-1}``, the action that led to step ``t``);
+        ``resets`` bool ``[B, T]`` (episode starts).
+        Returns ``(last state [B], states [B, T], posterior logits [B, T, stoch, classes])``.
+        """
+        keys = jax.random.split(key, tokens.shape[1])
+
+        def step(carry: RSSMState, inputs):
+            token, action, reset, k = inputs
+            carry, logits = self.obs_step(params, carry, action, token, reset, k)
+            return carry, (carry, logits)
+
+        last, (states, logits) = jax.lax.scan(
+            step, state, (*_swap((tokens, prev_actions, resets)), keys)
+        )
+        return last, _swap(states), _swap(logits)
+
+    def imagine(
+        self,
+        params: Params,
+        state: RSSMState,
+        policy: Callable[[RSSMState, jax.Array], jax.Array] | jax.Array,
+        length: int,
+        key: jax.Array,
+    ) -> tuple[RSSMState, RSSMState, jax.Array]:
+        """Prior rollout of ``length`` steps from ``state`` ``[B, ...]``.
+
+        ``policy`` is either ``policy(state, key) -> action [B, A]`` or a fixed action sequence
+        ``[B, length, A]``. Returns ``(last state, states s_1..s_H [B, H], actions
+        a_0..a_{H-1} [B, H, A])``.
+        """
+        keys = jax.random.split(key, length)
+        fixed = not callable(policy)
+
+        def step(carry: RSSMState, inputs):
+            k = inputs[-1]
+            k_act, k_step = jax.random.split(k)
+            action = inputs[0] if fixed else policy(carry, k_act)
+            carry, _ = self.img_step(params, carry, action, k_step)
+            return carry, (carry, action)
+
+        xs = (jnp.swapaxes(policy, 0, 1), keys) if fixed else (keys,)
+        last, (states, actions) = jax.lax.scan(step, state, xs)
+        return last, _swap(states), _swap(actions)
