@@ -156,7 +156,7 @@ class Dreamer:
     def init_params(self, key: jax.Array) -> dict:
         c = self.config
         m = self.modules
-        keys = dict(zip(["rssm", *m], jax.random.split(key, len(m) + 1)))
+        keys = dict(zip(["rssm", *m], jax.random.split(key, len(m) + 1), strict=True))
         obs = jnp.zeros(
             (1, *self.obs_shape), jnp.uint8 if is_image(self.obs_shape) else jnp.float32
         )

@@ -74,17 +74,32 @@ class DreamerConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
 
     def __post_init__(self) -> None:
-        positive = (
-            "deter hidden stoch classes blocks depth units bins horizon imag_length "
-            "batch_size batch_length"
-        ).split()
+        positive = [
+            "deter",
+            "hidden",
+            "stoch",
+            "classes",
+            "blocks",
+            "depth",
+            "units",
+            "bins",
+            "horizon",
+            "imag_length",
+            "batch_size",
+            "batch_length",
+        ]
         for name in positive:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"DreamerConfig.{name} must be a positive int, got {v!r}")
-        for (
-            name
-        ) in "enc_layers dec_layers rew_layers con_layers actor_layers critic_layers".split():
+        for name in [
+            "enc_layers",
+            "dec_layers",
+            "rew_layers",
+            "con_layers",
+            "actor_layers",
+            "critic_layers",
+        ]:
             if getattr(self, name) < 0:
                 raise ValueError(f"DreamerConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.deter % self.blocks:

@@ -118,7 +118,7 @@ class DenseNormAct(nn.Module):
 
 
 class MLP(nn.Module):
-    """``layers`` hidden layers of ``units`` (:class:`DenseNormAct`): ``[..., in] -> [..., units]``."""
+    """``layers`` hidden layers (:class:`DenseNormAct`): ``[..., in] -> [..., units]``."""
 
     layers: int
     units: int

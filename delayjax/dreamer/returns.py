@@ -128,8 +128,8 @@ def replay_lambda_return(
     cont = lam * (1.0 - is_last[1:].astype(rewards.dtype))
 
     def step(carry: jax.Array, inputs: tuple[jax.Array, ...]) -> tuple[jax.Array, jax.Array]:
-        r, g, l, b = inputs
-        ret = r + g * ((1.0 - l) * b + l * carry)
+        r, g, lam_t, b = inputs
+        ret = r + g * ((1.0 - lam_t) * b + lam_t * carry)
         return ret, ret
 
     init = bootstrap[-1]

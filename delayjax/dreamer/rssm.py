@@ -75,7 +75,9 @@ class RSSMNet(nn.Module):
         g = self.blocks
         stoch = stoch.reshape((*stoch.shape[:-2], -1))
         action = action / sg(jnp.maximum(1.0, jnp.abs(action)))
-        emb = jnp.concatenate([m(x) for m, x in zip(self.embed, (deter, stoch, action))], -1)
+        emb = jnp.concatenate(
+            [m(x) for m, x in zip(self.embed, (deter, stoch, action), strict=True)], -1
+        )
         grouped = deter.reshape((*deter.shape[:-1], g, -1)).astype(emb.dtype)
         emb = jnp.broadcast_to(emb[..., None, :], (*emb.shape[:-1], g, emb.shape[-1]))
         x = jnp.concatenate([grouped, emb], -1).reshape((*deter.shape[:-1], -1))
