@@ -1,18 +1,28 @@
-"""DreamerV3 (2024 recipe) loss building blocks as pure JAX functions.
+"""DreamerV3 (2024 recipe) as pure JAX functions over explicit state.
 
-Symlog and two-hot heads (:mod:`.transforms`), λ-returns and percentile return normalisation
-(:mod:`.returns`), unimix categoricals and the KL loss with free bits (:mod:`.categorical`).
+Building blocks: symlog and two-hot (:mod:`.transforms`), λ-returns and percentile return
+normalisation (:mod:`.returns`), unimix categoricals and the KL with free bits
+(:mod:`.categorical`), layers (:mod:`.nets`), the block-GRU RSSM (:mod:`.rssm`), encoders,
+decoders and heads (:mod:`.heads`), LaProp with adaptive clipping (:mod:`.optim`).
+The agent (:mod:`.agent`: init, act, loss, train), its hyperparameters and presets
+(:mod:`.config`) and the jitted collect-and-train loop (:mod:`.loop`).
 """
 
+from delayjax.dreamer.agent import ActState, Dreamer, Losses, TrainState, param_count
 from delayjax.dreamer.categorical import KLTerms, categorical_kl, kl_loss, unimix
+from delayjax.dreamer.config import PRESETS, DreamerConfig, preset
+from delayjax.dreamer.loop import Loop, LoopConfig, LoopState, block_shape
+from delayjax.dreamer.optim import OptimConfig, laprop
 from delayjax.dreamer.returns import (
     ReturnNormState,
     lambda_return,
+    replay_lambda_return,
     return_norm_apply,
     return_norm_init,
     return_norm_scale,
     return_norm_update,
 )
+from delayjax.dreamer.rssm import RSSM, RSSMState
 from delayjax.dreamer.transforms import (
     symexp,
     symlog,
@@ -22,11 +32,28 @@ from delayjax.dreamer.transforms import (
 )
 
 __all__ = [
+    "PRESETS",
+    "RSSM",
+    "ActState",
+    "Dreamer",
+    "DreamerConfig",
     "KLTerms",
+    "Loop",
+    "LoopConfig",
+    "LoopState",
+    "Losses",
+    "OptimConfig",
+    "RSSMState",
     "ReturnNormState",
+    "TrainState",
+    "block_shape",
     "categorical_kl",
     "kl_loss",
     "lambda_return",
+    "laprop",
+    "param_count",
+    "preset",
+    "replay_lambda_return",
     "return_norm_apply",
     "return_norm_init",
     "return_norm_scale",

@@ -224,7 +224,7 @@ class Dreamer:
             is_first=is_first,
             is_last=is_last,
             is_terminal=is_terminal,
-            deter=carry.latent.deter.astype(jnp.float32),
+            deter=carry.latent.deter.astype(self.config.compute_dtype),
             stoch=jnp.argmax(carry.latent.stoch, -1).astype(jnp.uint8),
         )
 
@@ -240,7 +240,7 @@ class Dreamer:
             is_first=S((), jnp.bool_),
             is_last=S((), jnp.bool_),
             is_terminal=S((), jnp.bool_),
-            deter=S((c.deter,), jnp.float32),
+            deter=S((c.deter,), jnp.dtype(c.compute_dtype)),
             stoch=S((c.stoch,), jnp.uint8),
         )
 
@@ -400,7 +400,7 @@ class Dreamer:
         metrics = dict(
             metrics,
             loss=total,
-            grad_norm=optax.global_norm(grads),
+            grad_norm=optax.tree.norm(grads),
             **{f"{k}_loss": v for k, v in losses._asdict().items()},
         )
         new = TrainState(params, slow, opt_state, retnorm, state.updates + 1)
@@ -409,7 +409,7 @@ class Dreamer:
     def write_back(self, post: RSSMState) -> dict:
         """Replay values (``deter``, ``stoch``) of posterior states ``[B, T]``."""
         return dict(
-            deter=post.deter.astype(jnp.float32),
+            deter=post.deter.astype(self.config.compute_dtype),
             stoch=jnp.argmax(post.stoch, -1).astype(jnp.uint8),
         )
 

@@ -16,6 +16,7 @@ from delayjax.envs.protocol import Env
 from delayjax.envs.render import Scene, make_scene, render_ids, render_rgb
 from delayjax.envs.rewards import tolerance
 from delayjax.envs.tasks import PAPER_TASKS, TASKS, check_task
+from delayjax.envs.vector import VectorEnv, VectorState
 
 __all__ = [
     "PAPER_TASKS",
@@ -28,6 +29,8 @@ __all__ = [
     "LinearEnv",
     "LinearState",
     "Scene",
+    "VectorEnv",
+    "VectorState",
     "check_task",
     "get_task",
     "make",

@@ -1,0 +1,229 @@
+"""The collect-and-train loop: environment steps, replay and updates in one jitted scan.
+
+A *chunk* (``Loop.chunk``) is a ``lax.scan`` over blocks; a block is ``env_steps`` steps of the
+batched environment (each: act, store the record, step) followed by ``updates`` gradient
+updates on windows sampled from the replay (each: sample, train, write the posterior latents
+back). ``updates / env_steps`` realises the train ratio::
+
+    updates per env step = train_ratio * num_envs / (batch_size * batch_length)
+
+(train ratio = replayed steps per policy step, DreamerV3's definition). Updates wait until the
+replay holds ``train_start`` steps per environment (and at least one window). The host calls
+``chunk`` repeatedly and only logs; ``seeds > 1`` trains independent agents in one program by
+``vmap`` over the whole loop state (parameters, environments, replay and keys all differ).
+
+Frames (what logs and budgets count) are policy steps times the action repeat.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from delayjax import replay as rb
+from delayjax.dreamer.agent import ActState, Dreamer, TrainState
+from delayjax.envs.protocol import truncated as _truncated
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Static settings of the loop.
+
+    Attributes:
+      num_envs: environments stepped together (policy steps per env step = ``num_envs``).
+      train_ratio: replayed steps per policy step (DreamerV3's; 512 for DMC).
+      capacity: replay steps stored per environment.
+      train_start: steps per environment in the replay before updates begin (at least one
+        window of ``batch_length + 1`` steps is always required).
+      blocks_per_chunk: blocks per jitted ``chunk`` call (see module docstring).
+      max_denominator: largest ``env_steps`` a block may take to realise the train ratio.
+    """
+
+    num_envs: int = 16
+    train_ratio: float = 512.0
+    capacity: int = 100_000
+    train_start: int = 0
+    blocks_per_chunk: int = 64
+    max_denominator: int = 64
+
+    def __post_init__(self) -> None:
+        for name in ("num_envs", "capacity", "blocks_per_chunk", "max_denominator"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"LoopConfig.{name} must be a positive int, got {v!r}")
+        if not self.train_ratio > 0:
+            raise ValueError(f"LoopConfig.train_ratio must be > 0, got {self.train_ratio}")
+        if self.train_start < 0:
+            raise ValueError(f"LoopConfig.train_start must be >= 0, got {self.train_start}")
+
+
+def block_shape(config: LoopConfig, batch_size: int, batch_length: int) -> tuple[int, int]:
+    """``(env_steps, updates)`` per block, the train ratio as a small fraction.
+
+    Raises ``ValueError`` if the ratio cannot be met within ``max_denominator`` env steps to 1%.
+    """
+    want = config.train_ratio * config.num_envs / (batch_size * batch_length)
+    frac = Fraction(want).limit_denominator(config.max_denominator)
+    if frac == 0 or abs(float(frac) - want) > 0.01 * want:
+        raise ValueError(
+            f"train_ratio {config.train_ratio} with {config.num_envs} envs and batch "
+            f"{batch_size}x{batch_length} needs {want:.4g} updates per env step, which no block "
+            f"of <= {config.max_denominator} env steps realises; change train_ratio or num_envs"
+        )
+    return frac.denominator, frac.numerator
+
+
+@struct.dataclass
+class LoopState:
+    """Everything the loop carries (one agent; ``seeds > 1`` adds a leading seed axis).
+
+    ``episode_return``/``episode_length`` ``[N]`` run over the current episodes;
+    ``env_steps`` counts batched env steps (policy steps = ``env_steps * num_envs``).
+    """
+
+    train: TrainState
+    env: Any
+    act: ActState
+    replay: rb.ReplayState
+    key: jax.Array
+    env_steps: jax.Array
+    episode_return: jax.Array
+    episode_length: jax.Array
+
+
+class Loop:
+    """Builds ``init(key)`` and ``chunk(state) -> (state, metrics)`` for an agent and a batched,
+    auto-resetting env (``envs.make`` or ``envs.VectorEnv``; its ``num_envs`` must match).
+
+    ``metrics`` are means over the chunk of the training metrics (NaN-free zeros before
+    training starts, with ``updates_done = 0``), plus ``episodes`` (finished in the chunk),
+    ``return_sum`` and ``length_sum`` over them. With ``seeds > 1``, ``init`` takes one key
+    and every leaf of the state and metrics has a leading ``[seeds]`` axis.
+    """
+
+    def __init__(self, agent: Dreamer, env: Any, config: LoopConfig, seeds: int = 1) -> None:
+        if getattr(env, "num_envs", config.num_envs) != config.num_envs:
+            raise ValueError(
+                f"env has {env.num_envs} envs but LoopConfig.num_envs is {config.num_envs}"
+            )
+        if env.action_size != agent.action_size:
+            raise ValueError(
+                f"env has {env.action_size} actions but the agent was built for {agent.action_size}"
+            )
+        if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+            raise ValueError(f"seeds must be a positive int, got {seeds!r}")
+        c = agent.config
+        self.agent, self.env, self.config, self.seeds = agent, env, config, seeds
+        self.replay_config = rb.ReplayConfig(
+            config.capacity, config.num_envs, c.batch_length + c.replay_context
+        )
+        self.env_steps, self.updates = block_shape(config, c.batch_size, c.batch_length)
+        single_init, single_chunk = self._init_one, self._chunk_one
+        if seeds > 1:
+            self.init = jax.jit(lambda key: jax.vmap(single_init)(jax.random.split(key, seeds)))
+            self.chunk = jax.jit(jax.vmap(single_chunk), donate_argnums=0)
+        else:
+            self.init = jax.jit(single_init)
+            self.chunk = jax.jit(single_chunk, donate_argnums=0)
+
+    # -- sizes ------------------------------------------------------------------------------
+
+    @property
+    def policy_steps_per_chunk(self) -> int:
+        return self.config.blocks_per_chunk * self.env_steps * self.config.num_envs
+
+    @property
+    def updates_per_chunk(self) -> int:
+        return self.config.blocks_per_chunk * self.updates
+
+    def replay_bytes(self) -> int:
+        """Replay memory of one agent (times ``seeds`` in total)."""
+        return rb.memory_bytes(self.replay_config, self.agent.example_record())
+
+    def describe_replay(self) -> str:
+        return rb.describe(self.replay_config, self.agent.example_record())
+
+    # -- one agent --------------------------------------------------------------------------
+
+    def _init_one(self, key: jax.Array) -> LoopState:
+        k_agent, k_env, k_loop = jax.random.split(key, 3)
+        n = self.config.num_envs
+        return LoopState(
+            train=self.agent.init(k_agent),
+            env=self.env.reset(k_env),
+            act=self.agent.act_initial(n),
+            replay=rb.init(self.replay_config, self.agent.example_record()),
+            key=k_loop,
+            env_steps=jnp.zeros((), jnp.int32),
+            episode_return=jnp.zeros((n,), jnp.float32),
+            episode_length=jnp.zeros((n,), jnp.int32),
+        )
+
+    def _env_step(self, state: LoopState, key: jax.Array):
+        agent, env_state = self.agent, state.env
+        first, last = env_state.first, env_state.done
+        terminal = last & ~_truncated(env_state)
+        action, act = agent.act(state.train.params, state.act, env_state.obs, first, key)
+        record = agent.record(act, env_state.obs, action, env_state.reward, first, last, terminal)
+        replay = rb.add(state.replay, record)
+        next_env = self.env.step(env_state, jnp.clip(action, -1.0, 1.0))
+        ret = jnp.where(first, 0.0, state.episode_return + env_state.reward)
+        length = jnp.where(first, 0, state.episode_length + 1)
+        stats = dict(
+            episodes=last.sum(),
+            return_sum=jnp.where(last, ret, 0.0).sum(),
+            length_sum=jnp.where(last, length, 0).sum(),
+        )
+        state = state.replace(
+            env=next_env,
+            act=act,
+            replay=replay,
+            env_steps=state.env_steps + 1,
+            episode_return=ret,
+            episode_length=length,
+        )
+        return state, stats
+
+    def _update(self, state: LoopState, key: jax.Array):
+        agent, cfg = self.agent, self.replay_config
+        k_sample, k_train = jax.random.split(key)
+        ready = rb.can_sample(state.replay, cfg) & (state.replay.filled >= self.config.train_start)
+
+        def train(s: LoopState):
+            batch, (env, start) = rb.sample(s.replay, k_sample, agent.config.batch_size, cfg)
+            new_train, post, metrics = agent.train(s.train, batch, k_train)
+            replay = rb.update(s.replay, (env, start + 1), agent.write_back(post))
+            return s.replace(train=new_train, replay=replay), metrics
+
+        def skip(s: LoopState):
+            shapes = jax.eval_shape(train, s)[1]
+            return s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        state, metrics = jax.lax.cond(ready, train, skip, state)
+        return state, dict(metrics, updates_done=ready.astype(jnp.float32))
+
+    def _block(self, state: LoopState, _):
+        key, k_env, k_upd = jax.random.split(state.key, 3)
+        state = state.replace(key=key)
+        state, stats = jax.lax.scan(self._env_step, state, jax.random.split(k_env, self.env_steps))
+        state, metrics = jax.lax.scan(self._update, state, jax.random.split(k_upd, self.updates))
+        return state, (jax.tree.map(jnp.sum, stats), metrics)
+
+    def _chunk_one(self, state: LoopState) -> tuple[LoopState, dict]:
+        state, (stats, metrics) = jax.lax.scan(
+            self._block, state, None, length=self.config.blocks_per_chunk
+        )
+        done = metrics.pop("updates_done")
+        count = done.sum()
+        means = jax.tree.map(lambda x: (x * done).sum() / jnp.maximum(count, 1.0), metrics)
+        return state, dict(means, updates_done=count, **jax.tree.map(jnp.sum, stats))
+
+
+def policy_steps(state: LoopState, num_envs: int) -> jax.Array:
+    """Policy steps taken so far (per seed)."""
+    return state.env_steps * num_envs

@@ -1,0 +1,83 @@
+"""``VectorEnv``: ``num_envs`` copies of a single-instance protocol environment, auto-resetting.
+
+It gives any ``Env`` (``LinearEnv``, ``DelayedEnv`` over ``DMCEnv``, ...) the batched interface
+the training loop uses, the same as ``envs.make``'s ``BatchedDMCEnv``: ``reset(key)`` and
+``step(state, action [num_envs, A])``; the state exposes ``obs``, ``reward``, ``done``,
+``truncated`` and ``first`` with a leading ``num_envs`` axis. An environment whose episode ended
+(``done``) is reset by the next ``step`` (its action is ignored), so the final observation of
+every episode is seen once, as DreamerV3's driver expects.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from delayjax.envs.protocol import Env, truncated
+
+
+@struct.dataclass
+class VectorState:
+    """``inner``: the environments' states (leaves ``[N, ...]``); ``first`` bool ``[N]``;
+    ``key``: the key the next resets are drawn from."""
+
+    inner: Any
+    first: jax.Array
+    key: jax.Array
+
+    @property
+    def obs(self) -> Any:
+        return self.inner.obs
+
+    @property
+    def reward(self) -> jax.Array:
+        return self.inner.reward
+
+    @property
+    def done(self) -> jax.Array:
+        return self.inner.done
+
+    @property
+    def truncated(self) -> jax.Array:
+        return jax.vmap(truncated)(self.inner)
+
+
+class VectorEnv:
+    """See the module docstring. ``reset`` and ``step`` are pure and jittable."""
+
+    def __init__(self, env: Env, num_envs: int) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        self.env = env
+        self.num_envs = num_envs
+
+    @property
+    def action_size(self) -> int:
+        return self.env.action_size
+
+    def reset(self, key: jax.Array) -> VectorState:
+        k_env, k_next = jax.random.split(key)
+        inner = jax.vmap(self.env.reset)(jax.random.split(k_env, self.num_envs))
+        return VectorState(inner, jnp.ones((self.num_envs,), bool), k_next)
+
+    def step(self, state: VectorState, action: jax.Array) -> VectorState:
+        action = jnp.asarray(action)
+        if action.shape != (self.num_envs, self.action_size):
+            raise ValueError(
+                f"action must have shape ({self.num_envs}, {self.action_size}) "
+                f"[num_envs, action_size], got {action.shape}"
+            )
+        k_reset, k_next = jax.random.split(state.key)
+        stepped = jax.vmap(self.env.step)(state.inner, action)
+        fresh = jax.vmap(self.env.reset)(jax.random.split(k_reset, self.num_envs))
+        done = state.inner.done
+
+        def pick(new: jax.Array, old: jax.Array) -> jax.Array:
+            d = done.reshape(done.shape + (1,) * (new.ndim - 1))
+            return jnp.where(d, new, old)
+
+        inner = jax.tree.map(pick, fresh, stepped)
+        return VectorState(inner, done, k_next)
