@@ -3,7 +3,8 @@
 # GPU machine where delayjax's dependencies import (MuJoCo included). Each finished benchmark is
 # appended at once to $OUT/<part>.jsonl (DELAYJAX_BENCH_JSONL, see benchmarks/conftest.py), so a
 # part cut short by its time cap keeps what it measured.
-#   benchmarks/run_device.sh [all|expected|env|render]      (OUT defaults to ./bench-out)
+#   benchmarks/run_device.sh [all|expected|env|render|train]      (OUT defaults to ./bench-out)
+# (all = expected, env, render; train, the DreamerV3 speed benchmark, runs only when named)
 # Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
 # python benchmarks/report_env.py $OUT/env.jsonl; render rates are in render.jsonl's extra_info.
 set -u
@@ -17,17 +18,14 @@ python3 -c "import jax; print(jax.__version__, jax.devices())" >>"$out/gpu.txt" 
 git rev-parse HEAD >>"$out/gpu.txt" 2>/dev/null
 cat "$out/gpu.txt"
 
-if [[ $part == all || $part == expected ]]; then
-  DELAYJAX_BENCH_JSONL="$out/expected.jsonl" timeout 200 "${bench[@]}" \
-    benchmarks/test_expected_latent.py 2>&1 | tail -2
-fi
+# Compiling MJX steps dominates a cold env run (about a minute a case): compile every env case in
+# parallel processes into JAX's persistent cache first (in the background, while the expected
+# latent benchmark times on the GPU), then time them one at a time.
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/delayjax-jax-cache}
+export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
+tasks=${DELAYJAX_BENCH_TASKS:-finger_spin,walker_walk}
+sizes=${DELAYJAX_BENCH_SIZES:-4096 1024 64 1}
 if [[ $part == all || $part == env ]]; then
-  # Compiling MJX steps dominates a cold run (about a minute a case): compile every case in
-  # parallel processes into JAX's persistent cache first, then time them one at a time.
-  export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/delayjax-jax-cache}
-  export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
-  tasks=${DELAYJAX_BENCH_TASKS:-finger_spin,walker_walk}
-  sizes=${DELAYJAX_BENCH_SIZES:-4096 1024 64 1}
   for n in $sizes; do
     for t in ${tasks//,/ }; do
       DELAYJAX_BENCH_COMPILE_ONLY=1 DELAYJAX_BENCH_NUM_ENVS=$n DELAYJAX_BENCH_TASKS=$t \
@@ -35,11 +33,17 @@ if [[ $part == all || $part == env ]]; then
         benchmarks/test_env_throughput.py -k "mjx" >"$out/compile_${t}_$n.log" 2>&1 &
     done
   done
+fi
+if [[ $part == all || $part == expected ]]; then
+  DELAYJAX_BENCH_JSONL="$out/expected.jsonl" XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 200 \
+    "${bench[@]}" benchmarks/test_expected_latent.py 2>&1 | tail -2
+fi
+if [[ $part == all || $part == env ]]; then
   wait
   export DELAYJAX_BENCH_JSONL="$out/env.jsonl"
   timeout 60 "${bench[@]}" benchmarks/test_env_throughput.py -k dm_control 2>&1 | tail -2
   for n in $sizes; do  # largest first: the numbers the goal is about
-    DELAYJAX_BENCH_NUM_ENVS=$n timeout 150 "${bench[@]}" benchmarks/test_env_throughput.py \
+    DELAYJAX_BENCH_NUM_ENVS=$n timeout 90 "${bench[@]}" benchmarks/test_env_throughput.py \
       -k "mjx_throughput or delayed" 2>&1 | tail -2
   done
   unset DELAYJAX_BENCH_JSONL
@@ -47,4 +51,8 @@ fi
 if [[ $part == all || $part == render ]]; then
   DELAYJAX_BENCH_JSONL="$out/render.jsonl" DELAYJAX_BENCH_RENDER_BATCH=1024 timeout 200 \
     "${bench[@]}" benchmarks/test_render_throughput.py 2>&1 | tail -2
+fi
+if [[ $part == train ]]; then
+  DELAYJAX_BENCH_JSONL="$out/train.jsonl" timeout 560 "${bench[@]}" benchmarks/test_train_step.py \
+    2>&1 | tail -3
 fi
