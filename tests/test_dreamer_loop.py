@@ -103,7 +103,7 @@ def test_chunk_metrics_are_finite_and_count_updates(two_chunks):
 
 def test_replay_latents_are_written_back(two_chunks):
     """Training overwrites stored latents with its posteriors (DreamerV3's replay context)."""
-    loop, (s1, _, s2, _) = two_chunks
+    loop, (s1, _, _s2, _) = two_chunks
     k = int(s1.replay.write)
     again = loop.init(jax.random.key(3))
     # Re-run the first chunk with training disabled: the acting latents alone.

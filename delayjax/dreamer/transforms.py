@@ -71,9 +71,14 @@ def twohot_decode(probs: jax.Array, bins: jax.Array) -> jax.Array:
     sum), so uniform probabilities on a symmetric grid decode to exactly 0. No ``symexp`` is
     applied here: the bins are already in raw space.
     """
-    terms = probs * bins
     num_bins = bins.shape[0]
     half = num_bins // 2
-    paired = terms[..., :half][..., ::-1] + terms[..., num_bins - half :]
-    middle = terms[..., half:-half].sum(-1) if num_bins % 2 == 1 else 0.0
+    lo_b, hi_b = bins[:half][::-1], bins[num_bins - half :]
+    lo_p, hi_p = probs[..., :half][..., ::-1], probs[..., num_bins - half :]
+    # p_lo b_lo + p_hi b_hi written as (p_hi - p_lo) m + (p_hi + p_lo) o with m, o the pair's
+    # half-difference and mid-point (o == 0 on a symmetric grid): equal probabilities then
+    # give exactly 0 also when XLA fuses multiply-adds (a plain paired sum does not, under jit).
+    mid, off = (hi_b - lo_b) / 2, (hi_b + lo_b) / 2
+    paired = (hi_p - lo_p) * mid + (hi_p + lo_p) * off
+    middle = (probs[..., half:-half] * bins[half:-half]).sum(-1) if num_bins % 2 == 1 else 0.0
     return middle + paired.sum(-1)
