@@ -1,17 +1,29 @@
-"""``python -m experiments.train --task finger_spin``: train an agent on a randomly delayed task.
+"""``python -m experiments.train --task finger_spin``: train DreamerV3 on a DeepMind Control task.
 
-Today this validates the task and the delay configuration, builds the MJX environment and states
-what is built; the world model and the training loop arrive with later issues (see the README).
+Builds the MJX environment (batched, auto-resetting, pixels rendered on the device), the agent
+and the jitted collect-and-train loop (``delayjax.dreamer.Loop``), then runs it chunk by chunk;
+the host only prints a summary line per chunk. Today the agent is the undelayed DreamerV3
+(``--method oracle``): the delay flags are parsed and reported, and the delay-aware methods of
+the paper arrive with the issue "Delay-aware DreamerV3" (see the README).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+import time
+
+import jax
+import numpy as np
 
 from delayjax import __version__, delays, envs
 from delayjax.delays import DelayConfig
+from delayjax.dreamer import PRESETS, Dreamer, Loop, LoopConfig, block_shape, param_count, preset
 from delayjax.envs import TASKS
+
+METHODS = ("oracle",)
+PLANNED_METHODS = ("dreamer", "extended", "latent", "expected")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,24 +60,116 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--action-repeat", type=int, default=2, help="control steps per agent step."
     )
+    parser.add_argument(
+        "--method",
+        default="oracle",
+        help=f"agent: {', '.join(METHODS)} (DreamerV3 without delays); "
+        f"{', '.join(PLANNED_METHODS)} are not built yet.",
+    )
+    parser.add_argument(
+        "--preset",
+        default=None,
+        choices=sorted(PRESETS),
+        help="model size: size12m (default for pixels), size1m (default for proprio), debug "
+        "(tiny, for a CPU).",
+    )
+    parser.add_argument(
+        "--frames",
+        type=int,
+        default=1_000_000,
+        help="environment frames to train for (policy steps x action repeat).",
+    )
+    parser.add_argument("--num-envs", type=int, default=16, help="environments stepped together.")
+    parser.add_argument(
+        "--train-ratio", type=float, default=512.0, help="replayed steps per policy step."
+    )
+    parser.add_argument(
+        "--seeds", type=int, default=1, help="independent agents trained in one program (vmap)."
+    )
+    parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the whole run.")
+    parser.add_argument(
+        "--precision",
+        default=None,
+        choices=("float32", "bfloat16"),
+        help="compute dtype (parameters stay float32; default: the preset's).",
+    )
+    parser.add_argument(
+        "--report-every",
+        type=int,
+        default=None,
+        help="frames per printed summary line (one jitted chunk; default: frames/100).",
+    )
+    parser.add_argument(
+        "--dry-run", action="store_true", help="build and describe everything, then exit."
+    )
     return parser
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if args.method in PLANNED_METHODS:
+        raise ValueError(
+            f"method {args.method!r} is not built yet (it arrives with the delay-aware agent); "
+            f"available: {', '.join(METHODS)}"
+        )
+    if args.method not in METHODS:
+        raise ValueError(
+            f"unknown method {args.method!r}; choose one of {', '.join(METHODS + PLANNED_METHODS)}"
+        )
+    for name in ("frames", "num_envs", "seeds"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.report_every is not None and args.report_every < 1:
+        raise ValueError(f"--report-every must be >= 1, got {args.report_every}")
+
+
+def build(args: argparse.Namespace) -> tuple[Loop, dict]:
+    """The loop for the parsed arguments and a dict describing the run."""
+    env = envs.make(
+        args.task,
+        obs=args.obs,
+        num_envs=args.num_envs,
+        action_repeat=args.action_repeat,
+        physics=args.physics,
+    )
+    name = args.preset or ("size12m" if args.obs == "pixels" else "size1m")
+    overrides = {} if args.precision is None else {"compute_dtype": args.precision}
+    agent = Dreamer(preset(name, **overrides), env.observation_shape, env.action_size)
+    c = agent.config
+    frames_per_env_step = args.num_envs * args.action_repeat
+    report = args.report_every or max(1, args.frames // 100)
+    # A chunk is whole blocks; blocks are whole env steps (see delayjax.dreamer.loop).
+    probe = LoopConfig(num_envs=args.num_envs, train_ratio=args.train_ratio)
+    env_steps, _ = block_shape(probe, c.batch_size, c.batch_length)
+    blocks = max(1, round(report / (frames_per_env_step * env_steps)))
+    total_env_steps = math.ceil(args.frames / frames_per_env_step)
+    chunks = max(1, math.ceil(total_env_steps / (blocks * env_steps)))
+    capacity = max(chunks * blocks * env_steps, c.batch_length + c.replay_context)
+    config = LoopConfig(
+        num_envs=args.num_envs,
+        train_ratio=args.train_ratio,
+        capacity=capacity,
+        blocks_per_chunk=blocks,
+    )
+    loop = Loop(agent, env, config, seeds=args.seeds)
+    info = dict(preset=name, env=env, chunks=chunks)
+    return loop, info
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        _check_args(args)
         config = DelayConfig(
             obs_delay=delays.parse(args.obs_delay),
             action_delay=delays.parse(args.action_delay),
             obs_mode=args.delay_mode,
             action_mode=args.delay_mode,
         )
-        env = envs.DMCEnv(
-            args.task, obs=args.obs, action_repeat=args.action_repeat, physics=args.physics
-        )
+        loop, info = build(args)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    env, agent = info["env"], loop.agent
     exact = delays.executed_age_marginal(delays.parse(args.action_delay), "exact")
     print(
         f"delayjax {__version__}: task {args.task}, observation delay 0..{config.dmax_obs}, "
@@ -74,14 +178,54 @@ def main(argv: list[str] | None = None) -> int:
     print("executed-action age law (exact model): " + " ".join(f"{p:.3f}" for p in exact.tolist()))
     print(
         f"environment: MJX {args.task}, {env.physics} physics, obs {args.obs} "
-        f"{env.observation_shape}, {env.action_size} actions, repeat {env.action_repeat}, "
-        f"{env.agent_steps_per_episode} agent steps per episode."
+        f"{env.observation_shape}, {env.action_size} actions, repeat {args.action_repeat}, "
+        f"{env.env.agent_steps_per_episode} agent steps per episode, {args.num_envs} envs."
     )
+    params = jax.eval_shape(agent.init_params, jax.random.key(0))
+    c = agent.config
     print(
-        "Built: the delay core, delayjax.expected_latent and the MJX DMC tasks with on-device "
-        "pixels. Not built yet: DreamerV3 and its training loop (issues 5-7). Nothing to train; "
-        "exiting cleanly."
+        f"agent: DreamerV3 ({args.method}: no delays applied yet), preset {info['preset']}, "
+        f"{param_count(params):,} parameters, {c.compute_dtype} compute, batch "
+        f"{c.batch_size}x{c.batch_length}, train ratio {args.train_ratio:g} "
+        f"({loop.updates} updates per {loop.env_steps} env steps), seeds {args.seeds}."
     )
+    print(f"{loop.describe_replay()} per seed.")
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}).")
+    frames_per_chunk = loop.policy_steps_per_chunk * args.action_repeat
+    print(
+        f"plan: {info['chunks']} chunks of {frames_per_chunk:,} frames and "
+        f"{loop.updates_per_chunk} updates each."
+    )
+    if args.dry_run:
+        return 0
+    return _run(loop, args, info["chunks"], frames_per_chunk)
+
+
+def _run(loop: Loop, args: argparse.Namespace, chunks: int, frames_per_chunk: int) -> int:
+    start = time.perf_counter()
+    state = loop.init(jax.random.key(args.seed))
+    for i in range(chunks):
+        t0 = time.perf_counter()
+        state, m = loop.chunk(state)
+        m = jax.device_get(m)
+        dt = time.perf_counter() - t0
+        episodes = np.asarray(m["episodes"], np.float64)
+        ret = np.asarray(m["return_sum"], np.float64) / np.maximum(episodes, 1)
+        ret_text = f"{ret.mean():8.1f}" if episodes.min() > 0 else "       -"
+        loss = np.asarray(m["loss"]).mean()
+        if not np.isfinite(loss):
+            print(f"error: the loss is {loss} at chunk {i + 1}; stopping.", file=sys.stderr)
+            return 1
+        print(
+            f"frames {(i + 1) * frames_per_chunk:>9,}  return {ret_text}  "
+            f"updates {int(np.asarray(m['updates_done']).mean()):>5}  "
+            f"fps {frames_per_chunk * args.seeds / dt:8.1f}  "
+            f"loss {loss:9.3f}  dyn {np.asarray(m['dyn_loss']).mean():6.3f}  "
+            f"rec {np.asarray(m['rec_loss']).mean():8.3f}  "
+            f"elapsed {time.perf_counter() - start:7.1f}s",
+            flush=True,
+        )
+    print(f"done: {chunks * frames_per_chunk:,} frames in {time.perf_counter() - start:.1f}s.")
     return 0
 
 

@@ -197,3 +197,27 @@ def test_learning_on_the_linear_system():
     random_returns = jax.vmap(episode)(jax.random.split(jax.random.key(1), 256))
     baseline = float(jnp.mean(random_returns))
     assert returns[-1] > baseline + 100, (returns, baseline)
+
+
+def test_host_driven_chunk_equals_fused():
+    """On a CPU the default drives blocks from the host; it computes the fused scan's result."""
+    results = []
+    for fused in (True, False):
+        agent = Dreamer(preset("debug", batch_size=2, batch_length=8), OBS, ENV.action_size)
+        config = LoopConfig(num_envs=NUM_ENVS, train_ratio=16.0, capacity=64, blocks_per_chunk=12)
+        loop = Loop(agent, VectorEnv(ENV, NUM_ENVS), config, fused=fused)
+        assert loop.fused is fused
+        results.append(jax.device_get(loop.chunk(loop.init(jax.random.key(2)))))
+    (fused_state, fused_m), (host_state, host_m) = results
+    np.testing.assert_array_equal(
+        fused_state.replay.data["obs"][:, :9], host_state.replay.data["obs"][:, :9]
+    )
+    for a, b in zip(
+        jax.tree.leaves(fused_state.train.params),
+        jax.tree.leaves(host_state.train.params),
+        strict=True,
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
+    assert fused_m.keys() == host_m.keys()
+    for name in fused_m:
+        np.testing.assert_allclose(fused_m[name], host_m[name], rtol=1e-3, atol=1e-5, err_msg=name)

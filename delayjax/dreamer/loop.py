@@ -103,10 +103,23 @@ class Loop:
     ``metrics`` are means over the chunk of the training metrics (NaN-free zeros before
     training starts, with ``updates_done = 0``), plus ``episodes`` (finished in the chunk),
     ``return_sum`` and ``length_sum`` over them. With ``seeds > 1``, ``init`` takes one key
-    and every leaf of the state and metrics has a leading ``[seeds]`` axis.
+    and every leaf of the state and metrics has a leading ``[seeds]`` axis. ``chunk`` donates
+    its input state.
+
+    ``fused``: one jitted program per chunk (the default on accelerators). On XLA's CPU backend
+    convolution gradients inside a loop run about 9x slower than outside one (README,
+    Decisions), so there (``fused=None`` on a CPU) the chunk's blocks are driven from the host:
+    one jitted call for the env steps of a block and one per update, same keys, same result.
     """
 
-    def __init__(self, agent: Dreamer, env: Any, config: LoopConfig, seeds: int = 1) -> None:
+    def __init__(
+        self,
+        agent: Dreamer,
+        env: Any,
+        config: LoopConfig,
+        seeds: int = 1,
+        fused: bool | None = None,
+    ) -> None:
         if getattr(env, "num_envs", config.num_envs) != config.num_envs:
             raise ValueError(
                 f"env has {env.num_envs} envs but LoopConfig.num_envs is {config.num_envs}"
@@ -123,13 +136,22 @@ class Loop:
             config.capacity, config.num_envs, c.batch_length + c.replay_context
         )
         self.env_steps, self.updates = block_shape(config, c.batch_size, c.batch_length)
-        single_init, single_chunk = self._init_one, self._chunk_one
+        self.fused = jax.default_backend() != "cpu" if fused is None else bool(fused)
+
+        def batched(fun):
+            return jax.vmap(fun) if seeds > 1 else fun
+
         if seeds > 1:
-            self.init = jax.jit(lambda key: jax.vmap(single_init)(jax.random.split(key, seeds)))
-            self.chunk = jax.jit(jax.vmap(single_chunk), donate_argnums=0)
+            self.init = jax.jit(lambda key: jax.vmap(self._init_one)(jax.random.split(key, seeds)))
         else:
-            self.init = jax.jit(single_init)
-            self.chunk = jax.jit(single_chunk, donate_argnums=0)
+            self.init = jax.jit(self._init_one)
+        if self.fused:
+            self.chunk = jax.jit(batched(self._chunk_one), donate_argnums=0)
+        else:
+            self._env_block = jax.jit(batched(self._env_block_one), donate_argnums=0)
+            self._one_update = jax.jit(batched(self._update), donate_argnums=0)
+            self._reduce = jax.jit(batched(_reduce))
+            self.chunk = self._chunk_host
 
     # -- sizes ------------------------------------------------------------------------------
 
@@ -207,21 +229,48 @@ class Loop:
         state, metrics = jax.lax.cond(ready, train, skip, state)
         return state, dict(metrics, updates_done=ready.astype(jnp.float32))
 
-    def _block(self, state: LoopState, _):
+    def _env_block_one(self, state: LoopState):
+        """A block's env steps; returns ``(state, summed stats, the block's update keys)``."""
         key, k_env, k_upd = jax.random.split(state.key, 3)
         state = state.replace(key=key)
         state, stats = jax.lax.scan(self._env_step, state, jax.random.split(k_env, self.env_steps))
-        state, metrics = jax.lax.scan(self._update, state, jax.random.split(k_upd, self.updates))
-        return state, (jax.tree.map(jnp.sum, stats), metrics)
+        return state, jax.tree.map(jnp.sum, stats), jax.random.split(k_upd, self.updates)
+
+    def _block(self, state: LoopState, _):
+        state, stats, keys = self._env_block_one(state)
+        state, metrics = jax.lax.scan(self._update, state, keys)
+        return state, (stats, metrics)
 
     def _chunk_one(self, state: LoopState) -> tuple[LoopState, dict]:
         state, (stats, metrics) = jax.lax.scan(
             self._block, state, None, length=self.config.blocks_per_chunk
         )
-        done = metrics.pop("updates_done")
-        count = done.sum()
-        means = jax.tree.map(lambda x: (x * done).sum() / jnp.maximum(count, 1.0), metrics)
-        return state, dict(means, updates_done=count, **jax.tree.map(jnp.sum, stats))
+        return state, _reduce(stats, metrics)
+
+    def _chunk_host(self, state: LoopState) -> tuple[LoopState, dict]:
+        axis = 1 if self.seeds > 1 else 0  # stack behind the seed axis
+        stats, metrics = [], []
+        for _ in range(self.config.blocks_per_chunk):
+            state, block_stats, keys = self._env_block(state)
+            stats.append(block_stats)
+            for u in range(self.updates):
+                state, m = self._one_update(state, keys[:, u] if axis else keys[u])
+                metrics.append(m)
+        stack = lambda xs: jax.tree.map(lambda *x: jnp.stack(x, axis), *xs)  # noqa: E731
+        return state, self._reduce(stack(stats), stack(metrics))
+
+
+def _reduce(stats: dict, metrics: dict) -> dict:
+    """Chunk metrics from per-block ``stats`` and per-update ``metrics`` (leading axes)."""
+    metrics = dict(metrics)
+    done = metrics.pop("updates_done")
+    count = done.sum()
+
+    def mean(x: jax.Array) -> jax.Array:
+        w = done.reshape(done.shape + (1,) * (x.ndim - done.ndim))
+        return (x * w).sum(tuple(range(done.ndim))) / jnp.maximum(count, 1.0)
+
+    return dict(jax.tree.map(mean, metrics), updates_done=count, **jax.tree.map(jnp.sum, stats))
 
 
 def policy_steps(state: LoopState, num_envs: int) -> jax.Array:
