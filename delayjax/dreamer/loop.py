@@ -23,6 +23,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from delayjax import replay as rb
@@ -149,7 +150,9 @@ class Loop:
             self.chunk = jax.jit(batched(self._chunk_one), donate_argnums=0)
         else:
             self._env_block = jax.jit(batched(self._env_block_one), donate_argnums=0)
-            self._one_update = jax.jit(batched(self._update), donate_argnums=0)
+            # No lax.cond here: XLA:CPU runs a conditional's branch as slowly as a loop body.
+            self._train_now = jax.jit(batched(self._train_step), donate_argnums=0)
+            self._is_ready = jax.jit(batched(self._ready))
             self._reduce = jax.jit(batched(_reduce))
             self.chunk = self._chunk_host
 
@@ -211,22 +214,28 @@ class Loop:
         )
         return state, stats
 
-    def _update(self, state: LoopState, key: jax.Array):
+    def _ready(self, state: LoopState) -> jax.Array:
+        """Bool ``[]``: the replay holds a window and ``train_start`` steps per env."""
+        filled = state.replay.filled
+        return rb.can_sample(state.replay, self.replay_config) & (filled >= self.config.train_start)
+
+    def _train_step(self, state: LoopState, key: jax.Array):
+        """Sample, train, write the posteriors back (unconditionally)."""
         agent, cfg = self.agent, self.replay_config
         k_sample, k_train = jax.random.split(key)
-        ready = rb.can_sample(state.replay, cfg) & (state.replay.filled >= self.config.train_start)
+        batch, (env, start) = rb.sample(state.replay, k_sample, agent.config.batch_size, cfg)
+        new_train, post, metrics = agent.train(state.train, batch, k_train)
+        replay = rb.update(state.replay, (env, start + 1), agent.write_back(post))
+        return state.replace(train=new_train, replay=replay), metrics
 
-        def train(s: LoopState):
-            batch, (env, start) = rb.sample(s.replay, k_sample, agent.config.batch_size, cfg)
-            new_train, post, metrics = agent.train(s.train, batch, k_train)
-            replay = rb.update(s.replay, (env, start + 1), agent.write_back(post))
-            return s.replace(train=new_train, replay=replay), metrics
+    def _update(self, state: LoopState, key: jax.Array):
+        """``_train_step`` once the replay is ready, else a no-op with zero metrics."""
+        ready = self._ready(state)
 
         def skip(s: LoopState):
-            shapes = jax.eval_shape(train, s)[1]
-            return s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+            return s, _zeros(jax.eval_shape(self._train_step, s, key)[1])
 
-        state, metrics = jax.lax.cond(ready, train, skip, state)
+        state, metrics = jax.lax.cond(ready, lambda s: self._train_step(s, key), skip, state)
         return state, dict(metrics, updates_done=ready.astype(jnp.float32))
 
     def _env_block_one(self, state: LoopState):
@@ -250,14 +259,28 @@ class Loop:
     def _chunk_host(self, state: LoopState) -> tuple[LoopState, dict]:
         axis = 1 if self.seeds > 1 else 0  # stack behind the seed axis
         stats, metrics = [], []
+        zeros = None
         for _ in range(self.config.blocks_per_chunk):
             state, block_stats, keys = self._env_block(state)
             stats.append(block_stats)
+            ready = bool(np.all(jax.device_get(self._is_ready(state))))  # seeds step in lockstep
             for u in range(self.updates):
-                state, m = self._one_update(state, keys[:, u] if axis else keys[u])
+                key = keys[:, u] if axis else keys[u]
+                if ready:
+                    state, m = self._train_now(state, key)
+                    m = dict(m, updates_done=jnp.ones_like(m["loss"]))
+                else:
+                    if zeros is None:
+                        shapes = jax.eval_shape(self._train_now, state, key)[1]
+                        zeros = dict(_zeros(shapes), updates_done=jnp.zeros_like(shapes["loss"]))
+                    m = zeros
                 metrics.append(m)
         stack = lambda xs: jax.tree.map(lambda *x: jnp.stack(x, axis), *xs)  # noqa: E731
         return state, self._reduce(stack(stats), stack(metrics))
+
+
+def _zeros(shapes):
+    return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
 
 def _reduce(stats: dict, metrics: dict) -> dict:
