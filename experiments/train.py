@@ -76,12 +76,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--frames",
         type=int,
-        default=1_000_000,
-        help="environment frames to train for (policy steps x action repeat).",
+        default=None,
+        help="environment frames to train for (policy steps x action repeat); default 1M, "
+        "4000 with --preset debug.",
     )
-    parser.add_argument("--num-envs", type=int, default=16, help="environments stepped together.")
     parser.add_argument(
-        "--train-ratio", type=float, default=512.0, help="replayed steps per policy step."
+        "--num-envs",
+        type=int,
+        default=None,
+        help="environments stepped together; default 16, 4 with --preset debug.",
+    )
+    parser.add_argument(
+        "--train-ratio",
+        type=float,
+        default=None,
+        help="replayed steps per policy step; default 512 (DreamerV3's for DMC), 32 with "
+        "--preset debug.",
     )
     parser.add_argument(
         "--seeds", type=int, default=1, help="independent agents trained in one program (vmap)."
@@ -97,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--report-every",
         type=int,
         default=None,
-        help="frames per printed summary line (one jitted chunk; default: frames/100).",
+        help="frames per printed summary line (one jitted chunk; default frames/100, >= 500).",
     )
     parser.add_argument(
         "--dry-run", action="store_true", help="build and describe everything, then exit."
@@ -105,7 +115,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Defaults of --frames, --num-envs, --train-ratio: the recipe's, and a few CPU minutes for debug.
+RUN_DEFAULTS = {"recipe": (1_000_000, 16, 512.0), "debug": (4000, 4, 32.0)}
+
+
 def _check_args(args: argparse.Namespace) -> None:
+    frames, num_envs, ratio = RUN_DEFAULTS["debug" if args.preset == "debug" else "recipe"]
+    args.frames = frames if args.frames is None else args.frames
+    args.num_envs = num_envs if args.num_envs is None else args.num_envs
+    args.train_ratio = ratio if args.train_ratio is None else args.train_ratio
     if args.method in PLANNED_METHODS:
         raise ValueError(
             f"method {args.method!r} is not built yet (it arrives with the delay-aware agent); "
@@ -136,7 +154,7 @@ def build(args: argparse.Namespace) -> tuple[Loop, dict]:
     agent = Dreamer(preset(name, **overrides), env.observation_shape, env.action_size)
     c = agent.config
     frames_per_env_step = args.num_envs * args.action_repeat
-    report = args.report_every or max(1, args.frames // 100)
+    report = args.report_every or max(500, args.frames // 100)
     # A chunk is whole blocks; blocks are whole env steps (see delayjax.dreamer.loop).
     probe = LoopConfig(num_envs=args.num_envs, train_ratio=args.train_ratio)
     env_steps, _ = block_shape(probe, c.batch_size, c.batch_length)

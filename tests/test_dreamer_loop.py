@@ -221,3 +221,14 @@ def test_host_driven_chunk_equals_fused():
     assert fused_m.keys() == host_m.keys()
     for name in fused_m:
         np.testing.assert_allclose(fused_m[name], host_m[name], rtol=1e-3, atol=1e-5, err_msg=name)
+
+
+def test_bfloat16_compute_keeps_float32_parameters():
+    loop = _loop(blocks=10, compute_dtype="bfloat16")
+    state, m = jax.device_get(loop.chunk(loop.init(jax.random.key(8))))
+    assert float(m["updates_done"]) > 0
+    for name, value in m.items():
+        assert np.isfinite(value).all(), name
+    dtypes = {x.dtype for x in jax.tree.leaves(state.train.params)}
+    assert dtypes == {np.dtype("float32")}
+    assert state.replay.data["deter"].dtype == jnp.bfloat16
