@@ -140,6 +140,16 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--report-every must be >= 1, got {args.report_every}")
 
 
+def _replay_budget() -> int | None:
+    """Half the accelerator's memory for the replay (None on a CPU or if unknown)."""
+    device = jax.devices()[0]
+    if device.platform == "cpu":
+        return None
+    stats = device.memory_stats() or {}
+    limit = stats.get("bytes_limit")
+    return None if limit is None else limit // 2
+
+
 def build(args: argparse.Namespace) -> tuple[Loop, dict]:
     """The loop for the parsed arguments and a dict describing the run."""
     env = envs.make(
@@ -167,6 +177,7 @@ def build(args: argparse.Namespace) -> tuple[Loop, dict]:
         train_ratio=args.train_ratio,
         capacity=capacity,
         blocks_per_chunk=blocks,
+        max_replay_bytes=_replay_budget(),
     )
     loop = Loop(agent, env, config, seeds=args.seeds)
     info = dict(preset=name, env=env, chunks=chunks)

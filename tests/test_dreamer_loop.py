@@ -232,3 +232,10 @@ def test_bfloat16_compute_keeps_float32_parameters():
     dtypes = {x.dtype for x in jax.tree.leaves(state.train.params)}
     assert dtypes == {np.dtype("float32")}
     assert state.replay.data["deter"].dtype == jnp.bfloat16
+
+
+def test_replay_too_large_is_refused_before_allocation():
+    agent = Dreamer(preset("debug"), OBS, ENV.action_size)
+    config = LoopConfig(num_envs=2, train_ratio=16, capacity=10**9, max_replay_bytes=2**30)
+    with pytest.raises(ValueError, match=r"the replay needs .* GiB for 3 seed\(s\)"):
+        Loop(agent, VectorEnv(ENV, 2), config, seeds=3)

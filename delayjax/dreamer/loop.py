@@ -43,6 +43,8 @@ class LoopConfig:
         window of ``batch_length + 1`` steps is always required).
       blocks_per_chunk: blocks per jitted ``chunk`` call (see module docstring).
       max_denominator: largest ``env_steps`` a block may take to realise the train ratio.
+      max_replay_bytes: refuse (``ValueError``, before anything is allocated) a replay larger
+        than this, summed over seeds; ``None``: no limit.
     """
 
     num_envs: int = 16
@@ -51,6 +53,7 @@ class LoopConfig:
     train_start: int = 0
     blocks_per_chunk: int = 64
     max_denominator: int = 64
+    max_replay_bytes: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "capacity", "blocks_per_chunk", "max_denominator"):
@@ -137,6 +140,13 @@ class Loop:
             config.capacity, config.num_envs, c.batch_length + c.replay_context
         )
         self.env_steps, self.updates = block_shape(config, c.batch_size, c.batch_length)
+        need = self.replay_bytes() * seeds
+        if config.max_replay_bytes is not None and need > config.max_replay_bytes:
+            raise ValueError(
+                f"the replay needs {need / 2**30:.3g} GiB for {seeds} seed(s) but "
+                f"max_replay_bytes allows {config.max_replay_bytes / 2**30:.3g} GiB "
+                f"({self.describe_replay()}); lower capacity, num_envs or seeds"
+            )
         self.fused = jax.default_backend() != "cpu" if fused is None else bool(fused)
 
         def batched(fun):
