@@ -25,6 +25,7 @@ from delayjax.dreamer.optim import OptimConfig
 from delayjax.dreamer.returns import replay_lambda_return, return_norm_init
 from delayjax.dreamer.rssm import RSSM, RSSMNet, RSSMState
 from tests.mc import assert_frequencies_match
+from tests.test_dreamer_math import np_twohot
 
 #: The agent's train/act graphs take most of this file's time to compile; XLA's backend
 #: optimisation level 0 halves that. Same program, slower code; rounding can differ (LLVM at -O0
@@ -84,21 +85,6 @@ def np_block_linear(p, x):
 def np_log_softmax(x):
     m = x.max(-1, keepdims=True)
     return x - m - np.log(np.exp(x - m).sum(-1, keepdims=True))
-
-
-def np_twohot(x, bins):
-    """Two-hot weights by explicit linear search for the bracketing pair."""
-    out = np.zeros((len(x), len(bins)))
-    for i, v in enumerate(x):
-        if v <= bins[0]:
-            out[i, 0] = 1.0
-        elif v >= bins[-1]:
-            out[i, -1] = 1.0
-        else:
-            k = next(j for j in range(len(bins) - 1) if bins[j] <= v < bins[j + 1])
-            w = (v - bins[k]) / (bins[k + 1] - bins[k])
-            out[i, k], out[i, k + 1] = 1 - w, w
-    return out
 
 
 def np_replay_return(r, last, term, boot, lam, gamma):
