@@ -12,8 +12,9 @@ Run on the accelerator: ``pytest benchmarks/test_train_step.py --benchmark-only`
 
 Both for ``size12m`` pixels and ``size1m`` proprio, ``seeds`` 1 and 5 (one program, ``vmap``).
 ``DELAYJAX_BENCH_PRESETS`` (``size12m,size1m``), ``DELAYJAX_BENCH_SEEDS`` (``1,5``),
-``DELAYJAX_BENCH_DTYPE`` (``bfloat16``) and ``DELAYJAX_BENCH_BATCH`` (``16x64``) shrink the grid
-for a CPU.
+``DELAYJAX_BENCH_DTYPE`` (``bfloat16``), ``DELAYJAX_BENCH_BATCH`` (``16x64``) and
+``DELAYJAX_BENCH_ENVS`` (``16``) shrink the grid for a CPU; ``-k loop`` or ``-k update`` picks
+a case.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ SEEDS = [int(s) for s in _env_list("DELAYJAX_BENCH_SEEDS", "1,5")]
 DTYPE = os.environ.get("DELAYJAX_BENCH_DTYPE", "bfloat16")
 BATCH, LENGTH = (int(v) for v in os.environ.get("DELAYJAX_BENCH_BATCH", "16x64").split("x"))
 UPDATES = 16
-NUM_ENVS = 16
+NUM_ENVS = int(os.environ.get("DELAYJAX_BENCH_ENVS", "16"))
 TASK = "walker_walk"
 OBS = {"size12m": "pixels", "size1m": "proprio"}
 
