@@ -1,6 +1,6 @@
 """delayjax: world-model reinforcement learning under random observation and action delays."""
 
-from delayjax import delays, dreamer, envs, replay
+from delayjax import checkpoint, delays, dreamer, envs, replay
 from delayjax.delays import DelayConfig, DelayedEnv
 from delayjax.expected import expected_latent, expected_latent_plan
 
@@ -10,6 +10,7 @@ __all__ = [
     "DelayConfig",
     "DelayedEnv",
     "__version__",
+    "checkpoint",
     "delays",
     "dreamer",
     "envs",

@@ -10,7 +10,10 @@ the paper arrive with the issue "Delay-aware DreamerV3" (see the README).
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import pathlib
+import signal
 import sys
 import time
 
@@ -18,6 +21,7 @@ import jax
 import numpy as np
 
 from delayjax import __version__, delays, envs
+from delayjax.checkpoint import CheckpointError, Checkpoints
 from delayjax.delays import DelayConfig
 from delayjax.dreamer import PRESETS, Dreamer, Loop, LoopConfig, block_shape, param_count, preset
 from delayjax.envs import TASKS
@@ -110,9 +114,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="frames per printed summary line (one jitted chunk; default frames/100, >= 500).",
     )
     parser.add_argument(
+        "--logdir",
+        default=None,
+        help="directory for checkpoints (the last 3, atomic) and the run's config.json; "
+        "without it nothing is saved.",
+    )
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=10,
+        help="chunks between checkpoints (also saved at the end and on Ctrl-C / SIGTERM).",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --logdir from its latest checkpoint (same flags required).",
+    )
+    parser.add_argument(
         "--dry-run", action="store_true", help="build and describe everything, then exit."
     )
     return parser
+
+
+#: Flags that do not change what is computed, so they may differ on --resume.
+RUN_ONLY_FLAGS = ("logdir", "resume", "dry_run", "checkpoint_every")
 
 
 #: Defaults of --frames, --num-envs, --train-ratio: the recipe's, and a few CPU minutes for debug.
@@ -138,6 +163,10 @@ def _check_args(args: argparse.Namespace) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.report_every is not None and args.report_every < 1:
         raise ValueError(f"--report-every must be >= 1, got {args.report_every}")
+    if args.checkpoint_every < 1:
+        raise ValueError(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
+    if args.resume and args.logdir is None:
+        raise ValueError("--resume needs --logdir, the directory of the run to continue")
 
 
 def _replay_budget() -> int | None:
@@ -230,32 +259,99 @@ def main(argv: list[str] | None = None) -> int:
     return _run(loop, args, info["chunks"], frames_per_chunk)
 
 
+def run_config(args: argparse.Namespace) -> dict:
+    """The flags that define the computation (saved with checkpoints, compared on resume)."""
+    return {k: v for k, v in sorted(vars(args).items()) if k not in RUN_ONLY_FLAGS}
+
+
+class _TerminatedError(Exception):
+    """SIGTERM arrived."""
+
+
+def _on_sigterm(signum, frame):
+    raise _TerminatedError()
+
+
 def _run(loop: Loop, args: argparse.Namespace, chunks: int, frames_per_chunk: int) -> int:
     start = time.perf_counter()
-    state = loop.init(jax.random.key(args.seed))
-    for i in range(chunks):
-        t0 = time.perf_counter()
-        state, m = loop.chunk(state)
-        m = jax.device_get(m)
-        dt = time.perf_counter() - t0
-        episodes = np.asarray(m["episodes"], np.float64)
-        ret = np.asarray(m["return_sum"], np.float64) / np.maximum(episodes, 1)
-        ret_text = f"{ret.mean():8.1f}" if episodes.min() > 0 else "       -"
-        loss = np.asarray(m["loss"]).mean()
-        if not np.isfinite(loss):
-            print(f"error: the loss is {loss} at chunk {i + 1}; stopping.", file=sys.stderr)
-            return 1
-        print(
-            f"frames {(i + 1) * frames_per_chunk:>9,}  return {ret_text}  "
-            f"updates {int(np.asarray(m['updates_done']).mean()):>5}  "
-            f"fps {frames_per_chunk * args.seeds / dt:8.1f}  "
-            f"loss {loss:9.3f}  dyn {np.asarray(m['dyn_loss']).mean():6.3f}  "
-            f"rec {np.asarray(m['rec_loss']).mean():8.3f}  "
-            f"elapsed {time.perf_counter() - start:7.1f}s",
-            flush=True,
-        )
+    config = run_config(args)
+    checkpoints, first = None, 0
+    if args.logdir is not None:
+        logdir = pathlib.Path(args.logdir)
+        try:
+            checkpoints = Checkpoints(logdir / "checkpoints", create=not args.resume)
+        except CheckpointError as err:
+            print(f"error: cannot resume: {err}", file=sys.stderr)
+            return 2
+        print(f"checkpoints: {checkpoints.directory} (every {args.checkpoint_every} chunks).")
+    if args.resume:
+        like = jax.eval_shape(loop.init, jax.random.key(args.seed))
+        try:
+            state = checkpoints.restore(like, config)
+        except CheckpointError as err:
+            print(f"error: cannot resume: {err}", file=sys.stderr)
+            return 2
+        first = checkpoints.latest_step
+        print(f"resumed from chunk {first} of {chunks}.")
+    else:
+        state = loop.init(jax.random.key(args.seed))
+        if checkpoints is not None:
+            (logdir / "config.json").write_text(json.dumps(config, indent=1) + "\n")
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    done = first
+    try:
+        for i in range(first, chunks):
+            new = _chunk(loop, state, args, i, frames_per_chunk, start)
+            if new is None:
+                last = checkpoints.latest_step if checkpoints is not None else None
+                where = f"last good checkpoint: chunk {last}" if last else "no checkpoint saved"
+                print(f"{where} ({args.logdir or 'no --logdir'}).", file=sys.stderr)
+                return 1
+            state, done = new, i + 1
+            if checkpoints is not None and (done % args.checkpoint_every == 0 or done == chunks):
+                checkpoints.save(done, state, config)
+    except (KeyboardInterrupt, _TerminatedError):
+        saved = checkpoints is not None and checkpoints.latest_step == done
+        if checkpoints is not None and done > first and not saved and _alive(state):
+            checkpoints.save(done, state, config)
+            print(f"interrupted: saved chunk {done} to {checkpoints.directory}.", file=sys.stderr)
+        else:
+            print("interrupted.", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(f"done: {chunks * frames_per_chunk:,} frames in {time.perf_counter() - start:.1f}s.")
     return 0
+
+
+def _chunk(loop: Loop, state, args, i: int, frames_per_chunk: int, start: float):
+    """One chunk and its summary line; returns the new state, or ``None`` on a NaN loss."""
+    t0 = time.perf_counter()
+    new, m = loop.chunk(state)
+    m = jax.device_get(m)
+    dt = time.perf_counter() - t0
+    episodes = np.asarray(m["episodes"], np.float64)
+    ret = np.asarray(m["return_sum"], np.float64) / np.maximum(episodes, 1)
+    ret_text = f"{ret.mean():8.1f}" if episodes.min() > 0 else "       -"
+    bad = sorted(k for k, v in m.items() if k.endswith("loss") and not np.isfinite(v).all())
+    if bad:
+        print(f"error: non-finite {', '.join(bad)} in chunk {i + 1}; stopping.", file=sys.stderr)
+        return None
+    print(
+        f"frames {(i + 1) * frames_per_chunk:>9,}  return {ret_text}  "
+        f"updates {int(np.asarray(m['updates_done']).mean()):>5}  "
+        f"fps {frames_per_chunk * args.seeds / dt:8.1f}  "
+        f"loss {np.asarray(m['loss']).mean():9.3f}  dyn {np.asarray(m['dyn_loss']).mean():6.3f}  "
+        f"rec {np.asarray(m['rec_loss']).mean():8.3f}  "
+        f"elapsed {time.perf_counter() - start:7.1f}s",
+        flush=True,
+    )
+    return new
+
+
+def _alive(state) -> bool:
+    """False once ``loop.chunk`` has consumed (donated) the state's buffers."""
+    return not any(getattr(x, "is_deleted", lambda: False)() for x in jax.tree.leaves(state))
 
 
 if __name__ == "__main__":

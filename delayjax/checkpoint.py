@@ -1,0 +1,139 @@
+"""Checkpoints of a whole training state (any pytree of arrays) with orbax-checkpoint.
+
+``Checkpoints(directory, keep=3)`` keeps the last ``keep`` states, each saved atomically under
+``directory/<step>`` (orbax writes to a temporary directory and renames it when complete, so a
+run killed mid-save leaves the previous checkpoint intact). ``save(step, state, config)``
+stores the state and a JSON description of the run's configuration; ``restore(like)``
+returns the latest state shaped like ``like`` (a state or ``jax.eval_shape`` of one).
+
+PRNG key arrays (``jax.random.key``) are stored as their raw ``uint32`` data and re-wrapped on
+restore. Errors are explicit: a missing directory or one without checkpoints, a checkpoint whose
+tree does not match ``like``, and a configuration that differs from the saved one (naming the
+fields that differ) each raise ``CheckpointError``.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+__all__ = ["CheckpointError", "Checkpoints", "config_diff"]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be used: missing, corrupt, or from another configuration."""
+
+
+def _is_key(x: Any) -> bool:
+    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _unkey(tree: Any) -> Any:
+    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+
+
+def _rekey(template: Any, tree: Any) -> Any:
+    def one(t, x):
+        if not _is_key(t):
+            return x
+        impl = getattr(t.dtype, "_impl", None)  # the key's PRNG implementation (threefry...)
+        return (
+            jax.random.wrap_key_data(x) if impl is None else jax.random.wrap_key_data(x, impl=impl)
+        )
+
+    return jax.tree.map(one, template, tree)
+
+
+def _abstract(like: Any) -> Any:
+    def one(x):
+        if _is_key(x):
+            data = jax.eval_shape(jax.random.key_data, x)
+            return jax.ShapeDtypeStruct(data.shape, data.dtype)
+        return jax.ShapeDtypeStruct(x.shape, x.dtype)
+
+    return jax.tree.map(one, like)
+
+
+def config_diff(saved: dict, current: dict) -> list[str]:
+    """``"field: saved -> current"`` for every top-level field that differs."""
+    keys = sorted(set(saved) | set(current))
+    missing = "<absent>"
+    return [
+        f"{k}: {saved.get(k, missing)!r} -> {current.get(k, missing)!r}"
+        for k in keys
+        if saved.get(k, missing) != current.get(k, missing)
+    ]
+
+
+class Checkpoints:
+    """The last ``keep`` checkpoints of one run in ``directory`` (see the module docstring)."""
+
+    def __init__(self, directory: str | pathlib.Path, keep: int = 3, create: bool = True) -> None:
+        if keep < 1:
+            raise ValueError(f"keep must be >= 1, got {keep}")
+        self.directory = pathlib.Path(directory).absolute()
+        if not create and not self.directory.is_dir():
+            raise CheckpointError(f"checkpoint directory {self.directory} does not exist")
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=create, enable_async_checkpointing=False
+        )
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    @property
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def save(self, step: int, state: Any, config: dict) -> None:
+        """Saves ``state`` and ``config`` (JSON-serialisable) as checkpoint ``step``; blocks
+        until written, so the caller may donate ``state`` afterwards."""
+        args = ocp.args.Composite(
+            state=ocp.args.StandardSave(_unkey(state)), config=ocp.args.JsonSave(config)
+        )
+        self._manager.save(step, args=args, force=True)
+        self._manager.wait_until_finished()
+
+    def config(self, step: int | None = None) -> dict:
+        step = self._step(step)
+        restored = self._manager.restore(
+            step, args=ocp.args.Composite(config=ocp.args.JsonRestore())
+        )
+        return dict(restored["config"])
+
+    def restore(self, like: Any, config: dict | None = None, step: int | None = None) -> Any:
+        """The state of checkpoint ``step`` (default: the latest), shaped like ``like``.
+
+        If ``config`` is given it must equal the saved configuration."""
+        step = self._step(step)
+        if config is not None:
+            diff = config_diff(self.config(step), json.loads(json.dumps(config)))
+            if diff:
+                raise CheckpointError(
+                    f"checkpoint {self.directory}/{step} was written with another configuration; "
+                    "differing fields (saved -> now): " + "; ".join(diff)
+                )
+        args = ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(like)))
+        try:
+            restored = self._manager.restore(step, args=args)
+        except (ValueError, KeyError, FileNotFoundError) as err:
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} cannot be restored into this state: {err}"
+            ) from err
+        return _rekey(like, restored["state"])
+
+    def _step(self, step: int | None) -> int:
+        if step is None:
+            step = self.latest_step
+            if step is None:
+                raise CheckpointError(f"no checkpoint in {self.directory}")
+        elif step not in self._manager.all_steps():
+            have = sorted(self._manager.all_steps())
+            raise CheckpointError(f"no checkpoint {step} in {self.directory} (has {have})")
+        return step
+
+    def close(self) -> None:
+        self._manager.close()
