@@ -59,6 +59,26 @@ def _abstract(like: Any) -> Any:
     return jax.tree.map(one, like)
 
 
+# orbax cannot store zero-size arrays (mjx.Data has several), so the state is saved as a flat
+# dict of its non-empty leaves in tree order; empty leaves are rebuilt from ``like``.
+def _flat(tree: Any) -> dict:
+    leaves = jax.tree.leaves(tree)
+    return {f"leaf{i:05d}": x for i, x in enumerate(leaves) if x.size}
+
+
+def _layout(flat: dict) -> dict:
+    return {k: [list(x.shape), str(x.dtype)] for k, x in flat.items()}
+
+
+def _unflat(like: Any, flat: dict) -> Any:
+    leaves, treedef = jax.tree.flatten(like)
+    out = [flat.get(f"leaf{i:05d}") for i in range(len(leaves))]
+    out = [
+        jnp.zeros(t.shape, t.dtype) if x is None else x for t, x in zip(leaves, out, strict=True)
+    ]
+    return jax.tree.unflatten(treedef, out)
+
+
 def config_diff(saved: dict, current: dict) -> list[str]:
     """``"field: saved -> current"`` for every top-level field that differs."""
     keys = sorted(set(saved) | set(current))
@@ -91,8 +111,11 @@ class Checkpoints:
     def save(self, step: int, state: Any, config: dict) -> None:
         """Saves ``state`` and ``config`` (JSON-serialisable) as checkpoint ``step``; blocks
         until written, so the caller may donate ``state`` afterwards."""
+        flat = _flat(_unkey(state))
         args = ocp.args.Composite(
-            state=ocp.args.StandardSave(_unkey(state)), config=ocp.args.JsonSave(config)
+            state=ocp.args.StandardSave(flat),
+            config=ocp.args.JsonSave(config),
+            layout=ocp.args.JsonSave(_layout(flat)),
         )
         self._manager.save(step, args=args, force=True)
         self._manager.wait_until_finished()
@@ -116,14 +139,26 @@ class Checkpoints:
                     f"checkpoint {self.directory}/{step} was written with another configuration; "
                     "differing fields (saved -> now): " + "; ".join(diff)
                 )
-        args = ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(like)))
+        abstract = _abstract(like)
+        want = _layout(_flat(abstract))
+        saved = self._manager.restore(step, args=ocp.args.Composite(layout=ocp.args.JsonRestore()))
+        saved = dict(saved["layout"])
+        if saved != want:
+            differ = sorted(k for k in set(saved) | set(want) if saved.get(k) != want.get(k))
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} cannot be restored into this state: "
+                f"{len(saved)} stored arrays against {len(want)} expected, {len(differ)} differ "
+                f"in shape or dtype (first: {differ[0]} stored {saved.get(differ[0])}, "
+                f"expected {want.get(differ[0])})"
+            )
+        args = ocp.args.Composite(state=ocp.args.StandardRestore(_flat(abstract)))
         try:
             restored = self._manager.restore(step, args=args)
         except (ValueError, KeyError, FileNotFoundError) as err:
             raise CheckpointError(
                 f"checkpoint {self.directory}/{step} cannot be restored into this state: {err}"
             ) from err
-        return _rekey(like, restored["state"])
+        return _rekey(like, _unflat(abstract, restored["state"]))
 
     def _step(self, step: int | None) -> int:
         if step is None:

@@ -76,8 +76,6 @@ def test_config_mismatch_names_the_fields(loop, tmp_path):
     assert config_diff({"a": 1}, {"b": 2}) == ["a: 1 -> '<absent>'", "b: '<absent>' -> 2"]
 
 
-# orbax's reader threads report the failed reads of the mismatched tree after the error
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_missing_empty_and_mismatched_checkpoints_are_errors(loop, tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         Checkpoints(tmp_path / "nope", create=False)
@@ -91,7 +89,7 @@ def test_missing_empty_and_mismatched_checkpoints_are_errors(loop, tmp_path):
         VectorEnv(ENV, 2),
         LoopConfig(num_envs=2, train_ratio=16, capacity=64),
     )
-    with pytest.raises(CheckpointError, match="cannot be restored into this state"):
+    with pytest.raises(CheckpointError, match=r"cannot be restored into this state: .* differ"):
         ck.restore(jax.eval_shape(other.init, jax.random.key(0)))
 
 
