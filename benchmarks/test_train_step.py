@@ -62,9 +62,13 @@ def _info(benchmark, name: str, seeds: int, agent: Dreamer, **extra) -> None:
     )
 
 
-def _filled_replay(agent: Dreamer, key: jax.Array) -> tuple[rb.ReplayState, rb.ReplayConfig]:
+#: The update case's replay: 4 windows long per environment, windows of LENGTH + 1 steps.
+REPLAY = rb.ReplayConfig(4 * LENGTH, NUM_ENVS, LENGTH + 1)
+
+
+def _filled_replay(agent: Dreamer, key: jax.Array) -> rb.ReplayState:
     """A replay of random records, full enough to sample from."""
-    cfg = rb.ReplayConfig(4 * LENGTH, NUM_ENVS, LENGTH + 1)
+    cfg = REPLAY
     spec = agent.example_record()
 
     def leaf(k, s):
@@ -79,7 +83,7 @@ def _filled_replay(agent: Dreamer, key: jax.Array) -> tuple[rb.ReplayState, rb.R
     keys = dict(zip(spec, jax.random.split(key, len(spec)), strict=True))
     data = {n: leaf(keys[n], s) for n, s in spec.items()}
     full = jnp.int32(cfg.capacity)
-    return rb.ReplayState(data=data, write=full, filled=full), cfg
+    return rb.ReplayState(data=data, write=full, filled=full)
 
 
 @pytest.mark.parametrize("seeds", SEEDS)
@@ -90,15 +94,13 @@ def test_update_throughput(benchmark, name, seeds):
 
     def init(key):
         k_agent, k_replay = jax.random.split(key)
-        return agent.init(k_agent), _filled_replay(agent, k_replay)[0]
-
-    rcfg = rb.ReplayConfig(4 * LENGTH, NUM_ENVS, LENGTH + 1)
+        return agent.init(k_agent), _filled_replay(agent, k_replay)
 
     def run(carry, key):
         def one(c, k):
             train, replay = c
             k_sample, k_train = jax.random.split(k)
-            batch, (env_i, start) = rb.sample(replay, k_sample, BATCH, rcfg)
+            batch, (env_i, start) = rb.sample(replay, k_sample, BATCH, REPLAY)
             train, post, metrics = agent.train(train, batch, k_train)
             replay = rb.update(replay, (env_i, start + 1), agent.write_back(post))
             return (train, replay), metrics["loss"]

@@ -121,19 +121,22 @@ class Checkpoints:
         self._manager.wait_until_finished()
 
     def config(self, step: int | None = None) -> dict:
-        step = self._step(step)
-        restored = self._manager.restore(
-            step, args=ocp.args.Composite(config=ocp.args.JsonRestore())
-        )
-        return dict(restored["config"])
+        return self._metadata(self._step(step))[0]
+
+    def _metadata(self, step: int) -> tuple[dict, dict]:
+        """The saved configuration and array layout of checkpoint ``step`` (one read)."""
+        args = ocp.args.Composite(config=ocp.args.JsonRestore(), layout=ocp.args.JsonRestore())
+        restored = self._manager.restore(step, args=args)
+        return dict(restored["config"]), dict(restored["layout"])
 
     def restore(self, like: Any, config: dict | None = None, step: int | None = None) -> Any:
         """The state of checkpoint ``step`` (default: the latest), shaped like ``like``.
 
         If ``config`` is given it must equal the saved configuration."""
         step = self._step(step)
+        saved_config, saved = self._metadata(step)
         if config is not None:
-            diff = config_diff(self.config(step), json.loads(json.dumps(config)))
+            diff = config_diff(saved_config, json.loads(json.dumps(config)))
             if diff:
                 raise CheckpointError(
                     f"checkpoint {self.directory}/{step} was written with another configuration; "
@@ -141,8 +144,6 @@ class Checkpoints:
                 )
         abstract = _abstract(like)
         want = _layout(_flat(abstract))
-        saved = self._manager.restore(step, args=ocp.args.Composite(layout=ocp.args.JsonRestore()))
-        saved = dict(saved["layout"])
         if saved != want:
             differ = sorted(k for k in set(saved) | set(want) if saved.get(k) != want.get(k))
             raise CheckpointError(

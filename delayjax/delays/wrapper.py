@@ -42,6 +42,7 @@ from flax import struct
 
 from delayjax.delays.distributions import check_dmax, constant, quantile, validate_pmf
 from delayjax.envs.protocol import Env, truncated
+from delayjax.envs.protocol import tree_where as _where
 
 Mode = Literal["per_message", "per_episode"]
 MODES = ("per_message", "per_episode")
@@ -292,10 +293,6 @@ def receive(inbox: Inbox, now: jax.Array, prev_sent_at: jax.Array) -> tuple[jax.
     held = jnp.argmax(jnp.where(got, inbox.sent_at, -1))
     sent = inbox.sent_at
     return held, inbox.valid & (sent > prev_sent_at) & (sent <= sent[held])
-
-
-def _where(cond: jax.Array, x: Any, y: Any) -> Any:
-    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), x, y)
 
 
 def _get(tree: Any, i: jax.Array) -> Any:

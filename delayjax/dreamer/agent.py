@@ -29,9 +29,10 @@ import numpy as np
 import optax
 from flax import struct
 
-from delayjax.dreamer.categorical import categorical_kl, kl_loss, unimix
+from delayjax.dreamer.categorical import kl_loss, unimix
 from delayjax.dreamer.config import DreamerConfig
 from delayjax.dreamer.heads import (
+    CNN_MULTS,
     Actor,
     Decoder,
     Encoder,
@@ -111,7 +112,7 @@ class Dreamer:
             raise ValueError(f"action_size must be >= 1, got {self.action_size}")
         shape = tuple(self.obs_shape)
         if is_image(shape):
-            f = 2**4
+            f = 2 ** len(CNN_MULTS)
             if shape[0] % f or shape[1] % f or shape[0] // f < 3:
                 raise ValueError(
                     f"image observations need height and width divisible by {f} and >= {3 * f}, "
@@ -160,7 +161,7 @@ class Dreamer:
         obs = jnp.zeros(
             (1, *self.obs_shape), jnp.uint8 if is_image(self.obs_shape) else jnp.float32
         )
-        tokens = token_size(self.obs_shape, c.depth, (2, 3, 4, 4), c.units)
+        tokens = token_size(self.obs_shape, c.depth, CNN_MULTS, c.units)
         s = self.rssm.initial(1)
         feat = self.features(s)
         return dict(
@@ -224,8 +225,7 @@ class Dreamer:
             is_first=is_first,
             is_last=is_last,
             is_terminal=is_terminal,
-            deter=carry.latent.deter.astype(self.config.compute_dtype),
-            stoch=jnp.argmax(carry.latent.stoch, -1).astype(jnp.uint8),
+            **self.write_back(carry.latent),
         )
 
     def example_record(self) -> dict:
@@ -407,7 +407,8 @@ class Dreamer:
         return new, jax.tree.map(sg, post), metrics
 
     def write_back(self, post: RSSMState) -> dict:
-        """Replay values (``deter``, ``stoch``) of posterior states ``[B, T]``."""
+        """Replay values (``deter``, ``stoch``) of posterior states ``[...]`` (class indices
+        for ``z``, ``h`` in the compute dtype)."""
         return dict(
             deter=post.deter.astype(self.config.compute_dtype),
             stoch=jnp.argmax(post.stoch, -1).astype(jnp.uint8),
@@ -430,6 +431,5 @@ __all__ = [
     "Dreamer",
     "Losses",
     "TrainState",
-    "categorical_kl",
     "param_count",
 ]

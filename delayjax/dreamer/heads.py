@@ -37,6 +37,9 @@ from delayjax.dreamer.nets import (
 )
 from delayjax.dreamer.transforms import symlog, twohot_encode
 
+#: Channel multipliers of the CNN stages (each halves the resolution): depth x (2, 3, 4, 4).
+CNN_MULTS = (2, 3, 4, 4)
+
 
 def is_image(shape: Sequence[int]) -> bool:
     return len(shape) == 3
@@ -47,7 +50,7 @@ class Encoder(nn.Module):
 
     obs_shape: tuple[int, ...]
     depth: int = 16
-    mults: tuple[int, ...] = (2, 3, 4, 4)
+    mults: tuple[int, ...] = CNN_MULTS
     kernel: int = 5
     layers: int = 3
     units: int = 256
@@ -77,7 +80,7 @@ class Decoder(nn.Module):
 
     obs_shape: tuple[int, ...]
     depth: int = 16
-    mults: tuple[int, ...] = (2, 3, 4, 4)
+    mults: tuple[int, ...] = CNN_MULTS
     kernel: int = 5
     layers: int = 3
     units: int = 256

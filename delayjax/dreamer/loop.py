@@ -269,11 +269,12 @@ class Loop:
     def _chunk_host(self, state: LoopState) -> tuple[LoopState, dict]:
         axis = 1 if self.seeds > 1 else 0  # stack behind the seed axis
         stats, metrics = [], []
-        zeros = None
+        zeros, ready = None, False
         for _ in range(self.config.blocks_per_chunk):
             state, block_stats, keys = self._env_block(state)
             stats.append(block_stats)
-            ready = bool(np.all(jax.device_get(self._is_ready(state))))  # seeds step in lockstep
+            # The replay only fills up, so once ready it stays ready; seeds step in lockstep.
+            ready = ready or bool(np.all(jax.device_get(self._is_ready(state))))
             for u in range(self.updates):
                 key = keys[:, u] if axis else keys[u]
                 if ready:
@@ -304,8 +305,3 @@ def _reduce(stats: dict, metrics: dict) -> dict:
         return (x * w).sum(tuple(range(done.ndim))) / jnp.maximum(count, 1.0)
 
     return dict(jax.tree.map(mean, metrics), updates_done=count, **jax.tree.map(jnp.sum, stats))
-
-
-def policy_steps(state: LoopState, num_envs: int) -> jax.Array:
-    """Policy steps taken so far (per seed)."""
-    return state.env_steps * num_envs

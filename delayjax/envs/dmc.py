@@ -38,7 +38,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import OrderedDict
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -47,6 +46,7 @@ from mujoco import mjx
 
 from delayjax.envs import cartpole, finger, walker
 from delayjax.envs import physics as sim
+from delayjax.envs.protocol import check_batched_action, tree_where
 from delayjax.envs.task import Task
 from delayjax.envs.tasks import check_task
 
@@ -149,10 +149,6 @@ class DMCState:
     step: jax.Array
     target: jax.Array
     key: jax.Array
-
-
-def _where(cond: jax.Array, x: Any, y: Any) -> Any:
-    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), x, y)
 
 
 class DMCEnv:
@@ -343,16 +339,12 @@ class BatchedDMCEnv:
 
     def _step(self, state: DMCState, action: jax.Array) -> DMCState:
         action = jnp.asarray(action)
-        if action.shape != (self.num_envs, self.action_size):
-            raise ValueError(
-                f"action must have shape ({self.num_envs}, {self.action_size}) "
-                f"[num_envs, action_size], got {action.shape}"
-            )
+        check_batched_action(action, self.num_envs, self.action_size)
         stepped = jax.vmap(self.env.step)(state, action)
 
         def restart() -> DMCState:
             fresh = jax.vmap(self.env.reset)(state.key)
-            return jax.vmap(_where)(state.done, fresh, stepped)
+            return jax.vmap(tree_where)(state.done, fresh, stepped)
 
         # Initial states (a rejection sampler for finger) are only drawn when an episode ends.
         return jax.lax.cond(jnp.any(state.done), restart, lambda: stepped)

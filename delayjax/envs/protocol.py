@@ -31,6 +31,21 @@ class Env(Protocol):
     def step(self, state: Any, action: jax.Array) -> Any: ...
 
 
+def tree_where(cond: jax.Array, x: Any, y: Any) -> Any:
+    """Leaf-wise ``where(cond, x, y)`` over two states of one environment (``cond`` bool
+    ``[]``; ``jax.vmap`` it for a batch)."""
+    return jax.tree.map(lambda a, b: jax.numpy.where(cond, a, b), x, y)
+
+
+def check_batched_action(action: jax.Array, num_envs: int, action_size: int) -> None:
+    """Trace-time check that ``action`` is ``[num_envs, action_size]``; ``ValueError`` if not."""
+    if action.shape != (num_envs, action_size):
+        raise ValueError(
+            f"action must have shape ({num_envs}, {action_size}) [num_envs, action_size], "
+            f"got {action.shape}"
+        )
+
+
 def truncated(state: Any) -> jax.Array:
     """The state's ``truncated`` flag, ``False`` for environments that do not report one."""
     flag = getattr(state, "truncated", None)

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from delayjax.envs.protocol import Env, truncated
+from delayjax.envs.protocol import Env, check_batched_action, tree_where, truncated
 
 
 @struct.dataclass
@@ -65,19 +65,10 @@ class VectorEnv:
 
     def step(self, state: VectorState, action: jax.Array) -> VectorState:
         action = jnp.asarray(action)
-        if action.shape != (self.num_envs, self.action_size):
-            raise ValueError(
-                f"action must have shape ({self.num_envs}, {self.action_size}) "
-                f"[num_envs, action_size], got {action.shape}"
-            )
+        check_batched_action(action, self.num_envs, self.action_size)
         k_reset, k_next = jax.random.split(state.key)
         stepped = jax.vmap(self.env.step)(state.inner, action)
         fresh = jax.vmap(self.env.reset)(jax.random.split(k_reset, self.num_envs))
         done = state.inner.done
-
-        def pick(new: jax.Array, old: jax.Array) -> jax.Array:
-            d = done.reshape(done.shape + (1,) * (new.ndim - 1))
-            return jnp.where(d, new, old)
-
-        inner = jax.tree.map(pick, fresh, stepped)
+        inner = jax.vmap(tree_where)(done, fresh, stepped)
         return VectorState(inner, done, k_next)
