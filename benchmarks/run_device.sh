@@ -3,8 +3,10 @@
 # GPU machine where delayjax's dependencies import (MuJoCo included). Each finished benchmark is
 # appended at once to $OUT/<part>.jsonl (DELAYJAX_BENCH_JSONL, see benchmarks/conftest.py), so a
 # part cut short by its time cap keeps what it measured.
-#   benchmarks/run_device.sh [all|expected|env|render|train]      (OUT defaults to ./bench-out)
-# (all = expected, env, render; train, the DreamerV3 speed benchmark, runs only when named)
+#   benchmarks/run_device.sh [all|expected|env|render|train|core]  (OUT defaults to ./bench-out)
+# (all = expected, env, render; train, the DreamerV3 speed benchmark, runs only when named;
+#  core = env and train in one call: the MJX env cases compile in the background while the
+#  DreamerV3 cases time on the GPU; for a lease that may allow only one call)
 # Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
 # python benchmarks/report_env.py $OUT/env.jsonl; render rates are in render.jsonl's extra_info.
 set -u
@@ -25,7 +27,7 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/delayjax-jax-
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
 tasks=${DELAYJAX_BENCH_TASKS:-finger_spin,walker_walk}
 sizes=${DELAYJAX_BENCH_SIZES:-4096 1024 64 1}
-if [[ $part == all || $part == env ]]; then
+if [[ $part == all || $part == env || $part == core ]]; then
   for n in $sizes; do
     for t in ${tasks//,/ }; do
       DELAYJAX_BENCH_COMPILE_ONLY=1 DELAYJAX_BENCH_NUM_ENVS=$n DELAYJAX_BENCH_TASKS=$t \
@@ -38,7 +40,13 @@ if [[ $part == all || $part == expected ]]; then
   DELAYJAX_BENCH_JSONL="$out/expected.jsonl" XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 200 \
     "${bench[@]}" benchmarks/test_expected_latent.py 2>&1 | tail -2
 fi
-if [[ $part == all || $part == env ]]; then
+if [[ $part == core ]]; then
+  export DELAYJAX_BENCH_JSONL="$out/train.jsonl"
+  timeout 200 "${bench[@]}" benchmarks/test_train_step.py -k size12m 2>&1 | tail -3
+  timeout 100 "${bench[@]}" benchmarks/test_train_step.py -k size1m 2>&1 | tail -3
+  unset DELAYJAX_BENCH_JSONL
+fi
+if [[ $part == all || $part == env || $part == core ]]; then
   wait
   export DELAYJAX_BENCH_JSONL="$out/env.jsonl"
   timeout 60 "${bench[@]}" benchmarks/test_env_throughput.py -k dm_control 2>&1 | tail -2

@@ -149,6 +149,8 @@ class StepRecord:
       action: ``[A]`` ``a_k``, the action issued after ``o_k``.
       executed_age: int32 ``[]`` ``e_k``, age of the action the executor applied during step ``k``
         (reported with ``o_{k+1}``; the executor's choice with no physics when ``last``).
+      prev_executed_age: int32 ``[]`` ``e_{k-1}``, the report that came with ``o_k`` (0 when
+        ``first``: before the episode the default action, of age 0, is held).
       obs_age: int32 ``[]`` age of the observation the agent held when it issued ``a_k``.
       action_buffer: ``[N, A]`` the ``N`` actions issued before ``a_k``, oldest first.
       step: int32 ``[]`` ``k``, steps since the episode began.
@@ -162,6 +164,7 @@ class StepRecord:
     terminal: jax.Array
     action: jax.Array
     executed_age: jax.Array
+    prev_executed_age: jax.Array
     obs_age: jax.Array
     action_buffer: jax.Array
     step: jax.Array
@@ -224,6 +227,7 @@ class DelayCore:
       inbox: observation messages in flight or recently received.
       pending: ``StepRecord`` ring ``[dmax_o]``: slot ``τ mod dmax_o`` holds the record written at
         time ``τ``, released ``dmax_o`` steps later.
+      last_age: int32 ``[]`` the executed age of the previous step of this episode (0 first).
       terminal_recorded: bool ``[]`` the record of the final observation has been written.
     """
 
@@ -237,6 +241,7 @@ class DelayCore:
     episode_action_delay: jax.Array
     inbox: Inbox
     pending: StepRecord
+    last_age: jax.Array
     terminal_recorded: jax.Array
 
 
@@ -348,6 +353,7 @@ class DelayedEnv:
             terminal=false,
             action=jnp.zeros(self.action_size, jnp.float32),
             executed_age=zero_i,
+            prev_executed_age=zero_i,
             obs_age=zero_i,
             action_buffer=jnp.zeros((self.config.buffer_size, self.action_size), jnp.float32),
             step=zero_i,
@@ -392,6 +398,7 @@ class DelayedEnv:
             episode_action_delay=action_delay,
             inbox=inbox,
             pending=jax.tree.map(lambda x: jnp.zeros((cfg.dmax_obs, *x.shape), x.dtype), empty),
+            last_age=zero_i,
             terminal_recorded=jnp.zeros((), bool),
         )
         info = GroundTruth(
@@ -454,6 +461,7 @@ class DelayedEnv:
             terminal=env_over & ~truncated(core.env),
             action=action,
             executed_age=executed_age,
+            prev_executed_age=core.last_age,
             obs_age=state.obs.age,
             action_buffer=core.action_buffer,
             step=core.k,
@@ -526,6 +534,7 @@ class DelayedEnv:
                 episode_action_delay=jnp.where(start, action_delay_ep, core.episode_action_delay),
                 inbox=inbox,
                 pending=pending,
+                last_age=jnp.where(start, 0, executed_age),
                 terminal_recorded=~start & (core.terminal_recorded | env_over),
             ),
         )

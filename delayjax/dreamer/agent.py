@@ -29,7 +29,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from delayjax.dreamer.categorical import kl_loss, unimix
+from delayjax.dreamer.categorical import kl_loss_probs, unimix
 from delayjax.dreamer.config import DreamerConfig
 from delayjax.dreamer.heads import (
     CNN_MULTS,
@@ -65,13 +65,15 @@ RECORD_KEYS = ("obs", "action", "reward", "is_first", "is_last", "is_terminal", 
 @struct.dataclass
 class TrainState:
     """Everything training updates: ``params`` (dict of the modules' params), the slow critic,
-    the optimiser state, the return normaliser and the update count."""
+    the optimiser state, the return normaliser and the update count; ``delay``: the online
+    delay statistics of the delay-aware agent (``None`` for plain DreamerV3)."""
 
     params: dict
     slow_critic: Params
     opt_state: Any
     retnorm: ReturnNormState
     updates: jax.Array
+    delay: Any = None
 
 
 @struct.dataclass
@@ -152,6 +154,16 @@ class Dreamer:
     def features(self, state: RSSMState) -> jax.Array:
         return self.rssm.features(state)
 
+    @property
+    def aug_size(self) -> int:
+        """Size of the extra actor/critic input (0 here; the delay-aware agent's action buffer)."""
+        return 0
+
+    @staticmethod
+    def head_input(feat: jax.Array, aug: jax.Array | None) -> jax.Array:
+        """What the actor and critic see: the features, with ``aug [..., X]`` appended if given."""
+        return feat if aug is None else jnp.concatenate([feat, aug.astype(feat.dtype)], -1)
+
     # -- init ---------------------------------------------------------------------------------
 
     def init_params(self, key: jax.Array) -> dict:
@@ -164,14 +176,15 @@ class Dreamer:
         tokens = token_size(self.obs_shape, c.depth, CNN_MULTS, c.units)
         s = self.rssm.initial(1)
         feat = self.features(s)
+        hin = jnp.zeros((1, feat.shape[-1] + self.aug_size), feat.dtype)
         return dict(
             enc=m["enc"].init(keys["enc"], obs),
             rssm=self.rssm.init(keys["rssm"], self.action_size, tokens),
             dec=m["dec"].init(keys["dec"], s.deter, s.stoch),
             rew=m["rew"].init(keys["rew"], feat),
             con=m["con"].init(keys["con"], feat),
-            actor=m["actor"].init(keys["actor"], feat),
-            critic=m["critic"].init(keys["critic"], feat),
+            actor=m["actor"].init(keys["actor"], hin),
+            critic=m["critic"].init(keys["critic"], hin),
         )
 
     def init(self, key: jax.Array) -> TrainState:
@@ -189,9 +202,13 @@ class Dreamer:
     def act_initial(self, num_envs: int) -> ActState:
         return ActState(self.rssm.initial(num_envs), jnp.zeros((num_envs, self.action_size)))
 
-    def policy(self, params: dict, state: RSSMState) -> tuple[jax.Array, jax.Array]:
+    def policy(
+        self, params: dict, state: RSSMState, aug: jax.Array | None = None
+    ) -> tuple[jax.Array, jax.Array]:
         """``(mean, std)`` ``[..., A]`` of the actor at latent ``state`` (gradient stopped)."""
-        return self.modules["actor"].apply(params["actor"], sg(self.features(state)))
+        return self.modules["actor"].apply(
+            params["actor"], sg(self.head_input(self.features(state), aug))
+        )
 
     def act(
         self,
@@ -246,6 +263,49 @@ class Dreamer:
 
     # -- loss ---------------------------------------------------------------------------------
 
+    def step_mask(self, rest: dict) -> jax.Array:
+        """float32 ``[B, T]``: 1 where a window step is a real record (all of them here)."""
+        return jnp.ones(rest["reward"].shape, jnp.float32)
+
+    def observe(
+        self, params: dict, start: RSSMState, tokens: jax.Array, batch: dict, key, delay
+    ) -> tuple[RSSMState, jax.Array, jax.Array]:
+        """The world model's filter over steps ``1..T`` of ``batch`` ``[B, 1 + T]`` from
+        ``start`` (step 0's stored latent). Returns ``(posterior states [B, T], posterior and
+        prior probabilities (unimix applied) [B, T, stoch, classes])``."""
+        c = self.config
+        prev_action = batch["action"][:, :-1]
+        is_first = batch["is_first"][:, 1:]
+        _, post, logits = self.rssm.observe(
+            params["rssm"], start, tokens, prev_action, is_first, key
+        )
+        prior = unimix(self.rssm.prior(params["rssm"], post.deter), c.unimix)
+        return post, unimix(logits, c.unimix), prior
+
+    def imagine(
+        self, params: dict, starts: RSSMState, rest: dict, key: jax.Array, delay
+    ) -> tuple[RSSMState, jax.Array, jax.Array | None]:
+        """Imagination with the actor from ``starts`` ``[N]`` (``N = B * T``; ``rest`` holds
+        their records ``[B, T]``). Returns ``(trajectory [N, H + 1] with the starts first,
+        actions [N, H + 1, A], actor/critic extra input [N, H + 1, X] or None)``."""
+        c = self.config
+
+        def act(state: RSSMState, k: jax.Array) -> jax.Array:
+            mean, std = self.policy(params, state)
+            return sg(mean + std * jax.random.normal(k, mean.shape))
+
+        k_img, k_last = jax.random.split(key)
+        last, imagined, actions = self.rssm.imagine(
+            params["rssm"], starts, act, c.imag_length, k_img
+        )
+        traj = jax.tree.map(lambda s, x: jnp.concatenate([s[:, None], x], 1), starts, imagined)
+        actions = jnp.concatenate([actions, act(last, k_last)[:, None]], 1)  # [N, H+1, A]
+        return traj, actions, None
+
+    def replay_aug(self, rest: dict) -> jax.Array | None:
+        """Extra actor/critic input on the replayed steps ``[B, T, X]`` (None here)."""
+        return None
+
     def _flat_apply(self, name: str, params: Params, *xs: jax.Array) -> jax.Array:
         """Applies module ``name`` to ``[B, T, ...]`` inputs, returning ``[B, T, ...]``."""
         lead = xs[0].shape[:2]
@@ -260,29 +320,29 @@ class Dreamer:
         retnorm: ReturnNormState,
         batch: dict,
         key: jax.Array,
+        delay: Any = None,
     ) -> tuple[jax.Array, tuple[Losses, dict, ReturnNormState, RSSMState]]:
         """Total scaled loss of one batch of windows ``[B, 1 + T, ...]``.
 
-        Returns ``(loss, (losses, metrics, new return normaliser, posterior states [B, T]))``.
+        ``delay``: what the delay-aware agent needs to know about delays (its action-delay pmf);
+        unused here. Returns ``(loss, (losses, metrics, new return normaliser, posterior states
+        [B, T]))``.
         """
         c = self.config
-        rssm, bins = self.rssm, self.bins
+        bins = self.bins
         k_obs, k_img = jax.random.split(key)
         start = RSSMState(
             batch["deter"][:, 0].astype(c.compute_dtype),
             jax.nn.one_hot(batch["stoch"][:, 0], c.classes, dtype=c.compute_dtype),
         )
         rest = jax.tree.map(lambda x: x[:, 1:], batch)
-        prev_action = batch["action"][:, :-1]
         B, T = rest["reward"].shape
+        mask = self.step_mask(rest)  # [B, T] 1 where the record is real
 
         # World model.
         tokens = self._flat_apply("enc", params["enc"], rest["obs"])
-        _, post, post_logits = rssm.observe(
-            params["rssm"], start, tokens, prev_action, rest["is_first"], k_obs
-        )
-        prior_logits = rssm.prior(params["rssm"], post.deter)
-        kl = kl_loss(post_logits, prior_logits, c.free_nats, 1.0, 1.0, c.unimix)
+        post, post_probs, prior_probs = self.observe(params, start, tokens, batch, k_obs, delay)
+        kl = kl_loss_probs(post_probs, prior_probs, c.free_nats, 1.0, 1.0)
         recon = self._flat_apply("dec", params["dec"], post.deter, post.stoch)
         if is_image(self.obs_shape):
             target = rest["obs"].astype(jnp.float32) / 255.0
@@ -297,21 +357,14 @@ class Dreamer:
 
         # Imagination from every posterior state, on stop-gradient features.
         starts = jax.tree.map(lambda x: sg(x.reshape((B * T, *x.shape[2:]))), post)
-
-        def act(state: RSSMState, k: jax.Array) -> jax.Array:
-            mean, std = self.policy(params, state)
-            return sg(mean + std * jax.random.normal(k, mean.shape))
-
-        k_img, k_last = jax.random.split(k_img)
-        last, imagined, actions = rssm.imagine(params["rssm"], starts, act, c.imag_length, k_img)
-        traj = jax.tree.map(lambda s, x: jnp.concatenate([s[:, None], x], 1), starts, imagined)
-        actions = jnp.concatenate([actions, act(last, k_last)[:, None]], 1)  # [BT, H+1, A]
+        traj, actions, iaug = self.imagine(params, starts, rest, k_img, delay)
         ifeat = sg(self.features(traj))
+        ihin = self.head_input(ifeat, iaug)
         irew = twohot_decode(jax.nn.softmax(self._flat_apply("rew", params["rew"], ifeat)), bins)
         icon = jax.nn.sigmoid(self._flat_apply("con", params["con"], ifeat)[..., 0])
-        ival_logits = self._flat_apply("critic", params["critic"], ifeat)
+        ival_logits = self._flat_apply("critic", params["critic"], ihin)
         ival = twohot_decode(jax.nn.softmax(ival_logits), bins)
-        islow = twohot_decode(jax.nn.softmax(self._flat_apply("critic", slow_critic, ifeat)), bins)
+        islow = twohot_decode(jax.nn.softmax(self._flat_apply("critic", slow_critic, ihin)), bins)
         weight = sg(jnp.cumprod(icon, 1))  # contdisc: the continue already carries gamma
         ret = jax.vmap(lambda r, cc, v: lambda_return(r, cc, v[:-1], v[-1], c.lam))(
             irew[:, 1:], icon[:, 1:], sg(ival)
@@ -320,7 +373,7 @@ class Dreamer:
         retnorm = return_norm_update(retnorm, ret, c.retnorm_rate, c.retnorm_low, c.retnorm_high)
         scale = return_norm_scale(retnorm, c.retnorm_limit)
         adv = (ret - sg(ival[:, :-1])) / scale
-        mean, std = self._flat_apply("actor", params["actor"], ifeat)
+        mean, std = self._flat_apply("actor", params["actor"], ihin)
         logpi = normal_log_prob(sg(actions), mean, std)[:, :-1]
         ent = normal_entropy(std)[:, :-1]
         policy = weight[:, :-1] * -(logpi * sg(adv) + c.actent * ent)
@@ -330,28 +383,31 @@ class Dreamer:
         )
 
         # Replay critic: the real sequence, bootstrapped by the imagined returns.
-        rfeat = sg(feat)
+        rfeat = self.head_input(sg(feat), self.replay_aug(rest))
         rval_logits = self._flat_apply("critic", params["critic"], rfeat)
         rslow = twohot_decode(jax.nn.softmax(self._flat_apply("critic", slow_critic, rfeat)), bins)
         boot = ret[:, 0].reshape(B, T)
         rret = jax.vmap(
             lambda r, last_, term, b: replay_lambda_return(r, last_, term, b, c.lam, c.discount)
         )(rest["reward"], rest["is_last"], rest["is_terminal"], boot)
-        rweight = 1.0 - rest["is_last"][:, :-1].astype(jnp.float32)
+        rweight = (1.0 - rest["is_last"][:, :-1].astype(jnp.float32)) * mask[:, :-1]
         repval = rweight * (
             -twohot_log_prob(rval_logits[:, :-1], sg(rret), bins)
             - c.slowreg * twohot_log_prob(rval_logits[:, :-1], sg(rslow[:, :-1]), bins)
         )
 
+        wmean = lambda x: (x * mask).sum() / jnp.maximum(mask.sum(), 1.0)  # noqa: E731
+        imask = mask.reshape(B * T, 1)
+        imean = lambda x: (x * imask).sum() / jnp.maximum(imask.sum() * x.shape[1], 1.0)  # noqa: E731
         losses = Losses(
-            rec=rec.mean(),
-            rew=rew.mean(),
-            con=con.mean(),
-            dyn=kl.dyn.mean(),
-            rep=kl.rep.mean(),
-            policy=policy.mean(),
-            value=value.mean(),
-            repval=repval.mean(),
+            rec=wmean(rec),
+            rew=wmean(rew),
+            con=wmean(con),
+            dyn=wmean(kl.dyn),
+            rep=wmean(kl.rep),
+            policy=imean(policy),
+            value=imean(value),
+            repval=repval.sum() / jnp.maximum(mask[:, :-1].sum(), 1.0),
         )
         total = (
             c.rec_scale * losses.rec
@@ -363,10 +419,10 @@ class Dreamer:
             + c.value_scale * losses.value
             + c.repval_scale * losses.repval
         )
-        post_ent = _entropy(post_logits, c.unimix).mean()
-        prior_ent = _entropy(prior_logits, c.unimix).mean()
+        post_ent = wmean(_entropy(post_probs))
+        prior_ent = wmean(_entropy(prior_probs))
         metrics = dict(
-            kl=kl.kl.mean(),
+            kl=wmean(kl.kl),
             post_ent=post_ent,
             prior_ent=prior_ent,
             imag_return=ret.mean(),
@@ -391,7 +447,7 @@ class Dreamer:
         """
         grad_fn = jax.value_and_grad(self.loss, has_aux=True)
         (total, (losses, metrics, retnorm, post)), grads = grad_fn(
-            state.params, state.slow_critic, state.retnorm, batch, key
+            state.params, state.slow_critic, state.retnorm, batch, key, self.delay_input(state)
         )
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
@@ -403,8 +459,18 @@ class Dreamer:
             grad_norm=optax.tree.norm(grads),
             **{f"{k}_loss": v for k, v in losses._asdict().items()},
         )
-        new = TrainState(params, slow, opt_state, retnorm, state.updates + 1)
+        new = state.replace(
+            params=params,
+            slow_critic=slow,
+            opt_state=opt_state,
+            retnorm=retnorm,
+            updates=state.updates + 1,
+        )
         return new, jax.tree.map(sg, post), metrics
+
+    def delay_input(self, state: TrainState) -> Any:
+        """What ``loss`` gets as ``delay`` from the training state (nothing here)."""
+        return None
 
     def write_back(self, post: RSSMState) -> dict:
         """Replay values (``deter``, ``stoch``) of posterior states ``[...]`` (class indices
@@ -415,8 +481,7 @@ class Dreamer:
         )
 
 
-def _entropy(logits: jax.Array, mix: float) -> jax.Array:
-    p = unimix(logits, mix)
+def _entropy(p: jax.Array) -> jax.Array:
     return -(p * jnp.log(p)).sum((-2, -1))
 
 

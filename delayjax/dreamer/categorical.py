@@ -56,8 +56,24 @@ def kl_loss(
     where the KL is summed over latents before the ``max``, so free bits act per step and
     give zero gradient while the summed KL is below ``free`` nats.
     """
-    post = jnp.log(unimix(post_logits, mix))
-    prior = jnp.log(unimix(prior_logits, mix))
+    return kl_loss_probs(
+        unimix(post_logits, mix), unimix(prior_logits, mix), free, dyn_scale, rep_scale
+    )
+
+
+def kl_loss_probs(
+    post: jax.Array,
+    prior: jax.Array,
+    free: float = 1.0,
+    dyn_scale: float = 1.0,
+    rep_scale: float = 0.1,
+) -> KLTerms:
+    """:func:`kl_loss` from (already mixed) probabilities ``[..., latents, classes]``.
+
+    The delay-aware agent's prior is a mixture of branch priors (``delayjax.dreamer.delayed``),
+    which has probabilities but no logits of its own.
+    """
+    post, prior = jnp.log(post), jnp.log(prior)
     sg = jax.lax.stop_gradient
     dyn = jnp.maximum(free, categorical_kl(sg(post), prior))
     rep = jnp.maximum(free, categorical_kl(post, sg(prior)))

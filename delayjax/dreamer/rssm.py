@@ -174,19 +174,31 @@ class RSSM:
 
     def sample(self, logits: jax.Array, key: jax.Array) -> jax.Array:
         """One-hot sample of ``unimix(logits)`` with straight-through gradients."""
-        probs = unimix(logits, self.unimix)
+        return self.sample_probs(unimix(logits, self.unimix), key)
+
+    def sample_probs(self, probs: jax.Array, key: jax.Array) -> jax.Array:
+        """One-hot sample of probabilities ``[..., stoch, classes]``, straight-through."""
         index = jax.random.categorical(key, jnp.log(probs))
         onehot = jax.nn.one_hot(index, self.classes, dtype=probs.dtype)
         return (onehot + probs - sg(probs)).astype(self.dtype)
 
+    def core(
+        self, params: Params, deter: jax.Array, stoch: jax.Array, action: jax.Array
+    ) -> jax.Array:
+        """``h_t = f(h_{t-1}, z_{t-1}, a_{t-1})`` over any leading axes."""
+        return self.net.apply(params, deter, stoch, action, method=RSSMNet.core)
+
     def prior(self, params: Params, deter: jax.Array) -> jax.Array:
         return self.net.apply(params, deter, method=RSSMNet.prior_logits)
+
+    def posterior(self, params: Params, deter: jax.Array, token: jax.Array) -> jax.Array:
+        return self.net.apply(params, deter, token, method=RSSMNet.post_logits)
 
     def img_step(
         self, params: Params, state: RSSMState, action: jax.Array, key: jax.Array
     ) -> tuple[RSSMState, jax.Array]:
         """Prior step ``s_{t-1}, a_{t-1} -> s_t``; returns ``(s_t, prior logits)``."""
-        deter = self.net.apply(params, state.deter, state.stoch, action, method=RSSMNet.core)
+        deter = self.core(params, state.deter, state.stoch, action)
         logits = self.prior(params, deter)
         return RSSMState(deter, self.sample(logits, key)), logits
 
@@ -203,8 +215,8 @@ class RSSM:
         zero action. Returns ``(s_t, posterior logits)``."""
         keep = ~jnp.asarray(reset, bool)
         state, action = _mask((state, action), keep)
-        deter = self.net.apply(params, state.deter, state.stoch, action, method=RSSMNet.core)
-        logits = self.net.apply(params, deter, token, method=RSSMNet.post_logits)
+        deter = self.core(params, state.deter, state.stoch, action)
+        logits = self.posterior(params, deter, token)
         return RSSMState(deter, self.sample(logits, key)), logits
 
     def observe(

@@ -1,0 +1,104 @@
+"""Execution beliefs: what the world model assumes about the executed action at a step.
+
+Under random action delays the action applied during step ``k`` is ``a_{k-e_k}`` for an unknown
+executed age ``e_k`` (DESIGN.md §2). The executor's report ``e_{k-1}`` comes with ``o_k``, so a
+belief about ``e_k`` is a law conditioned on the last report. Beliefs:
+
+* ``issued``: ``e_k = 0`` — the issued action is taken as executed (plain DreamerV3 on delays).
+* ``mode``: one path, the most likely ages from the report (``delays.paths.most_likely_ages``).
+* ``expected``: the whole law, ``one_hot(report) P^(i)`` ``i`` steps after the report under the
+  ``exact`` chain (``collapsed`` uses the same one-step law), or the per-step Eq. 7-8 law under
+  ``paper``; a transition then averages the branches (Eq. 2).
+* ``executed``: the reported age itself, known in hindsight in the replay (training only).
+
+Actions of the ages ``dmax_a..0`` at a step are an *age window* ``[..., dmax_a + 1, A]``, oldest
+first: age ``e`` is entry ``dmax_a - e``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from delayjax.delays import execution
+from delayjax.dreamer.categorical import unimix
+from delayjax.dreamer.rssm import RSSM, RSSMState
+
+BELIEFS = ("issued", "mode", "expected", "executed")
+
+
+def step_law(pmf: jax.Array, report: jax.Array, model: str) -> jax.Array:
+    """Law of ``e_k`` given the report ``e_{k-1}`` (int ``[...]``): ``[..., dmax_a + 1]``."""
+    report = jnp.asarray(report, jnp.int32)
+    if model == "paper":
+        law = execution.executed_age_marginal(pmf, "paper")
+        return jnp.broadcast_to(law, (*report.shape, law.shape[-1]))
+    return execution.executed_age_transition(pmf)[report]
+
+
+def law_table(pmf: jax.Array, report: jax.Array, horizon: int, model: str) -> jax.Array:
+    """Laws of ``e_k .. e_{k+horizon-1}`` given ``e_{k-1}``: ``[..., horizon, dmax_a + 1]``."""
+    report = jnp.asarray(report, jnp.int32)
+    if model == "paper":
+        law = execution.executed_age_marginal(pmf, "paper")
+        return jnp.broadcast_to(law, (*report.shape, horizon, law.shape[-1]))
+    trans = execution.executed_age_transition(pmf)
+
+    def body(power, _):
+        power = power @ trans
+        return power, power
+
+    powers = jax.lax.scan(body, jnp.eye(trans.shape[0], dtype=trans.dtype), None, length=horizon)
+    rows = powers[1][:, report]  # [horizon, ..., dmax + 1]
+    return jnp.moveaxis(rows, 0, -2)
+
+
+def age_window(buffer: jax.Array, action: jax.Array, dmax_a: int) -> jax.Array:
+    """The age window of the step that issues ``action`` ``[..., A]`` after the buffer
+    ``[..., N, A]`` of earlier issued actions (oldest first, ``N >= dmax_a``)."""
+    window = jnp.concatenate([buffer, action[..., None, :]], -2)
+    return window[..., window.shape[-2] - dmax_a - 1 :, :]
+
+
+def take_age(window: jax.Array, age: jax.Array) -> jax.Array:
+    """The action of age ``age`` (int ``[...]``) from an age window ``[..., dmax_a + 1, A]``."""
+    index = window.shape[-2] - 1 - jnp.asarray(age, jnp.int32)
+    return jnp.take_along_axis(window, index[..., None, None], -2)[..., 0, :]
+
+
+def expected_transition(
+    rssm: RSSM, params: Any, state: RSSMState, window: jax.Array, weights: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """One step averaged over the executed age (Eq. 2 applied to ``h`` and to ``z``'s law).
+
+    Args:
+      state: ``[..., ...]`` the state before the step (``stoch`` one-hot or probabilities).
+      window: ``[..., dmax_a + 1, A]`` the age window; weights: ``[..., dmax_a + 1]`` the law of
+        the age (in window order reversed: ``weights[..., e]`` is age ``e``).
+    Returns:
+      ``(deter, prior)``: ``Σ_e w_e h_e`` in the state's dtype and the branch-weighted mixture of
+      the priors ``Σ_e w_e unimix(softmax(prior(h_e)))`` ``[..., stoch, classes]`` (float32).
+    """
+    acts = window[..., ::-1, :]  # age order 0..dmax_a
+    deter = jnp.broadcast_to(state.deter[..., None, :], (*acts.shape[:-1], state.deter.shape[-1]))
+    stoch = jnp.broadcast_to(
+        state.stoch[..., None, :, :], (*acts.shape[:-1], *state.stoch.shape[-2:])
+    )
+    branches = rssm.core(params, deter, stoch, acts)  # [..., n, deter]
+    probs = unimix(rssm.prior(params, branches), rssm.unimix)  # [..., n, stoch, classes]
+    w = weights.astype(jnp.float32)
+    mean_deter = jnp.einsum("...n,...nd->...d", w, branches.astype(jnp.float32))
+    mean_prior = jnp.einsum("...n,...nsc->...sc", w, probs)
+    return mean_deter.astype(state.deter.dtype), mean_prior
+
+
+__all__ = [
+    "BELIEFS",
+    "age_window",
+    "expected_transition",
+    "law_table",
+    "step_law",
+    "take_age",
+]
