@@ -2,9 +2,12 @@
 
 Builds the MJX environment (batched, auto-resetting, pixels rendered on the device), the agent
 and the jitted collect-and-train loop (``delayjax.dreamer.Loop``), then runs it chunk by chunk;
-the host only prints a summary line per chunk. Today the agent is the undelayed DreamerV3
-(``--method oracle``): the delay flags are parsed and reported, and the delay-aware methods of
-the paper arrive with the issue "Delay-aware DreamerV3" (see the README).
+the host only prints a summary line per chunk (and appends it to ``metrics.jsonl`` in
+``--logdir``). ``--method oracle`` is DreamerV3 on the undelayed task; ``dreamer``, ``extended``,
+``latent`` and ``expected`` (the paper's) run on the task wrapped in ``delays.DelayedEnv`` with
+the ``--obs-delay``/``--action-delay`` laws (``delayjax.dreamer.delayed``). Every report also
+measures the dynamics diagnostics (prediction errors, world-model gradient variance); every
+``--eval-every`` reports, evaluation episodes with the policy's mean action.
 """
 
 from __future__ import annotations
@@ -22,12 +25,16 @@ import numpy as np
 
 from delayjax import __version__, delays, envs
 from delayjax.checkpoint import CheckpointError, Checkpoints
-from delayjax.delays import DelayConfig
+from delayjax.delays import DelayConfig, DelayedEnv
 from delayjax.dreamer import PRESETS, Dreamer, Loop, LoopConfig, block_shape, param_count, preset
+from delayjax.dreamer.beliefs import BELIEFS
+from delayjax.dreamer.delayed import METHODS as DELAYED_METHODS
+from delayjax.dreamer.delayed import DelayedDreamer
+from delayjax.dreamer.delayed_loop import DelayedBatch, DelayedLoop
 from delayjax.envs import TASKS
+from delayjax.expected import EXPECTED_MODELS
 
-METHODS = ("oracle",)
-PLANNED_METHODS = ("dreamer", "extended", "latent", "expected")
+METHODS = ("oracle", *DELAYED_METHODS)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,8 +74,41 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--method",
         default="oracle",
-        help=f"agent: {', '.join(METHODS)} (DreamerV3 without delays); "
-        f"{', '.join(PLANNED_METHODS)} are not built yet.",
+        choices=METHODS,
+        help="oracle: DreamerV3 without delays; dreamer: DreamerV3 on the delayed task; "
+        "extended: plus the last dmax_o + dmax_a actions; latent: imagines the current state "
+        "along the most likely execution path; expected: the paper's expected latents.",
+    )
+    parser.add_argument(
+        "-K", "--K", type=int, default=4, help="merge period of the expected latent (expected)."
+    )
+    parser.add_argument(
+        "--execution-model",
+        default="exact",
+        choices=EXPECTED_MODELS,
+        help="execution model of expected: paper (Eq. 4, 7-8), exact (the age chain) or "
+        "collapsed (one branch per age).",
+    )
+    parser.add_argument(
+        "--train-actions",
+        default=None,
+        choices=BELIEFS,
+        help="execution belief of the world model in training (default: the method's; "
+        "executed: the reported ages, the ablation with expectation only at inference).",
+    )
+    parser.add_argument(
+        "--true-pmf",
+        action="store_true",
+        help="give the agent the true action-delay pmf instead of its online estimate (Eq. 9).",
+    )
+    parser.add_argument(
+        "--eval-every",
+        type=int,
+        default=10,
+        help="reports between evaluation episodes (0: never; also after the last chunk).",
+    )
+    parser.add_argument(
+        "--eval-episodes", type=int, default=4, help="evaluation episodes per seed."
     )
     parser.add_argument(
         "--preset",
@@ -149,20 +189,13 @@ def _check_args(args: argparse.Namespace) -> None:
     args.frames = frames if args.frames is None else args.frames
     args.num_envs = num_envs if args.num_envs is None else args.num_envs
     args.train_ratio = ratio if args.train_ratio is None else args.train_ratio
-    if args.method in PLANNED_METHODS:
-        raise ValueError(
-            f"method {args.method!r} is not built yet (it arrives with the delay-aware agent); "
-            f"available: {', '.join(METHODS)}"
-        )
-    if args.method not in METHODS:
-        raise ValueError(
-            f"unknown method {args.method!r}; choose one of {', '.join(METHODS + PLANNED_METHODS)}"
-        )
-    for name in ("frames", "num_envs", "seeds"):
+    for name in ("frames", "num_envs", "seeds", "eval_episodes", "K"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.report_every is not None and args.report_every < 1:
         raise ValueError(f"--report-every must be >= 1, got {args.report_every}")
+    if args.eval_every < 0:
+        raise ValueError(f"--eval-every must be >= 0, got {args.eval_every}")
     if args.checkpoint_every < 1:
         raise ValueError(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
     if args.resume and args.logdir is None:
@@ -179,18 +212,42 @@ def _replay_budget() -> int | None:
     return None if limit is None else limit // 2
 
 
-def build(args: argparse.Namespace) -> tuple[Loop, dict]:
-    """The loop for the parsed arguments and a dict describing the run."""
+def _envs(args: argparse.Namespace, delay: DelayConfig, num_envs: int):
+    """The batched training (or evaluation) environment of the method."""
     env = envs.make(
         args.task,
         obs=args.obs,
-        num_envs=args.num_envs,
+        num_envs=num_envs,
         action_repeat=args.action_repeat,
         physics=args.physics,
     )
+    if args.method == "oracle":
+        return env, env
+    return env, DelayedBatch(DelayedEnv(env.env, delay), num_envs)
+
+
+def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
+    """The loop for the parsed arguments and a dict describing the run."""
+    env, train_env = _envs(args, delay, args.num_envs)
     name = args.preset or ("size12m" if args.obs == "pixels" else "size1m")
     overrides = {} if args.precision is None else {"compute_dtype": args.precision}
-    agent = Dreamer(preset(name, **overrides), env.observation_shape, env.action_size)
+    config = preset(name, **overrides)
+    if args.method == "oracle":
+        agent = Dreamer(config, env.observation_shape, env.action_size)
+    else:
+        agent = DelayedDreamer(
+            config,
+            env.observation_shape,
+            env.action_size,
+            method=args.method,
+            dmax_obs=delay.dmax_obs,
+            dmax_action=delay.dmax_action,
+            K=args.K,
+            model=args.execution_model,
+            train_actions=args.train_actions,
+            true_pmf=delay.action_delay if args.true_pmf else None,
+            pred_steps=max(1, min(delay.dmax_obs, config.batch_length)),
+        )
     c = agent.config
     frames_per_env_step = args.num_envs * args.action_repeat
     report = args.report_every or max(500, args.frames // 100)
@@ -207,9 +264,18 @@ def build(args: argparse.Namespace) -> tuple[Loop, dict]:
         capacity=capacity,
         blocks_per_chunk=blocks,
         max_replay_bytes=_replay_budget(),
+        diag_steps=max(1, min(delay.dmax_obs or 8, c.batch_length)),
+        diag_micro=min(4, c.batch_size),
     )
-    loop = Loop(agent, env, config, seeds=args.seeds)
-    info = dict(preset=name, env=env, chunks=chunks)
+    if args.method == "oracle":
+        loop = Loop(agent, train_env, config, seeds=args.seeds)
+    else:
+        loop = DelayedLoop(agent, train_env, config, seeds=args.seeds)
+    eval_env = None
+    if args.eval_every:
+        eval_env = _envs(args, delay, args.eval_episodes)[1]
+    eval_steps = env.env.agent_steps_per_episode + delay.dmax_obs + 2
+    info = dict(preset=name, env=env, chunks=chunks, eval_env=eval_env, eval_steps=eval_steps)
     return loop, info
 
 
@@ -223,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
             obs_mode=args.delay_mode,
             action_mode=args.delay_mode,
         )
-        loop, info = build(args)
+        loop, info = build(args, config)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -242,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     params = jax.eval_shape(agent.init_params, jax.random.key(0))
     c = agent.config
     print(
-        f"agent: DreamerV3 ({args.method}: no delays applied yet), preset {info['preset']}, "
+        f"agent: DreamerV3, method {args.method}{_method_text(args)}, preset {info['preset']}, "
         f"{param_count(params):,} parameters, {c.compute_dtype} compute, batch "
         f"{c.batch_size}x{c.batch_length}, train ratio {args.train_ratio:g} "
         f"({loop.updates} updates per {loop.env_steps} env steps), seeds {args.seeds}."
@@ -256,7 +322,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.dry_run:
         return 0
-    return _run(loop, args, info["chunks"], frames_per_chunk)
+    return _run(loop, args, info, frames_per_chunk)
+
+
+def _method_text(args: argparse.Namespace) -> str:
+    if args.method == "oracle":
+        return " (no delays applied)"
+    pmf = "true" if args.true_pmf else "estimated online"
+    extra = f"K={args.K}, {args.execution_model} model, " if args.method == "expected" else ""
+    train = f", trained with {args.train_actions} actions" if args.train_actions else ""
+    return f" ({extra}{pmf} delay pmf{train})"
 
 
 def run_config(args: argparse.Namespace) -> dict:
@@ -272,10 +347,11 @@ def _on_sigterm(signum, frame):
     raise _TerminatedError()
 
 
-def _run(loop: Loop, args: argparse.Namespace, chunks: int, frames_per_chunk: int) -> int:
+def _run(loop: Loop, args: argparse.Namespace, info: dict, frames_per_chunk: int) -> int:
     start = time.perf_counter()
     config = run_config(args)
-    checkpoints, first = None, 0
+    chunks = info["chunks"]
+    checkpoints, first, log = None, 0, None
     if args.logdir is not None:
         logdir = pathlib.Path(args.logdir)
         try:
@@ -284,6 +360,8 @@ def _run(loop: Loop, args: argparse.Namespace, chunks: int, frames_per_chunk: in
             print(f"error: cannot resume: {err}", file=sys.stderr)
             return 2
         print(f"checkpoints: {checkpoints.directory} (every {args.checkpoint_every} chunks).")
+        log = logdir / "metrics.jsonl"
+        print(f"metrics: {log} (one JSON line per report).")
     if args.resume:
         like = jax.eval_shape(loop.init, jax.random.key(args.seed))
         try:
@@ -301,7 +379,7 @@ def _run(loop: Loop, args: argparse.Namespace, chunks: int, frames_per_chunk: in
     done = first
     try:
         for i in range(first, chunks):
-            new = _chunk(loop, state, args, i, frames_per_chunk, start)
+            new = _chunk(loop, state, args, i, frames_per_chunk, start, info, log)
             if new is None:
                 last = checkpoints.latest_step if checkpoints is not None else None
                 where = f"last good checkpoint: chunk {last}" if last else "no checkpoint saved"
@@ -324,12 +402,22 @@ def _run(loop: Loop, args: argparse.Namespace, chunks: int, frames_per_chunk: in
     return 0
 
 
-def _chunk(loop: Loop, state, args, i: int, frames_per_chunk: int, start: float):
-    """One chunk and its summary line; returns the new state, or ``None`` on a NaN loss."""
+def _chunk(loop: Loop, state, args, i: int, frames_per_chunk: int, start: float, info, log):
+    """One chunk, its diagnostics and summary line (and JSON line in ``log``); returns the new
+    state, or ``None`` on a NaN loss."""
     t0 = time.perf_counter()
     new, m = loop.chunk(state)
     m = jax.device_get(m)
     dt = time.perf_counter() - t0
+    key = jax.random.fold_in(jax.random.key(args.seed + 1), i)
+    diag = {}
+    if np.min(m["updates_done"]) > 0:
+        diag = jax.device_get(loop.diagnose(new, key))
+    last = i + 1 == info["chunks"]
+    evaluation = None
+    if info["eval_env"] is not None and ((i + 1) % args.eval_every == 0 or last):
+        ret = loop.evaluate(new, info["eval_env"], jax.random.fold_in(key, 1), info["eval_steps"])
+        evaluation = np.asarray(jax.device_get(ret), np.float64)
     episodes = np.asarray(m["episodes"], np.float64)
     ret = np.asarray(m["return_sum"], np.float64) / np.maximum(episodes, 1)
     ret_text = f"{ret.mean():8.1f}" if episodes.min() > 0 else "       -"
@@ -337,13 +425,33 @@ def _chunk(loop: Loop, state, args, i: int, frames_per_chunk: int, start: float)
     if bad:
         print(f"error: non-finite {', '.join(bad)} in chunk {i + 1}; stopping.", file=sys.stderr)
         return None
+    frames = (i + 1) * frames_per_chunk
+    if log is not None:
+        row = dict(
+            frames=frames,
+            elapsed_s=time.perf_counter() - start,
+            train_return=ret.tolist() if episodes.min() > 0 else None,
+            **{k: np.asarray(v).tolist() for k, v in {**m, **diag}.items()},
+        )
+        if evaluation is not None:
+            row["eval_return"] = evaluation.mean(-1).tolist()
+        with log.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+    extra = ""
+    if diag:
+        extra += (
+            f"  kl1 {np.mean(diag['pred_kl_1']):6.3f}  kl{loop.config.diag_steps} "
+            f"{np.mean(diag['pred_kl_d']):6.3f}  gvar {np.mean(diag['grad_var']):9.3g}"
+        )
+    if evaluation is not None:
+        extra += f"  eval {evaluation.mean():8.1f}"
     print(
-        f"frames {(i + 1) * frames_per_chunk:>9,}  return {ret_text}  "
+        f"frames {frames:>9,}  return {ret_text}  "
         f"updates {int(np.asarray(m['updates_done']).mean()):>5}  "
         f"fps {frames_per_chunk * args.seeds / dt:8.1f}  "
         f"loss {np.asarray(m['loss']).mean():9.3f}  dyn {np.asarray(m['dyn_loss']).mean():6.3f}  "
         f"rec {np.asarray(m['rec_loss']).mean():8.3f}  "
-        f"elapsed {time.perf_counter() - start:7.1f}s",
+        f"elapsed {time.perf_counter() - start:7.1f}s{extra}",
         flush=True,
     )
     return new

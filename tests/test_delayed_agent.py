@@ -94,9 +94,7 @@ def _chain(pmf: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("seed", [0, 1])
 def test_expected_prior_at_K1_is_the_branch_weighted_average_of_priors(seed):
     dmax_a, dmax_o = 2, 1
-    agent = DelayedDreamer(
-        CFG, OBS, 2, method="expected", dmax_obs=dmax_o, dmax_action=dmax_a, K=1
-    )
+    agent = DelayedDreamer(CFG, OBS, 2, method="expected", dmax_obs=dmax_o, dmax_action=dmax_a, K=1)
     state = agent.init(jax.random.PRNGKey(seed))
     batch = _batch(agent, 2, 1 + CFG.batch_length, seed=10 + seed, dmax_a=dmax_a, first=False)
     pmf = np.random.default_rng(seed).dirichlet(np.ones(dmax_a + 1))
@@ -162,7 +160,7 @@ RUNS = [
 
 @pytest.mark.parametrize(("method", "kwargs"), RUNS)
 def test_every_method_runs_end_to_end_without_nan(method, kwargs):
-    loop, state, history = _run(method, **kwargs)
+    _, state, history = _run(method, **kwargs)
     assert history[-1]["updates_done"] > 0
     for metrics in history:
         for name, value in metrics.items():
@@ -180,7 +178,7 @@ def expected_run():
 def test_replay_holds_the_relabelled_stream_at_true_steps(expected_run):
     """Each stored record is the observation of its own step, its executed age reproduces the
     applied action that the next observation reveals, and ``prev_age`` is the previous age."""
-    loop, state, _ = expected_run
+    _, state, _ = expected_run
     data = jax.device_get(state.replay.data)
     n = int(state.replay.filled)
     valid = data["valid"][:, :n]

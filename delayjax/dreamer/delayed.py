@@ -84,8 +84,9 @@ class DelayedActState:
       post: posterior latent at the held observation.
       held_at: int32, episode step of the held observation (``t - age``).
       report: int32, the executor report that came with it (``e_{held_at - 1}``).
-      history: ``[E, N + 1, A]`` the last ``N + 1`` issued actions, oldest first (zeros
-        before the episode, as the wrapper's default action).
+      history: ``[E, N + 1, A]`` the last ``N + 1`` issued actions as the environment gets
+        them (clipped to [-1, 1]), oldest first (zeros before the episode, as the wrapper's
+        default action).
       time: int32, the episode step ``t`` of the last decision.
     """
 
@@ -595,7 +596,7 @@ class DelayedDreamer(Dreamer):
             post=post,
             held_at=held,
             report=obs.executed_age.astype(jnp.int32),
-            history=jnp.concatenate([history[:, 1:], action[:, None]], 1),
+            history=jnp.concatenate([history[:, 1:], jnp.clip(action, -1, 1)[:, None]], 1),
             time=t,
         )
         return action, new

@@ -28,6 +28,7 @@ from flax import struct
 
 from delayjax import replay as rb
 from delayjax.dreamer.agent import ActState, Dreamer, TrainState
+from delayjax.dreamer.diagnostics import diagnostics
 from delayjax.envs.protocol import truncated as _truncated
 
 
@@ -45,6 +46,8 @@ class LoopConfig:
       max_denominator: largest ``env_steps`` a block may take to realise the train ratio.
       max_replay_bytes: refuse (``ValueError``, before anything is allocated) a replay larger
         than this, summed over seeds; ``None``: no limit.
+      diag_steps / diag_micro: horizon of the d-step prediction error (at most the batch
+        length) and number of micro-batches of the gradient variance in ``Loop.diagnose``.
     """
 
     num_envs: int = 16
@@ -54,6 +57,8 @@ class LoopConfig:
     blocks_per_chunk: int = 64
     max_denominator: int = 64
     max_replay_bytes: int | None = None
+    diag_steps: int = 8
+    diag_micro: int = 4
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "capacity", "blocks_per_chunk", "max_denominator"):
@@ -62,6 +67,11 @@ class LoopConfig:
                 raise ValueError(f"LoopConfig.{name} must be a positive int, got {v!r}")
         if not self.train_ratio > 0:
             raise ValueError(f"LoopConfig.train_ratio must be > 0, got {self.train_ratio}")
+        if self.diag_steps < 1 or self.diag_micro < 2:
+            raise ValueError(
+                f"LoopConfig needs diag_steps >= 1 and diag_micro >= 2, got {self.diag_steps}, "
+                f"{self.diag_micro}"
+            )
         if self.train_start < 0:
             raise ValueError(f"LoopConfig.train_start must be >= 0, got {self.train_start}")
 
@@ -148,6 +158,11 @@ class Loop:
                 f"({self.describe_replay()}); lower capacity, num_envs or seeds"
             )
         self.fused = jax.default_backend() != "cpu" if fused is None else bool(fused)
+        if c.batch_size % config.diag_micro:
+            raise ValueError(
+                f"LoopConfig.diag_micro={config.diag_micro} must divide the batch size "
+                f"{c.batch_size}"
+            )
 
         def batched(fun):
             return jax.vmap(fun) if seeds > 1 else fun
@@ -156,6 +171,8 @@ class Loop:
             self.init = jax.jit(lambda key: jax.vmap(self._init_one)(jax.random.split(key, seeds)))
         else:
             self.init = jax.jit(self._init_one)
+        self.diagnose = jax.jit(batched(self._diagnose_one))
+        self._evaluate = {}
         if self.fused:
             self.chunk = jax.jit(batched(self._chunk_one), donate_argnums=0)
         else:
@@ -223,6 +240,52 @@ class Loop:
             episode_length=length,
         )
         return state, stats
+
+    def _diagnose_one(self, state: LoopState, key: jax.Array) -> dict:
+        """Prediction errors and world-model gradient variance on a fresh replay batch
+        (``delayjax.dreamer.diagnostics``); call once the replay is ready."""
+        k_sample, k_diag = jax.random.split(key)
+        batch, _ = rb.sample(
+            state.replay, k_sample, self.agent.config.batch_size, self.replay_config
+        )
+        cfg = self.config
+        steps = min(cfg.diag_steps, self.agent.config.batch_length)
+        return diagnostics(self.agent, state.train, batch, k_diag, steps, cfg.diag_micro)
+
+    def evaluate(self, state: LoopState, env: Any, key: jax.Array, max_steps: int) -> jax.Array:
+        """Returns of one evaluation episode per environment of ``env`` (a batched env of the
+        training env's kind, e.g. with another ``num_envs``) with the policy's mean action.
+
+        ``[num_envs]`` (``[seeds, num_envs]``); steps stop counting once an episode is done.
+        """
+        fun = self._evaluate.get((id(env), max_steps))
+        if fun is None:
+            one = lambda s, k: self._evaluate_one(s, env, k, max_steps)  # noqa: E731
+            fun = jax.jit(jax.vmap(one) if self.seeds > 1 else one)
+            self._evaluate[(id(env), max_steps)] = fun
+        keys = jax.random.split(key, self.seeds) if self.seeds > 1 else key
+        return fun(state, keys)
+
+    def _evaluate_one(self, state: LoopState, env: Any, key: jax.Array, max_steps: int):
+        agent, params = self.agent, state.train.params
+        n = env.num_envs
+        k_env, k_run = jax.random.split(key)
+        delay = agent.delay_input(state.train)
+        kwargs = {} if delay is None else dict(delay=delay)
+
+        def step(carry, k):
+            env_state, act, ret, done = carry
+            action, act = agent.act(
+                params, act, env_state.obs, env_state.first, k, explore=False, **kwargs
+            )
+            ret = ret + jnp.where(done | env_state.first, 0.0, env_state.reward)
+            done = done | env_state.done
+            env_state = env.step(env_state, jnp.clip(action, -1.0, 1.0))
+            return (env_state, act, ret, done), None
+
+        init = (env.reset(k_env), agent.act_initial(n), jnp.zeros(n), jnp.zeros(n, bool))
+        (_, _, ret, _), _ = jax.lax.scan(step, init, jax.random.split(k_run, max_steps))
+        return ret
 
     def _ready(self, state: LoopState) -> jax.Array:
         """Bool ``[]``: the replay holds a window and ``train_start`` steps per env."""
