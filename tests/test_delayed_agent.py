@@ -51,14 +51,19 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize(("method", "K", "model", "train_actions"), CASES)
-def test_without_delays_every_method_is_plain_dreamer(method, K, model, train_actions):
+@pytest.fixture(scope="module")
+def plain():
+    """Plain DreamerV3's losses on a random batch."""
     base = Dreamer(CFG, OBS, 2)
     state = base.init(jax.random.PRNGKey(0))
     batch = _batch(base, 3, 1 + CFG.batch_length, seed=1)
-    ref_total, (ref, ref_metrics, _, ref_post) = base.loss(
-        state.params, state.slow_critic, state.retnorm, batch, jax.random.PRNGKey(2)
-    )
+    out = base.loss(state.params, state.slow_critic, state.retnorm, batch, jax.random.PRNGKey(2))
+    return state, batch, out
+
+
+@pytest.mark.parametrize(("method", "K", "model", "train_actions"), CASES)
+def test_without_delays_every_method_is_plain_dreamer(plain, method, K, model, train_actions):
+    state, batch, (ref_total, (ref, ref_metrics, _, ref_post)) = plain
     agent = DelayedDreamer(
         CFG, OBS, 2, method=method, K=K, model=model, train_actions=train_actions
     )

@@ -27,6 +27,7 @@ from delayjax.delays.execution import (
     paper_execution,
     reachable_age_paths,
 )
+from delayjax.delays.paths import most_likely_ages
 from delayjax.delays.stats import DelayStats
 from delayjax.delays.wrapper import (
     AgentObservation,
@@ -60,6 +61,7 @@ __all__ = [
     "executed_age_transition",
     "from_pmf",
     "geometric",
+    "most_likely_ages",
     "paper_execution",
     "parse",
     "quantile",
