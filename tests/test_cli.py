@@ -33,11 +33,23 @@ def test_debug_preset_defaults_are_a_short_cpu_run(capsys):
     assert "float32 compute" in out
 
 
-def test_unbuilt_and_unknown_methods_are_clear_errors(capsys):
-    assert train.main(["--method", "expected", "--dry-run"]) == 2
-    assert "method 'expected' is not built yet" in capsys.readouterr().err
-    assert train.main(["--method", "sac", "--dry-run"]) == 2
-    assert "unknown method 'sac'" in capsys.readouterr().err
+def test_unknown_methods_and_bad_K_are_clear_errors(capsys):
+    with pytest.raises(SystemExit) as err:
+        train.main(["--method", "sac", "--dry-run"])
+    assert err.value.code == 2
+    assert "invalid choice: 'sac'" in capsys.readouterr().err
+    assert train.main(["--method", "expected", "--K", "0", "--dry-run"]) == 2
+    assert "--K must be >= 1" in capsys.readouterr().err
+
+
+def test_delayed_method_describes_its_agent_and_replay(capsys):
+    argv = ["--task", "cartpole_balance", "--obs", "proprio", "--preset", "debug"]
+    assert train.main([*argv, "--method", "expected", "--K", "2", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "method expected (K=2, exact model, estimated online delay pmf)" in out
+    assert "action_buffer: float32[12,1]" in out and "valid: bool[]" in out
+    assert train.main([*argv, "--method", "latent", "--true-pmf", "--dry-run"]) == 0
+    assert "method latent (true delay pmf)" in capsys.readouterr().out
     assert train.main(["--seeds", "0", "--dry-run"]) == 2
     assert "--seeds must be >= 1" in capsys.readouterr().err
 

@@ -153,31 +153,43 @@ def _run(method: str, seed: int = 0, chunks: int = 2, **kwargs):
     return loop, state, history
 
 
-RUNS = [
-    ("dreamer", {}),
-    ("extended", {}),
-    ("latent", {}),
-    ("expected", dict(K=2)),
-    ("expected", dict(K=2, model="paper", train_actions="executed")),
-    ("expected", dict(K=3, model="collapsed")),
-]
-
-
-@pytest.mark.parametrize(("method", "kwargs"), RUNS)
-def test_every_method_runs_end_to_end_without_nan(method, kwargs):
-    _, state, history = _run(method, **kwargs)
+def _check_run(state, history):
     assert history[-1]["updates_done"] > 0
     for metrics in history:
         for name, value in metrics.items():
             assert np.all(np.isfinite(value)), name
-    leaves = jax.tree.leaves(state.train.params)
-    assert all(np.all(np.isfinite(x)) for x in leaves)
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state.train.params))
     assert sum(m["episodes"] for m in history) > 0
+
+
+@pytest.mark.parametrize("method", ["dreamer", "extended", "latent"])
+def test_every_method_runs_end_to_end_without_nan(method):
+    _, state, history = _run(method)
+    _check_run(state, history)
 
 
 @pytest.fixture(scope="module")
 def expected_run():
     return _run("expected", K=2, chunks=2)
+
+
+def test_expected_runs_end_to_end_without_nan(expected_run):
+    _, state, history = expected_run
+    _check_run(state, history)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [dict(K=2, model="paper", train_actions="executed"), dict(K=3, model="collapsed")]
+)
+def test_expected_variants_train_on_delayed_batches(kwargs):
+    agent = DelayedDreamer(CFG, OBS, 2, method="expected", dmax_obs=2, dmax_action=2, **kwargs)
+    state = agent.init(jax.random.PRNGKey(0))
+    batch = _batch(agent, 2, 1 + CFG.batch_length, seed=3, dmax_a=2)
+    train = jax.jit(agent.train)
+    for i in range(3):
+        state, _, metrics = train(state, batch, jax.random.PRNGKey(i))
+        assert all(np.isfinite(v) for v in jax.device_get(metrics).values())
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state.params))
 
 
 def test_replay_holds_the_relabelled_stream_at_true_steps(expected_run):

@@ -47,7 +47,8 @@ class LoopConfig:
       max_replay_bytes: refuse (``ValueError``, before anything is allocated) a replay larger
         than this, summed over seeds; ``None``: no limit.
       diag_steps / diag_micro: horizon of the d-step prediction error (at most the batch
-        length) and number of micro-batches of the gradient variance in ``Loop.diagnose``.
+        length) and the most micro-batches of the gradient variance in ``Loop.diagnose`` (the
+        largest count up to it that divides the batch size).
     """
 
     num_envs: int = 16
@@ -158,11 +159,6 @@ class Loop:
                 f"({self.describe_replay()}); lower capacity, num_envs or seeds"
             )
         self.fused = jax.default_backend() != "cpu" if fused is None else bool(fused)
-        if c.batch_size % config.diag_micro:
-            raise ValueError(
-                f"LoopConfig.diag_micro={config.diag_micro} must divide the batch size "
-                f"{c.batch_size}"
-            )
 
         def batched(fun):
             return jax.vmap(fun) if seeds > 1 else fun
@@ -249,8 +245,11 @@ class Loop:
             state.replay, k_sample, self.agent.config.batch_size, self.replay_config
         )
         cfg = self.config
-        steps = min(cfg.diag_steps, self.agent.config.batch_length)
-        return diagnostics(self.agent, state.train, batch, k_diag, steps, cfg.diag_micro)
+        c = self.agent.config
+        steps = min(cfg.diag_steps, c.batch_length)
+        # The most micro-batches up to diag_micro that split the batch evenly.
+        micro = max((m for m in range(2, cfg.diag_micro + 1) if c.batch_size % m == 0), default=2)
+        return diagnostics(self.agent, state.train, batch, k_diag, steps, micro)
 
     def evaluate(self, state: LoopState, env: Any, key: jax.Array, max_steps: int) -> jax.Array:
         """Returns of one evaluation episode per environment of ``env`` (a batched env of the

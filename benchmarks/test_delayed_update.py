@@ -1,0 +1,129 @@
+"""Cost of one update of the delay-aware agent per method and merge period K (pytest-benchmark).
+
+One jitted scan of ``UPDATES`` updates (sample a batch of windows from a filled replay of random
+delayed records, loss, gradient, LaProp, slow critic, write-back), as ``test_train_step``'s
+``update`` case, for ``dreamer``, ``extended``, ``latent`` and ``expected`` at several ``K``
+and execution models, on the same sizes. ``extra_info`` carries the method, ``K``, the model
+and the updates per call. Environment variables:
+
+- ``DELAYJAX_BENCH_PRESET`` (``size12m`` pixels, ``size1m`` proprio (default), ``debug``),
+- ``DELAYJAX_BENCH_DELAYS`` ``dmax_o,dmax_a`` (default ``8,4``, the paper's protocol),
+- ``DELAYJAX_BENCH_BATCH`` (``BxT``, default the preset's), ``DELAYJAX_BENCH_DTYPE``.
+
+Run: ``pytest benchmarks/test_delayed_update.py --benchmark-only``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from delayjax import replay as rb
+from delayjax.dreamer import DelayedDreamer, preset
+
+PRESET = os.environ.get("DELAYJAX_BENCH_PRESET", "size1m")
+DMAX_O, DMAX_A = (int(v) for v in os.environ.get("DELAYJAX_BENCH_DELAYS", "8,4").split(","))
+_BATCH = os.environ.get("DELAYJAX_BENCH_BATCH")
+DTYPE = os.environ.get("DELAYJAX_BENCH_DTYPE")
+UPDATES = 4
+NUM_ENVS = 4
+OBS = (64, 64, 3) if PRESET == "size12m" else (24,)
+ACTIONS = 6  # walker
+
+CASES = [
+    ("dreamer", 1, "exact"),
+    ("extended", 1, "exact"),
+    ("latent", 1, "exact"),
+    ("expected", 1, "exact"),
+    ("expected", 2, "exact"),
+    ("expected", 4, "exact"),
+    ("expected", 2, "paper"),
+    ("expected", 4, "collapsed"),
+]
+
+
+def _agent(method: str, K: int, model: str) -> DelayedDreamer:
+    overrides = {} if DTYPE is None else {"compute_dtype": DTYPE}
+    if _BATCH:
+        b, t = (int(v) for v in _BATCH.split("x"))
+        overrides.update(batch_size=b, batch_length=t)
+    return DelayedDreamer(
+        preset(PRESET, **overrides),
+        OBS,
+        ACTIONS,
+        method=method,
+        dmax_obs=DMAX_O,
+        dmax_action=DMAX_A,
+        K=K,
+        model=model,
+    )
+
+
+def _filled_replay(agent: DelayedDreamer, cfg: rb.ReplayConfig, key: jax.Array):
+    spec = agent.example_record()
+
+    def leaf(k, name, s):
+        shape = (NUM_ENVS, cfg.capacity, *s.shape)
+        if s.dtype == jnp.uint8:
+            high = agent.config.classes if name == "stoch" else 256
+            return jax.random.randint(k, shape, 0, high).astype(jnp.uint8)
+        if s.dtype == jnp.bool_:
+            if name == "valid":
+                return jnp.ones(shape, bool)
+            return jax.random.bernoulli(k, 0.01, shape)
+        if jnp.issubdtype(s.dtype, jnp.integer):
+            return jax.random.randint(k, shape, 0, DMAX_A + 1).astype(s.dtype)
+        return jax.random.normal(k, shape).astype(s.dtype)
+
+    keys = jax.random.split(key, len(spec))
+    data = {n: leaf(k, n, s) for k, (n, s) in zip(keys, spec.items(), strict=True)}
+    full = jnp.int32(cfg.capacity)
+    return rb.ReplayState(data=data, write=full, filled=full)
+
+
+@pytest.mark.parametrize(("method", "K", "model"), CASES)
+def test_delayed_update(benchmark, method, K, model):
+    agent = _agent(method, K, model)
+    c = agent.config
+    cfg = rb.ReplayConfig(4 * c.batch_length, NUM_ENVS, c.batch_length + 1)
+    k_agent, k_replay = jax.random.split(jax.random.key(0))
+    train = agent.init(k_agent)
+    carry = (train, _filled_replay(agent, cfg, k_replay))
+
+    def run(carry, key):
+        def one(c_, k):
+            train, replay = c_
+            k_sample, k_train = jax.random.split(k)
+            batch, (env_i, start) = rb.sample(replay, k_sample, c.batch_size, cfg)
+            train, post, metrics = agent.train(train, batch, k_train)
+            replay = rb.update(replay, (env_i, start + 1), agent.write_back(post))
+            return (train, replay), metrics["loss"]
+
+        return jax.lax.scan(one, carry, jax.random.split(key, UPDATES))
+
+    step = jax.jit(run, donate_argnums=0)
+    start = time.perf_counter()
+    carry, _ = jax.block_until_ready(step(carry, jax.random.key(1)))
+    compile_s = time.perf_counter() - start
+    state = {"carry": carry}
+
+    def go():
+        state["carry"], losses = step(state["carry"], jax.random.key(2))
+        jax.block_until_ready(losses)
+
+    benchmark.extra_info.update(
+        method=method,
+        K=K,
+        model=model,
+        preset=PRESET,
+        delays=f"{DMAX_O},{DMAX_A}",
+        batch=f"{c.batch_size}x{c.batch_length}",
+        dtype=c.compute_dtype,
+        updates=UPDATES,
+        compile_s=compile_s,
+    )
+    benchmark.pedantic(go, rounds=3, warmup_rounds=1)
