@@ -90,9 +90,11 @@ def test_delayed_update(benchmark, method, K, model):
     agent = _agent(method, K, model)
     c = agent.config
     cfg = rb.ReplayConfig(4 * c.batch_length, NUM_ENVS, c.batch_length + 1)
-    k_agent, k_replay = jax.random.split(jax.random.key(0))
-    train = agent.init(k_agent)
-    carry = (train, _filled_replay(agent, cfg, k_replay))
+    def init(key):
+        k_agent, k_replay = jax.random.split(key)
+        return agent.init(k_agent), _filled_replay(agent, cfg, k_replay)
+
+    carry = jax.jit(init)(jax.random.key(0))  # one program: distinct buffers to donate
 
     def run(carry, key):
         def one(c_, k):

@@ -30,7 +30,7 @@ from delayjax.dreamer import PRESETS, Dreamer, Loop, LoopConfig, block_shape, pa
 from delayjax.dreamer.beliefs import BELIEFS
 from delayjax.dreamer.delayed import METHODS as DELAYED_METHODS
 from delayjax.dreamer.delayed import DelayedDreamer
-from delayjax.dreamer.delayed_loop import DelayedBatch, DelayedLoop
+from delayjax.dreamer.delayed_loop import DelayedLoop, delayed_envs
 from delayjax.envs import TASKS
 from delayjax.expected import EXPECTED_MODELS
 
@@ -223,7 +223,7 @@ def _envs(args: argparse.Namespace, delay: DelayConfig, num_envs: int):
     )
     if args.method == "oracle":
         return env, env
-    return env, DelayedBatch(DelayedEnv(env.env, delay), num_envs)
+    return env, delayed_envs(DelayedEnv(env.env, delay), num_envs)
 
 
 def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:

@@ -13,7 +13,7 @@ from delayjax.dreamer import Dreamer, LoopConfig, preset
 from delayjax.dreamer.beliefs import age_window, take_age
 from delayjax.dreamer.categorical import unimix
 from delayjax.dreamer.delayed import DelayedDreamer
-from delayjax.dreamer.delayed_loop import DelayedBatch, DelayedLoop
+from delayjax.dreamer.delayed_loop import DelayedLoop, delayed_envs
 from delayjax.envs import LinearEnv
 
 OBS = (7,)
@@ -144,7 +144,7 @@ def _run(method: str, seed: int = 0, chunks: int = 2, **kwargs):
     )
     agent = DelayedDreamer(CFG, (5,), 2, method=method, dmax_obs=2, dmax_action=2, **kwargs)
     config = LoopConfig(num_envs=2, train_ratio=24, capacity=128, blocks_per_chunk=25)
-    loop = DelayedLoop(agent, DelayedBatch(env, 2), config)
+    loop = DelayedLoop(agent, delayed_envs(env, 2), config)
     state = loop.init(jax.random.PRNGKey(seed))
     history = []
     for _ in range(chunks):
@@ -257,4 +257,4 @@ def test_loop_refuses_an_agent_built_for_other_delays():
     env = DelayedEnv(LinearEnv(action_size=2), DelayConfig(obs_delay=uniform(1)))
     agent = DelayedDreamer(CFG, (5,), 2, method="dreamer", dmax_obs=2)
     with pytest.raises(ValueError, match="dmax_obs=2"):
-        DelayedLoop(agent, DelayedBatch(env, 2), LoopConfig(num_envs=2, train_ratio=24))
+        DelayedLoop(agent, delayed_envs(env, 2), LoopConfig(num_envs=2, train_ratio=24))

@@ -14,7 +14,7 @@ from delayjax.dreamer.agent import ActState, Dreamer, Losses, TrainState, param_
 from delayjax.dreamer.categorical import KLTerms, categorical_kl, kl_loss, unimix
 from delayjax.dreamer.config import PRESETS, DreamerConfig, preset
 from delayjax.dreamer.delayed import DelayedActState, DelayedDreamer
-from delayjax.dreamer.delayed_loop import DelayedBatch, DelayedLoop
+from delayjax.dreamer.delayed_loop import DelayedLoop, delayed_envs
 from delayjax.dreamer.diagnostics import diagnostics, prediction_errors
 from delayjax.dreamer.gradvar import microbatch_grad_variance
 from delayjax.dreamer.loop import Loop, LoopConfig, LoopState, block_shape
@@ -42,7 +42,6 @@ __all__ = [
     "RSSM",
     "ActState",
     "DelayedActState",
-    "DelayedBatch",
     "DelayedDreamer",
     "DelayedLoop",
     "Dreamer",
@@ -58,6 +57,7 @@ __all__ = [
     "TrainState",
     "block_shape",
     "categorical_kl",
+    "delayed_envs",
     "diagnostics",
     "kl_loss",
     "lambda_return",

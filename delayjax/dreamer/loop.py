@@ -212,14 +212,19 @@ class Loop:
             episode_length=jnp.zeros((n,), jnp.int32),
         )
 
-    def _env_step(self, state: LoopState, key: jax.Array):
+    def _interact(self, state: LoopState, key: jax.Array) -> LoopState:
+        """Act on the current observation, store the replay record, step the environments."""
         agent, env_state = self.agent, state.env
         first, last = env_state.first, env_state.done
         terminal = last & ~_truncated(env_state)
         action, act = agent.act(state.train.params, state.act, env_state.obs, first, key)
         record = agent.record(act, env_state.obs, action, env_state.reward, first, last, terminal)
-        replay = rb.add(state.replay, record)
         next_env = self.env.step(env_state, jnp.clip(action, -1.0, 1.0))
+        return state.replace(env=next_env, act=act, replay=rb.add(state.replay, record))
+
+    def _env_step(self, state: LoopState, key: jax.Array):
+        env_state = state.env
+        first, last = env_state.first, env_state.done
         ret = jnp.where(first, 0.0, state.episode_return + env_state.reward)
         length = jnp.where(first, 0, state.episode_length + 1)
         stats = dict(
@@ -227,13 +232,8 @@ class Loop:
             return_sum=jnp.where(last, ret, 0.0).sum(),
             length_sum=jnp.where(last, length, 0).sum(),
         )
-        state = state.replace(
-            env=next_env,
-            act=act,
-            replay=replay,
-            env_steps=state.env_steps + 1,
-            episode_return=ret,
-            episode_length=length,
+        state = self._interact(state, key).replace(
+            env_steps=state.env_steps + 1, episode_return=ret, episode_length=length
         )
         return state, stats
 

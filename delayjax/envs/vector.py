@@ -5,7 +5,10 @@ the training loop uses, the same as ``envs.make``'s ``BatchedDMCEnv``: ``reset(k
 ``step(state, action [num_envs, A])``; the state exposes ``obs``, ``reward``, ``done``,
 ``truncated`` and ``first`` with a leading ``num_envs`` axis. An environment whose episode ended
 (``done``) is reset by the next ``step`` (its action is ignored), so the final observation of
-every episode is seen once, as DreamerV3's driver expects.
+every episode is seen once, as DreamerV3's driver expects. With ``auto_reset=False`` the
+environments run on as they are, for environments that start episodes themselves (``DelayedEnv``
+must: an outer reset would drop the records still pending at an episode's end); ``first`` is
+then the inner state's.
 """
 
 from __future__ import annotations
@@ -44,15 +47,21 @@ class VectorState:
     def truncated(self) -> jax.Array:
         return jax.vmap(truncated)(self.inner)
 
+    @property
+    def record(self) -> Any:
+        """The inner states' released records (``DelayedEnv``)."""
+        return self.inner.record
+
 
 class VectorEnv:
     """See the module docstring. ``reset`` and ``step`` are pure and jittable."""
 
-    def __init__(self, env: Env, num_envs: int) -> None:
+    def __init__(self, env: Env, num_envs: int, auto_reset: bool = True) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         self.env = env
         self.num_envs = num_envs
+        self.auto_reset = bool(auto_reset)
 
     @property
     def action_size(self) -> int:
@@ -61,13 +70,16 @@ class VectorEnv:
     def reset(self, key: jax.Array) -> VectorState:
         k_env, k_next = jax.random.split(key)
         inner = jax.vmap(self.env.reset)(jax.random.split(k_env, self.num_envs))
-        return VectorState(inner, jnp.ones((self.num_envs,), bool), k_next)
+        first = inner.first if not self.auto_reset else jnp.ones((self.num_envs,), bool)
+        return VectorState(inner, first, k_next)
 
     def step(self, state: VectorState, action: jax.Array) -> VectorState:
         action = jnp.asarray(action)
         check_batched_action(action, self.num_envs, self.action_size)
         k_reset, k_next = jax.random.split(state.key)
         stepped = jax.vmap(self.env.step)(state.inner, action)
+        if not self.auto_reset:
+            return VectorState(stepped, stepped.first, k_next)
         fresh = jax.vmap(self.env.reset)(jax.random.split(k_reset, self.num_envs))
         done = state.inner.done
         inner = jax.vmap(tree_where)(done, fresh, stepped)
