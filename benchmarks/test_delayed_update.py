@@ -90,6 +90,7 @@ def test_delayed_update(benchmark, method, K, model):
     agent = _agent(method, K, model)
     c = agent.config
     cfg = rb.ReplayConfig(4 * c.batch_length, NUM_ENVS, c.batch_length + 1)
+
     def init(key):
         k_agent, k_replay = jax.random.split(key)
         return agent.init(k_agent), _filled_replay(agent, cfg, k_replay)
