@@ -239,3 +239,21 @@ def test_replay_too_large_is_refused_before_allocation():
     config = LoopConfig(num_envs=2, train_ratio=16, capacity=10**9, max_replay_bytes=2**30)
     with pytest.raises(ValueError, match=r"the replay needs .* GiB for 3 seed\(s\)"):
         Loop(agent, VectorEnv(ENV, 2), config, seeds=3)
+
+
+def test_diagnostics_and_evaluation_for_vmapped_seeds():
+    loop = _loop(seeds=2, blocks=12)
+    state = loop.init(jax.random.key(0))
+    state, metrics = loop.chunk(state)
+    assert np.all(np.asarray(metrics["updates_done"]) > 0)
+    diag = jax.device_get(loop.diagnose(state, jax.random.key(1)))
+    for name, value in diag.items():
+        assert np.shape(value) == (2,) and np.all(np.isfinite(value)), name
+    assert np.all(diag["grad_var"] > 0) and diag["pred_kl_1"][0] != diag["pred_kl_1"][1]
+    returns = loop.evaluate(state, VectorEnv(ENV, 3), jax.random.key(2), max_steps=14)
+    assert returns.shape == (2, 3) and np.all(np.isfinite(returns))
+    # The mean action is deterministic: the same key repeats the episodes, another does not.
+    again = loop.evaluate(state, VectorEnv(ENV, 3), jax.random.key(2), max_steps=14)
+    other = loop.evaluate(state, VectorEnv(ENV, 3), jax.random.key(3), max_steps=14)
+    np.testing.assert_array_equal(returns, again)
+    assert np.all(returns != other)

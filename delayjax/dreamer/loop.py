@@ -167,7 +167,7 @@ class Loop:
             self.init = jax.jit(lambda key: jax.vmap(self._init_one)(jax.random.split(key, seeds)))
         else:
             self.init = jax.jit(self._init_one)
-        self.diagnose = jax.jit(batched(self._diagnose_one))
+        self._diagnose = jax.jit(batched(self._diagnose_one))
         self._evaluate = {}
         if self.fused:
             self.chunk = jax.jit(batched(self._chunk_one), donate_argnums=0)
@@ -251,19 +251,25 @@ class Loop:
         micro = max((m for m in range(2, cfg.diag_micro + 1) if c.batch_size % m == 0), default=2)
         return diagnostics(self.agent, state.train, batch, k_diag, steps, micro)
 
+    def diagnose(self, state: LoopState, key: jax.Array) -> dict:
+        """:meth:`_diagnose_one` for every seed (one key; leaves ``[seeds]`` if ``seeds > 1``)."""
+        return self._diagnose(state, self._seed_keys(key))
+
+    def _seed_keys(self, key: jax.Array) -> jax.Array:
+        return jax.random.split(key, self.seeds) if self.seeds > 1 else key
+
     def evaluate(self, state: LoopState, env: Any, key: jax.Array, max_steps: int) -> jax.Array:
         """Returns of one evaluation episode per environment of ``env`` (a batched env of the
         training env's kind, e.g. with another ``num_envs``) with the policy's mean action.
 
         ``[num_envs]`` (``[seeds, num_envs]``); steps stop counting once an episode is done.
         """
-        fun = self._evaluate.get((id(env), max_steps))
+        fun = self._evaluate.get((env, max_steps))
         if fun is None:
             one = lambda s, k: self._evaluate_one(s, env, k, max_steps)  # noqa: E731
             fun = jax.jit(jax.vmap(one) if self.seeds > 1 else one)
-            self._evaluate[(id(env), max_steps)] = fun
-        keys = jax.random.split(key, self.seeds) if self.seeds > 1 else key
-        return fun(state, keys)
+            self._evaluate[(env, max_steps)] = fun
+        return fun(state, self._seed_keys(key))
 
     def _evaluate_one(self, state: LoopState, env: Any, key: jax.Array, max_steps: int):
         agent, params = self.agent, state.train.params
