@@ -8,12 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from delayjax.delays import DelayConfig, DelayedEnv, uniform
+from delayjax.delays import DelayConfig, DelayedEnv, constant, uniform
 from delayjax.dreamer import Dreamer, LoopConfig, preset
 from delayjax.dreamer.beliefs import age_window, take_age
 from delayjax.dreamer.categorical import unimix
 from delayjax.dreamer.delayed import DelayedDreamer
 from delayjax.dreamer.delayed_loop import DelayedLoop, delayed_envs
+from delayjax.dreamer.rssm import RSSMState
 from delayjax.envs import LinearEnv
 
 OBS = (7,)
@@ -258,3 +259,37 @@ def test_loop_refuses_an_agent_built_for_other_delays():
     agent = DelayedDreamer(CFG, (5,), 2, method="dreamer", dmax_obs=2)
     with pytest.raises(ValueError, match="dmax_obs=2"):
         DelayedLoop(agent, delayed_envs(env, 2), LoopConfig(num_envs=2, train_ratio=24))
+
+
+@pytest.mark.parametrize(("K", "model"), [(2, "exact"), (3, "paper"), (3, "collapsed")])
+def test_with_a_constant_action_delay_the_expected_filter_is_the_executed_path(K, model):
+    """All weight on one path: the branch tree (shared noise across branches) must give the
+    plain filter driven by the executed actions ``a_{k-2}``, whatever K and the model."""
+    agent = DelayedDreamer(
+        CFG, OBS, 2, method="expected", dmax_obs=1, dmax_action=2, K=K, model=model
+    )
+    state = agent.init(jax.random.PRNGKey(7))
+    batch = _batch(agent, 2, 1 + CFG.batch_length, seed=8, dmax_a=2)
+    batch["executed_age"] = jnp.full_like(batch["executed_age"], 2)
+    batch["prev_age"] = jnp.full_like(batch["prev_age"], 2)
+    # One issued sequence a_{-N} .. a_{L-1}: every record's buffer is the N actions before it.
+    L, N = batch["action"].shape[1], agent.buffer_size
+    issued = jax.random.normal(jax.random.PRNGKey(6), (2, N + L, 2))
+    batch["action"] = issued[:, N:]
+    batch["action_buffer"] = jnp.stack([issued[:, k : k + N] for k in range(L)], 1)
+    params, rssm, key = state.params, agent.rssm, jax.random.PRNGKey(9)
+    start = RSSMState(
+        jax.random.normal(jax.random.PRNGKey(4), (2, CFG.deter)),
+        jax.nn.one_hot(batch["stoch"][:, 0], CFG.classes),
+    )
+    tokens = agent._flat_apply("enc", params["enc"], batch["obs"][:, 1:])
+    post, post_probs, prior = agent.observe(params, start, tokens, batch, key, constant(2))
+    executed = batch["action_buffer"][:, :-1, -2]  # a_{k-2} for window step k
+    _, want, logits = rssm.observe(
+        params["rssm"], start, tokens, executed, batch["is_first"][:, 1:], key
+    )
+    want_prior = unimix(rssm.prior(params["rssm"], want.deter), CFG.unimix)
+    np.testing.assert_allclose(post.deter, want.deter, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(post.stoch, want.stoch, atol=1e-6)
+    np.testing.assert_allclose(post_probs, unimix(logits, CFG.unimix), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(prior, want_prior, rtol=1e-5, atol=1e-7)

@@ -330,8 +330,8 @@ class DelayedDreamer(Dreamer):
         deter = rssm.core(p, parents.deter, parents.stoch, actions)
         prior = unimix(rssm.prior(p, deter), mix)
         token = jnp.broadcast_to(token, (*deter.shape[:-1], token.shape[-1]))
-        logits = rssm.posterior(p, deter, token)
-        return RSSMState(deter, rssm.sample(logits, key)), unimix(logits, mix), prior
+        post = unimix(rssm.posterior(p, deter, token), mix)
+        return RSSMState(deter, rssm.sample_probs(post, key, shared=1)), post, prior
 
     def _merged(self, branches: RSSMState, post, prior, w, key):
         """Branch-weighted output of a step; ``w`` ``[B, n]`` sums to one over ``n``."""
@@ -339,7 +339,7 @@ class DelayedDreamer(Dreamer):
         deter = jnp.einsum("nb,nbd->bd", wt, branches.deter.astype(jnp.float32))
         post_m = jnp.einsum("nb,nbsc->bsc", wt, post)
         prior_m = jnp.einsum("nb,nbsc->bsc", wt, prior)
-        z = self.rssm.sample_probs(post_m, key)  # the branches' own key: one branch = plain
+        z = self.rssm.sample_probs(post_m, key)  # the branches' noise: one branch = its own z
         return RSSMState(deter.astype(branches.deter.dtype), z), post_m, prior_m
 
     def _tree_block(self, p, pmf, start: RSSMState, xs):

@@ -176,9 +176,15 @@ class RSSM:
         """One-hot sample of ``unimix(logits)`` with straight-through gradients."""
         return self.sample_probs(unimix(logits, self.unimix), key)
 
-    def sample_probs(self, probs: jax.Array, key: jax.Array) -> jax.Array:
-        """One-hot sample of probabilities ``[..., stoch, classes]``, straight-through."""
-        index = jax.random.categorical(key, jnp.log(probs))
+    def sample_probs(self, probs: jax.Array, key: jax.Array, shared: int = 0) -> jax.Array:
+        """One-hot sample of probabilities ``[..., stoch, classes]``, straight-through.
+
+        Gumbel-max with noise drawn for ``probs.shape[shared:]``: the ``shared`` leading axes
+        (branches of the delay-aware filter) see the same noise, common random numbers, so a
+        branch and a merge of branches with all weight on it draw the same sample.
+        """
+        noise = jax.random.gumbel(key, probs.shape[shared:], jnp.float32)
+        index = jnp.argmax(jnp.log(probs.astype(jnp.float32)) + noise, -1)
         onehot = jax.nn.one_hot(index, self.classes, dtype=probs.dtype)
         return (onehot + probs - sg(probs)).astype(self.dtype)
 
