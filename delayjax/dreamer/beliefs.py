@@ -23,19 +23,11 @@ import jax
 import jax.numpy as jnp
 
 from delayjax.delays import execution
+from delayjax.delays.paths import most_likely_ages
 from delayjax.dreamer.categorical import unimix
 from delayjax.dreamer.rssm import RSSM, RSSMState
 
 BELIEFS = ("issued", "mode", "expected", "executed")
-
-
-def step_law(pmf: jax.Array, report: jax.Array, model: str) -> jax.Array:
-    """Law of ``e_k`` given the report ``e_{k-1}`` (int ``[...]``): ``[..., dmax_a + 1]``."""
-    report = jnp.asarray(report, jnp.int32)
-    if model == "paper":
-        law = execution.executed_age_marginal(pmf, "paper")
-        return jnp.broadcast_to(law, (*report.shape, law.shape[-1]))
-    return execution.executed_age_transition(pmf)[report]
 
 
 def law_table(pmf: jax.Array, report: jax.Array, horizon: int, model: str) -> jax.Array:
@@ -53,6 +45,25 @@ def law_table(pmf: jax.Array, report: jax.Array, horizon: int, model: str) -> ja
     powers = jax.lax.scan(body, jnp.eye(trans.shape[0], dtype=trans.dtype), None, length=horizon)
     rows = powers[1][:, report]  # [horizon, ..., dmax + 1]
     return jnp.moveaxis(rows, 0, -2)
+
+
+def most_likely_paths(pmf: jax.Array, report: jax.Array, horizon: int, model: str) -> jax.Array:
+    """The ``mode`` belief: most likely ages ``e_k .. e_{k+horizon-1}`` given each report
+    ``e_{k-1}`` (int ``[n]``), ``[n, horizon]`` (``collapsed`` follows the ``exact`` chain)."""
+    chain = "paper" if model == "paper" else "exact"
+    return jax.vmap(lambda r: most_likely_ages(pmf, horizon, model=chain, init_age=r))(report)
+
+
+def mean_step(rssm: RSSM, params: Any):
+    """``(state, action) -> state`` on one unbatched state whose ``z`` is a law: the next ``h``
+    and the unimix prior of ``z`` (the transition ``expected_latent`` expands)."""
+
+    def step(state: RSSMState, action: jax.Array) -> RSSMState:
+        deter = rssm.core(params, state.deter[None], state.stoch[None], action[None])[0]
+        probs = unimix(rssm.prior(params, deter), rssm.unimix)
+        return RSSMState(deter, probs.astype(state.stoch.dtype))
+
+    return step
 
 
 def age_window(buffer: jax.Array, action: jax.Array, dmax_a: int) -> jax.Array:
@@ -99,6 +110,7 @@ __all__ = [
     "age_window",
     "expected_transition",
     "law_table",
-    "step_law",
+    "mean_step",
+    "most_likely_paths",
     "take_age",
 ]

@@ -47,7 +47,6 @@ from flax import struct
 from delayjax.delays import execution
 from delayjax.delays import stats as delay_stats
 from delayjax.delays.distributions import validate_pmf
-from delayjax.delays.paths import most_likely_ages
 from delayjax.delays.wrapper import AgentObservation, StepRecord
 from delayjax.dreamer.agent import Dreamer, TrainState
 from delayjax.dreamer.beliefs import (
@@ -55,6 +54,8 @@ from delayjax.dreamer.beliefs import (
     age_window,
     expected_transition,
     law_table,
+    mean_step,
+    most_likely_paths,
     take_age,
 )
 from delayjax.dreamer.categorical import unimix
@@ -258,22 +259,20 @@ class DelayedDreamer(Dreamer):
             return jnp.zeros_like(report)
         if belief == "executed":
             return executed
-        model = "paper" if self.model == "paper" else "exact"
-        one = lambda r: most_likely_ages(pmf, 1, model=model, init_age=r)[0]  # noqa: E731
-        return jax.vmap(one)(report.reshape(-1)).reshape(report.shape)
+        return most_likely_paths(pmf, report.reshape(-1), 1, self.model).reshape(report.shape)
 
     def observe(self, params, start, tokens, batch, key, delay):
         """The filter over steps ``1..T`` under the training belief (see the module docstring)."""
         c, rssm, p = self.config, self.rssm, params["rssm"]
         belief, pmf = self.belief, delay
-        windows = age_window(
-            batch["action_buffer"][:, :-1], batch["action"][:, :-1], self.dmax_action
-        )
-        reports = batch["prev_age"][:, :-1]  # e_{k-2}: known with o_{k-1}
-        is_first = batch["is_first"][:, 1:]
         if belief == "issued":
             return super().observe(params, start, tokens, batch, key, delay)
         if belief in ("mode", "executed"):
+            windows = age_window(
+                batch["action_buffer"][:, :-1], batch["action"][:, :-1], self.dmax_action
+            )
+            reports = batch["prev_age"][:, :-1]  # e_{k-2}: known with o_{k-1}
+            is_first = batch["is_first"][:, 1:]
             ages = self._path_ages(belief, pmf, reports, batch["executed_age"][:, :-1])
             actions = take_age(windows, ages)
             _, post, logits = rssm.observe(p, start, tokens, actions, is_first, key)
@@ -402,17 +401,6 @@ class DelayedDreamer(Dreamer):
         stacked = jax.tree.map(lambda *x: jnp.stack(x), *outs)
         return outs[-1][0], stacked
 
-    def _tree_step(self, p):
-        """``(state, action) -> state`` on one unbatched tree state (``stoch``: probabilities)."""
-        rssm, mix = self.rssm, self.config.unimix
-
-        def step(state: RSSMState, action: jax.Array) -> RSSMState:
-            deter = rssm.core(p, state.deter[None], state.stoch[None], action[None])[0]
-            probs = unimix(rssm.prior(p, deter), mix)
-            return RSSMState(deter, probs.astype(state.stoch.dtype))
-
-        return step
-
     # -- imagination for the actor-critic -----------------------------------------------------
 
     def imagine(self, params, starts, rest, key, delay):
@@ -422,11 +410,10 @@ class DelayedDreamer(Dreamer):
         buffer = rest["action_buffer"].reshape(n, self.buffer_size, self.action_size)
         report = rest["prev_age"].reshape(n)  # e_{k-1}
         belief = self.imagine_belief
-        model = "paper" if self.model == "paper" else "exact"
         if belief == "expected":
             laws = jnp.swapaxes(law_table(pmf, report, H, self.model), 0, 1)  # [H, n, d+1]
         elif belief == "mode":
-            paths = jax.vmap(lambda r: most_likely_ages(pmf, H, model=model, init_age=r))(report)
+            paths = most_likely_paths(pmf, report, H, self.model)
             laws = jax.nn.one_hot(paths.T, dmax_a + 1)
         else:
             laws = jnp.broadcast_to(jax.nn.one_hot(0, dmax_a + 1), (H, n, dmax_a + 1))
@@ -486,22 +473,21 @@ class DelayedDreamer(Dreamer):
         gap = jnp.where(first, 1, held - carry.held_at)
         prev = _mask(carry.post, ~first)
         report = jnp.where(first, 0, carry.report)
-        model = "paper" if self.model == "paper" else "exact"
-        laws = law_table(pmf, report, G, self.model)  # [E, G, d+1]
+        if belief in ("expected", "executed"):
+            laws = law_table(pmf, report, G, self.model)  # [E, G, d+1]
         if belief == "mode":
-            paths = jax.vmap(lambda r: most_likely_ages(pmf, G, model=model, init_age=r))(report)
+            paths = most_likely_paths(pmf, report, G, self.model)
         keys = jax.random.split(key, G)
 
         def step(state: RSSMState, i):
             active, final = i <= gap, i == gap
             tau = carry.held_at + i - 1
             window = _mask(self._history_window(history, t, tau), ~first)
-            law = laws[:, i - 1]
-            if belief == "executed":
-                law = jnp.where(
-                    final[:, None], jax.nn.one_hot(obs.executed_age, law.shape[-1]), law
-                )
             if belief in ("expected", "executed"):
+                law = laws[:, i - 1]
+                if belief == "executed":
+                    age = jax.nn.one_hot(obs.executed_age, law.shape[-1])
+                    law = jnp.where(final[:, None], age, law)
                 deter, prior = expected_transition(rssm, p, state, window, law)
             else:
                 ages = jnp.zeros_like(report) if belief == "issued" else paths[:, i - 1]
@@ -527,8 +513,7 @@ class DelayedDreamer(Dreamer):
             return post
         d = self.dmax_action
         if how == "mode":
-            model = "paper" if self.model == "paper" else "exact"
-            paths = jax.vmap(lambda r: most_likely_ages(pmf, H, model=model, init_age=r))(report)
+            paths = most_likely_paths(pmf, report, H, self.model)
 
             def step(state, inputs):
                 i, k = inputs
@@ -546,7 +531,7 @@ class DelayedDreamer(Dreamer):
             )
             start = RSSMState(post.deter, post.stoch.astype(jnp.float32))
             states, _, _ = expected_latent(
-                self._tree_step(p),
+                mean_step(self.rssm, p),
                 start,
                 issued,
                 pmf,

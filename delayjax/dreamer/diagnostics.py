@@ -20,9 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from delayjax.delays.paths import most_likely_ages
 from delayjax.dreamer.agent import Dreamer, TrainState
-from delayjax.dreamer.beliefs import age_window, take_age
+from delayjax.dreamer.beliefs import age_window, mean_step, most_likely_paths, take_age
 from delayjax.dreamer.categorical import categorical_kl, unimix
 from delayjax.dreamer.gradvar import microbatch_grad_variance
 from delayjax.dreamer.rssm import RSSMState
@@ -78,11 +77,8 @@ def prediction_errors(
     _, post, logits = rssm.observe(p, start, tokens, executed, rest["is_first"], key)
     states = jax.tree.map(lambda s, x: jnp.concatenate([s[:, None], x], 1), start, post)
     ref = unimix(logits, c.unimix)  # [B, T, ...] reference z law of window steps 1..T
-    model_ = "paper" if model == "paper" else "exact"
 
-    def tree_step(state: RSSMState, action: jax.Array) -> RSSMState:
-        deter = rssm.core(p, state.deter[None], state.stoch[None], action[None])[0]
-        return RSSMState(deter, unimix(rssm.prior(p, deter), c.unimix))
+    tree_step = mean_step(rssm, p)
 
     def predict(d: int):
         n = T - d + 1  # starts j = 0..T-d
@@ -109,9 +105,7 @@ def prediction_errors(
             last = jax.tree.map(lambda x: x[:, -1], per_step)
         else:
             if belief == "mode":
-                ages = jax.vmap(lambda r: most_likely_ages(pmf, d, model=model_, init_age=r))(
-                    report
-                )
+                ages = most_likely_paths(pmf, report, d, model)
             else:
                 ages = jnp.zeros((B * n, d), jnp.int32)
             last = s0
