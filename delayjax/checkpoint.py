@@ -108,20 +108,31 @@ class Checkpoints:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
-    def save(self, step: int, state: Any, config: dict) -> None:
-        """Saves ``state`` and ``config`` (JSON-serialisable) as checkpoint ``step``; blocks
-        until written, so the caller may donate ``state`` afterwards."""
+    def save(self, step: int, state: Any, config: dict, meta: dict | None = None) -> None:
+        """Saves ``state`` and ``config`` (JSON-serialisable) as checkpoint ``step``, with
+        ``meta`` (JSON, not compared on restore: what the caller needs to know to restore);
+        blocks until written, so the caller may donate ``state`` afterwards."""
         flat = _flat(_unkey(state))
         args = ocp.args.Composite(
             state=ocp.args.StandardSave(flat),
             config=ocp.args.JsonSave(config),
             layout=ocp.args.JsonSave(_layout(flat)),
+            meta=ocp.args.JsonSave(meta or {}),
         )
         self._manager.save(step, args=args, force=True)
         self._manager.wait_until_finished()
 
     def config(self, step: int | None = None) -> dict:
         return self._metadata(self._step(step))[0]
+
+    def meta(self, step: int | None = None) -> dict:
+        """The ``meta`` saved with checkpoint ``step`` (default: the latest)."""
+        step = self._step(step)
+        args = ocp.args.Composite(meta=ocp.args.JsonRestore())
+        try:
+            return dict(self._manager.restore(step, args=args)["meta"])
+        except (ValueError, KeyError, FileNotFoundError) as err:
+            raise CheckpointError(f"checkpoint {self.directory}/{step} has no meta: {err}") from err
 
     def _metadata(self, step: int) -> tuple[dict, dict]:
         """The saved configuration and array layout of checkpoint ``step`` (one read)."""

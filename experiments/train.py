@@ -13,6 +13,7 @@ measures the dynamics diagnostics (prediction errors, world-model gradient varia
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import pathlib
@@ -24,7 +25,7 @@ import jax
 import numpy as np
 
 from delayjax import __version__, delays, envs
-from delayjax.checkpoint import CheckpointError, Checkpoints
+from delayjax.checkpoint import CheckpointError, Checkpoints, config_diff
 from delayjax.delays import DelayConfig, DelayedEnv
 from delayjax.dreamer import PRESETS, Dreamer, Loop, LoopConfig, block_shape, param_count, preset
 from delayjax.dreamer.beliefs import BELIEFS
@@ -33,6 +34,9 @@ from delayjax.dreamer.delayed import DelayedDreamer
 from delayjax.dreamer.delayed_loop import DelayedLoop, delayed_envs
 from delayjax.envs import TASKS
 from delayjax.expected import EXPECTED_MODELS
+from experiments import schema
+from experiments.progress import Progress
+from experiments.tensorboard import EventWriter
 
 METHODS = ("oracle", *DELAYED_METHODS)
 
@@ -73,11 +77,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--method",
-        default="oracle",
+        default="expected",
         choices=METHODS,
-        help="oracle: DreamerV3 without delays; dreamer: DreamerV3 on the delayed task; "
-        "extended: plus the last dmax_o + dmax_a actions; latent: imagines the current state "
-        "along the most likely execution path; expected: the paper's expected latents.",
+        help="expected (default): the paper's expected latents; oracle: DreamerV3 without "
+        "delays; dreamer: DreamerV3 on the delayed task; extended: plus the last dmax_o + dmax_a "
+        "actions; latent: imagines the current state along the most likely execution path.",
     )
     parser.add_argument(
         "-K", "--K", type=int, default=4, help="merge period of the expected latent (expected)."
@@ -105,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval-every",
         type=int,
         default=10,
-        help="reports between evaluation episodes (0: never; also after the last chunk).",
+        help="reports between evaluations (0: never; also after the last report).",
     )
     parser.add_argument(
         "--eval-episodes", type=int, default=4, help="evaluation episodes per seed."
@@ -151,24 +155,44 @@ def build_parser() -> argparse.ArgumentParser:
         "--report-every",
         type=int,
         default=None,
-        help="frames per printed summary line (one jitted chunk; default frames/100, >= 500).",
+        help="frames per summary line, metrics row and diagnostics (default frames/100, >= 500; "
+        "the progress bar moves about ten times per report).",
     )
     parser.add_argument(
         "--logdir",
         default=None,
-        help="directory for checkpoints (the last 3, atomic) and the run's config.json; "
+        help="run directory: config.json, metrics.jsonl, TensorBoard events and checkpoints/; "
         "without it nothing is saved.",
+    )
+    parser.add_argument(
+        "--resume",
+        metavar="DIR",
+        default=None,
+        help="continue the run in DIR from its latest checkpoint, with its saved flags (flags "
+        "given here must match them, except the run-only ones: logdir, checkpoint and "
+        "progress settings).",
     )
     parser.add_argument(
         "--checkpoint-every",
         type=int,
         default=10,
-        help="chunks between checkpoints (also saved at the end and on Ctrl-C / SIGTERM).",
+        help="reports between checkpoints (also saved at the end and on Ctrl-C / SIGTERM).",
     )
     parser.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the run in --logdir from its latest checkpoint (same flags required).",
+        "--keep-checkpoints", type=int, default=3, help="checkpoints kept (the latest ones)."
+    )
+    parser.add_argument(
+        "--checkpoint-replay",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="store the replay buffer in checkpoints (large; without it a resumed run refills "
+        "an empty replay and is no longer bit-identical to a straight one).",
+    )
+    parser.add_argument(
+        "--progress",
+        default="auto",
+        choices=("auto", "on", "off"),
+        help="progress bar on stderr (auto: when stderr is a terminal).",
     )
     parser.add_argument(
         "--dry-run", action="store_true", help="build and describe everything, then exit."
@@ -177,11 +201,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: Flags that do not change what is computed, so they may differ on --resume.
-RUN_ONLY_FLAGS = ("logdir", "resume", "dry_run", "checkpoint_every")
-
+RUN_ONLY_FLAGS = (
+    "logdir",
+    "resume",
+    "dry_run",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "checkpoint_replay",
+    "progress",
+)
 
 #: Defaults of --frames, --num-envs, --train-ratio: the recipe's, and a few CPU minutes for debug.
 RUN_DEFAULTS = {"recipe": (1_000_000, 16, 512.0), "debug": (4000, 4, 32.0)}
+
+#: Jitted chunks (progress-bar updates) per report, at most.
+TICKS_PER_REPORT = 10
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -189,7 +223,7 @@ def _check_args(args: argparse.Namespace) -> None:
     args.frames = frames if args.frames is None else args.frames
     args.num_envs = num_envs if args.num_envs is None else args.num_envs
     args.train_ratio = ratio if args.train_ratio is None else args.train_ratio
-    for name in ("frames", "num_envs", "seeds", "eval_episodes", "K"):
+    for name in ("frames", "num_envs", "seeds", "eval_episodes", "K", "keep_checkpoints"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.report_every is not None and args.report_every < 1:
@@ -198,8 +232,52 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--eval-every must be >= 0, got {args.eval_every}")
     if args.checkpoint_every < 1:
         raise ValueError(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
-    if args.resume and args.logdir is None:
-        raise ValueError("--resume needs --logdir, the directory of the run to continue")
+
+
+def _given_flags(argv: list[str] | None) -> set[str]:
+    """Destinations of the flags that ``argv`` sets explicitly."""
+    unset = object()  # not a string: argparse leaves it alone
+    parser = build_parser()
+    parser.set_defaults(**dict.fromkeys(vars(parser.parse_args([])), unset))
+    return {k for k, v in vars(parser.parse_args(argv)).items() if v is not unset}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The checked flags. With ``--resume DIR``: the run's saved flags (``DIR/config.json``),
+    run-only flags as given; a computational flag given with another value is an error naming
+    it. Raises ``ValueError``; argparse exits on unknown flags or choices."""
+    args = build_parser().parse_args(argv)
+    if args.resume is None:
+        _check_args(args)
+        return args
+    run = pathlib.Path(args.resume)
+    if args.logdir is not None and pathlib.Path(args.logdir).resolve() != run.resolve():
+        raise ValueError(
+            f"--logdir {args.logdir} and --resume {args.resume} name different runs; "
+            "give only --resume DIR"
+        )
+    path = run / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"cannot resume: {path} does not exist (is {run} a run directory?)")
+    try:
+        saved = json.loads(path.read_text())["flags"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"cannot resume: {path} is not a run config ({err})") from err
+    given = _given_flags(argv)
+    merged = {**vars(args), **{k: v for k, v in saved.items() if k not in RUN_ONLY_FLAGS}}
+    merged.update({k: getattr(args, k) for k in given if k not in RUN_ONLY_FLAGS})
+    resumed = argparse.Namespace(**merged)
+    resumed.logdir = args.resume
+    _check_args(resumed)
+    diff = config_diff(
+        {k: v for k, v in saved.items() if k not in RUN_ONLY_FLAGS}, run_config(resumed)
+    )
+    if diff:
+        raise ValueError(
+            f"--resume {args.resume}: flags differ from the run's (saved -> given): "
+            + "; ".join(diff)
+        )
+    return resumed
 
 
 def _replay_budget() -> int | None:
@@ -226,6 +304,47 @@ def _envs(args: argparse.Namespace, delay: DelayConfig, num_envs: int):
     return env, delayed_envs(DelayedEnv(env.env, delay), num_envs)
 
 
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How a run is cut: ``chunks`` jitted chunks of ``blocks_per_chunk`` blocks, a report
+    (summary line, metrics row, diagnostics) every ``chunks_per_report`` chunks and after the
+    last; the progress bar moves every chunk."""
+
+    chunks: int
+    chunks_per_report: int
+    blocks_per_chunk: int
+    frames_per_chunk: int
+
+    @property
+    def frames(self) -> int:
+        return self.chunks * self.frames_per_chunk
+
+    @property
+    def reports(self) -> int:
+        return math.ceil(self.chunks / self.chunks_per_report)
+
+    def is_report(self, chunk: int) -> bool:
+        """Whether a report follows chunk ``chunk`` (0-based)."""
+        return (chunk + 1) % self.chunks_per_report == 0 or chunk + 1 == self.chunks
+
+
+def make_plan(args: argparse.Namespace, env_steps_per_block: int) -> Plan:
+    """The :class:`Plan` of ``--frames`` and ``--report-every`` (whole blocks of whole env
+    steps, see ``delayjax.dreamer.loop``)."""
+    frames_per_env_step = args.num_envs * args.action_repeat
+    report = args.report_every or max(500, args.frames // 100)
+    frames_per_block = frames_per_env_step * env_steps_per_block
+    blocks_per_report = max(1, round(report / frames_per_block))
+    blocks = math.ceil(blocks_per_report / min(TICKS_PER_REPORT, blocks_per_report))
+    chunks = max(1, math.ceil(args.frames / (blocks * frames_per_block)))
+    return Plan(
+        chunks=chunks,
+        chunks_per_report=math.ceil(blocks_per_report / blocks),
+        blocks_per_chunk=blocks,
+        frames_per_chunk=blocks * frames_per_block,
+    )
+
+
 def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
     """The loop for the parsed arguments and a dict describing the run."""
     env, train_env = _envs(args, delay, args.num_envs)
@@ -249,20 +368,17 @@ def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
             pred_steps=max(1, min(delay.dmax_obs, config.batch_length)),
         )
     c = agent.config
-    frames_per_env_step = args.num_envs * args.action_repeat
-    report = args.report_every or max(500, args.frames // 100)
-    # A chunk is whole blocks; blocks are whole env steps (see delayjax.dreamer.loop).
     probe = LoopConfig(num_envs=args.num_envs, train_ratio=args.train_ratio)
     env_steps, _ = block_shape(probe, c.batch_size, c.batch_length)
-    blocks = max(1, round(report / (frames_per_env_step * env_steps)))
-    total_env_steps = math.ceil(args.frames / frames_per_env_step)
-    chunks = max(1, math.ceil(total_env_steps / (blocks * env_steps)))
-    capacity = max(chunks * blocks * env_steps, c.batch_length + c.replay_context)
+    plan = make_plan(args, env_steps)
+    capacity = max(
+        plan.chunks * plan.blocks_per_chunk * env_steps, c.batch_length + c.replay_context
+    )
     config = LoopConfig(
         num_envs=args.num_envs,
         train_ratio=args.train_ratio,
         capacity=capacity,
-        blocks_per_chunk=blocks,
+        blocks_per_chunk=plan.blocks_per_chunk,
         max_replay_bytes=_replay_budget(),
         diag_steps=max(1, min(delay.dmax_obs or 8, c.batch_length)),
         diag_micro=min(4, c.batch_size),
@@ -275,26 +391,29 @@ def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
     if args.eval_every:
         eval_env = _envs(args, delay, args.eval_episodes)[1]
     eval_steps = env.env.agent_steps_per_episode + delay.dmax_obs + 2
-    info = dict(preset=name, env=env, chunks=chunks, eval_env=eval_env, eval_steps=eval_steps)
+    info = dict(preset=name, env=env, plan=plan, eval_env=eval_env, eval_steps=eval_steps)
     return loop, info
 
 
+def delay_config(args: argparse.Namespace) -> DelayConfig:
+    return DelayConfig(
+        obs_delay=delays.parse(args.obs_delay),
+        action_delay=delays.parse(args.action_delay),
+        obs_mode=args.delay_mode,
+        action_mode=args.delay_mode,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
-        _check_args(args)
-        config = DelayConfig(
-            obs_delay=delays.parse(args.obs_delay),
-            action_delay=delays.parse(args.action_delay),
-            obs_mode=args.delay_mode,
-            action_mode=args.delay_mode,
-        )
+        args = parse_args(argv)
+        config = delay_config(args)
         loop, info = build(args, config)
-    except ValueError as err:
+    except ValueError as err:  # CheckpointError included
         print(f"error: {err}", file=sys.stderr)
         return 2
-    env, agent = info["env"], loop.agent
-    exact = delays.executed_age_marginal(delays.parse(args.action_delay), "exact")
+    env, agent, plan = info["env"], loop.agent, info["plan"]
+    exact = delays.executed_age_marginal(config.action_delay, "exact")
     print(
         f"delayjax {__version__}: task {args.task}, observation delay 0..{config.dmax_obs}, "
         f"action delay 0..{config.dmax_action} ({args.delay_mode})."
@@ -315,14 +434,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"{loop.describe_replay()} per seed.")
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}).")
-    frames_per_chunk = loop.policy_steps_per_chunk * args.action_repeat
     print(
-        f"plan: {info['chunks']} chunks of {frames_per_chunk:,} frames and "
-        f"{loop.updates_per_chunk} updates each."
+        f"plan: {plan.frames:,} frames in {plan.reports} reports of "
+        f"{plan.chunks_per_report * plan.frames_per_chunk:,} frames and "
+        f"{plan.chunks_per_report * loop.updates_per_chunk} updates "
+        f"({plan.chunks} chunks of {plan.frames_per_chunk:,} frames)."
     )
     if args.dry_run:
         return 0
-    return _run(loop, args, info, frames_per_chunk)
+    return _run(loop, args, info, argv)
 
 
 def _method_text(args: argparse.Namespace) -> str:
@@ -339,6 +459,23 @@ def run_config(args: argparse.Namespace) -> dict:
     return {k: v for k, v in sorted(vars(args).items()) if k not in RUN_ONLY_FLAGS}
 
 
+def full_config(args: argparse.Namespace, loop: Loop, argv: list[str] | None) -> dict:
+    """What ``config.json`` holds: every flag, the agent's and loop's configs, and where."""
+    return dict(
+        flags=dict(sorted(vars(args).items())),
+        agent=_jsonable(dataclasses.asdict(loop.agent.config)),
+        loop=_jsonable(dataclasses.asdict(loop.config)),
+        delayjax=__version__,
+        jax=jax.__version__,
+        device=f"{jax.devices()[0].device_kind} ({jax.default_backend()})",
+        argv=list(sys.argv[1:] if argv is None else argv),
+    )
+
+
+def _jsonable(tree: dict) -> dict:
+    return json.loads(json.dumps(tree, default=str))
+
+
 class _TerminatedError(Exception):
     """SIGTERM arrived."""
 
@@ -347,114 +484,288 @@ def _on_sigterm(signum, frame):
     raise _TerminatedError()
 
 
-def _run(loop: Loop, args: argparse.Namespace, info: dict, frames_per_chunk: int) -> int:
+#: Chunk metrics that are sums over the chunk (the others are means over its updates).
+_SUMS = ("episodes", "return_sum", "length_sum")
+
+
+class Interval:
+    """Host-side totals of the chunks of one report (per-seed arrays ``[S]``)."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, np.ndarray] = {}
+        self.weighted: dict[str, np.ndarray] = {}
+        self.updates = None
+        self.frames = 0
+        self.seconds = 0.0
+
+    def add(self, metrics: dict, frames: int, seconds: float) -> None:
+        m = {k: np.atleast_1d(np.asarray(v, np.float64)) for k, v in metrics.items()}
+        count = m.pop("updates_done")
+        self.updates = count if self.updates is None else self.updates + count
+        for k, v in m.items():
+            table, v = (self.sums, v) if k in _SUMS else (self.weighted, v * count)
+            table[k] = v if k not in table else table[k] + v
+        self.frames += frames
+        self.seconds += seconds
+
+    def means(self) -> dict[str, np.ndarray]:
+        """Training metrics: means over the interval's updates (0 before training)."""
+        n = np.maximum(self.updates, 1.0)
+        return {k: v / n for k, v in self.weighted.items()}
+
+
+def report_row(
+    interval: Interval,
+    frames: int,
+    updates: int,
+    elapsed: float,
+    seeds: int,
+    diag: dict,
+    evaluation: np.ndarray | None,
+) -> dict:
+    """The ``metrics.jsonl`` row of a report (``experiments.schema``)."""
+    episodes = interval.sums["episodes"]
+    per_seed = lambda x: [float(v) for v in np.broadcast_to(np.asarray(x), (seeds,))]  # noqa: E731
+    row = dict(
+        schema=schema.SCHEMA_VERSION,
+        frames=int(frames),
+        updates=int(updates),
+        elapsed_s=float(elapsed),
+        fps=interval.frames * seeds / max(interval.seconds, 1e-9),
+        ups=float(np.mean(interval.updates)) / max(interval.seconds, 1e-9),
+        train_return=(
+            per_seed(interval.sums["return_sum"] / episodes) if episodes.min() > 0 else None
+        ),
+        episodes=per_seed(episodes),
+        updates_done=per_seed(interval.updates),
+    )
+    row.update({k: per_seed(v) for k, v in sorted(interval.means().items())})
+    row.update({k: per_seed(v) for k, v in sorted(diag.items())})
+    if evaluation is not None:
+        row["eval_return"] = per_seed(np.asarray(evaluation, np.float64).mean(-1))
+    return row
+
+
+#: TensorBoard tag groups of the per-seed fields (the rest go under ``train/``).
+_TB_GROUPS = {
+    "return": ("train_return", "eval_return", "episodes"),
+    "dynamics": ("dyn_loss", "rep_loss", "kl", "pred_kl_1", "pred_kl_d", "pred_h_1", "pred_h_d"),
+    "gradients": ("grad_var", "grad_norm"),
+}
+
+
+def tensorboard_scalars(row: dict) -> dict[str, float]:
+    """``group/field`` -> mean over seeds, for the numeric fields of a metrics row."""
+    group = {k: g for g, keys in _TB_GROUPS.items() for k in keys}
+    out = {"speed/fps": row["fps"], "speed/ups": row["ups"]}
+    for k, v in row.items():
+        if isinstance(v, list):
+            out[f"{group.get(k, 'train')}/{k}"] = float(np.mean(v))
+    return out
+
+
+def summary_line(row: dict, diag_steps: int) -> str:
+    mean = lambda k: float(np.mean(row[k]))  # noqa: E731
+    ret = "       -" if row["train_return"] is None else f"{mean('train_return'):8.1f}"
+    text = (
+        f"frames {row['frames']:>9,}  return {ret}  updates {row['updates']:>6}  "
+        f"fps {row['fps']:7.1f}  upd/s {row['ups']:6.2f}  loss {mean('loss'):9.3f}  "
+        f"dyn {mean('dyn_loss'):6.3f}  rec {mean('rec_loss'):8.3f}  "
+        f"elapsed {row['elapsed_s']:7.1f}s"
+    )
+    if "grad_var" in row:
+        text += (
+            f"  kl1 {mean('pred_kl_1'):6.3f}  kl{diag_steps} {mean('pred_kl_d'):6.3f}  "
+            f"gvar {mean('grad_var'):9.3g}"
+        )
+    if "eval_return" in row:
+        text += f"  eval {mean('eval_return'):8.1f}"
+    return text
+
+
+def _non_finite(metrics: dict) -> list[str]:
+    """``"name (seeds [..])"`` for every loss that is NaN or infinite."""
+    bad = []
+    for k, v in sorted(metrics.items()):
+        v = np.atleast_1d(np.asarray(v))
+        if k.endswith("loss") and not np.isfinite(v).all():
+            bad.append(f"{k} (seeds {np.flatnonzero(~np.isfinite(v)).tolist()})")
+    return bad
+
+
+class _Run:
+    """The files of a run directory (``None`` without ``--logdir``)."""
+
+    def __init__(self, args: argparse.Namespace, plan: Plan) -> None:
+        self.dir = pathlib.Path(args.logdir)
+        self.checkpoints = Checkpoints(
+            self.dir / "checkpoints", keep=args.keep_checkpoints, create=args.resume is None
+        )
+        self.metrics = self.dir / "metrics.jsonl"
+        self.plan = plan
+        self.tb = None
+
+    def last_good(self) -> str:
+        step = self.checkpoints.latest_step
+        if step is None:
+            return f"no checkpoint saved yet in {self.checkpoints.directory}"
+        return (
+            f"last good checkpoint: {self.checkpoints.directory / str(step)} "
+            f"(frame {step * self.plan.frames_per_chunk:,})"
+        )
+
+    def truncate_metrics(self, frames: int) -> None:
+        """Drops rows written after the checkpoint a resumed run starts from."""
+        if not self.metrics.exists():
+            return
+        lines = self.metrics.read_text().splitlines()
+        keep = [line for line in lines if line.strip() and json.loads(line)["frames"] <= frames]
+        self.metrics.write_text("".join(line + "\n" for line in keep))
+
+    def log(self, row: dict) -> None:
+        with self.metrics.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self.tb is None:
+            self.tb = EventWriter(self.dir)
+        self.tb.scalars(tensorboard_scalars(row), step=row["frames"])
+        self.tb.flush()
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _save(run: _Run, done: int, state, args: argparse.Namespace, plan: Plan) -> None:
+    saved = state if args.checkpoint_replay else state.replace(replay=None)
+    meta = dict(frames=done * plan.frames_per_chunk, replay=bool(args.checkpoint_replay))
+    run.checkpoints.save(done, saved, run_config(args), meta=meta)
+
+
+def _restore(run: _Run, loop: Loop, args: argparse.Namespace):
+    """The latest checkpoint's state (with an empty replay if it was saved without one)."""
+    step = run.checkpoints.latest_step
+    if step is None:
+        raise CheckpointError(f"no checkpoint in {run.checkpoints.directory}")
+    meta = run.checkpoints.meta(step)
+    like = jax.eval_shape(loop.init, jax.random.key(args.seed))
+    if meta.get("replay", True):
+        return run.checkpoints.restore(like, run_config(args)), step, True
+    state = run.checkpoints.restore(like.replace(replay=None), run_config(args))
+    return state.replace(replay=loop.empty_replay()), step, False
+
+
+def _run(loop: Loop, args: argparse.Namespace, info: dict, argv: list[str] | None) -> int:
     start = time.perf_counter()
-    config = run_config(args)
-    chunks = info["chunks"]
-    checkpoints, first, log = None, 0, None
+    plan: Plan = info["plan"]
+    run = None
     if args.logdir is not None:
-        logdir = pathlib.Path(args.logdir)
         try:
-            checkpoints = Checkpoints(logdir / "checkpoints", create=not args.resume)
+            run = _Run(args, plan)
         except CheckpointError as err:
             print(f"error: cannot resume: {err}", file=sys.stderr)
             return 2
-        print(f"checkpoints: {checkpoints.directory} (every {args.checkpoint_every} chunks).")
-        log = logdir / "metrics.jsonl"
-        print(f"metrics: {log} (one JSON line per report).")
-    if args.resume:
-        like = jax.eval_shape(loop.init, jax.random.key(args.seed))
+        what = "with" if args.checkpoint_replay else "without"
+        print(
+            f"run directory: {run.dir} (config.json, metrics.jsonl, TensorBoard events; "
+            f"checkpoints/ every {args.checkpoint_every} reports, last {args.keep_checkpoints} "
+            f"kept, {what} the replay)."
+        )
+    first = 0
+    if args.resume is not None:
         try:
-            state = checkpoints.restore(like, config)
+            state, first, exact = _restore(run, loop, args)
         except CheckpointError as err:
             print(f"error: cannot resume: {err}", file=sys.stderr)
             return 2
-        first = checkpoints.latest_step
-        print(f"resumed from chunk {first} of {chunks}.")
+        run.truncate_metrics(first * plan.frames_per_chunk)
+        note = "" if exact else " with an empty replay (saved without it; not bit-identical)"
+        print(f"resumed from frame {first * plan.frames_per_chunk:,}{note}.")
     else:
         state = loop.init(jax.random.key(args.seed))
-        if checkpoints is not None:
-            (logdir / "config.json").write_text(json.dumps(config, indent=1) + "\n")
+        if run is not None:
+            config = full_config(args, loop, argv)
+            (run.dir / "config.json").write_text(json.dumps(config, indent=1) + "\n")
+    on = {"on": True, "off": False}.get(args.progress)
+    bar = Progress(plan.frames, enabled=on)
+    bar.print(f"compiling and running the first chunk ({plan.frames_per_chunk:,} frames)...")
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
-    done = first
+    done, interval, code = first, Interval(), 0
+    latest: dict[str, float] = {}
     try:
-        for i in range(first, chunks):
-            new = _chunk(loop, state, args, i, frames_per_chunk, start, info, log)
-            if new is None:
-                last = checkpoints.latest_step if checkpoints is not None else None
-                where = f"last good checkpoint: chunk {last}" if last else "no checkpoint saved"
-                print(f"{where} ({args.logdir or 'no --logdir'}).", file=sys.stderr)
+        for i in range(first, plan.chunks):
+            t0 = time.perf_counter()
+            new, m = loop.chunk(state)
+            m = jax.device_get(m)
+            frames = (i + 1) * plan.frames_per_chunk
+            updates = int(np.max(jax.device_get(new.train.updates)))
+            bad = _non_finite(m)
+            if bad:
+                where = run.last_good() if run is not None else "no --logdir, nothing saved"
+                bar.close()
+                print(
+                    f"error: non-finite {', '.join(bad)} in the chunk ending at frame "
+                    f"{frames:,} (update {updates:,}); stopping. {where}.",
+                    file=sys.stderr,
+                )
                 return 1
             state, done = new, i + 1
-            if checkpoints is not None and (done % args.checkpoint_every == 0 or done == chunks):
-                checkpoints.save(done, state, config)
+            interval.add(m, plan.frames_per_chunk, time.perf_counter() - t0)
+            if np.min(m["updates_done"]) > 0:
+                latest.update(loss=float(np.mean(m["loss"])), dyn=float(np.mean(m["dyn_loss"])))
+            if plan.is_report(i):
+                row = _report(loop, state, args, info, i, interval, frames, updates, start)
+                interval = Interval()
+                if row["train_return"] is not None:
+                    latest["return"] = float(np.mean(row["train_return"]))
+                bar.print(summary_line(row, loop.config.diag_steps))
+                if run is not None:
+                    run.log(row)
+                    reports = math.ceil(done / plan.chunks_per_report)
+                    if reports % args.checkpoint_every == 0 or done == plan.chunks:
+                        _save(run, done, state, args, plan)
+            bar.update(
+                frames, updates, {k: latest[k] for k in ("return", "loss", "dyn") if k in latest}
+            )
     except (KeyboardInterrupt, _TerminatedError):
-        saved = checkpoints is not None and checkpoints.latest_step == done
-        if checkpoints is not None and done > first and not saved and _alive(state):
-            checkpoints.save(done, state, config)
-            print(f"interrupted: saved chunk {done} to {checkpoints.directory}.", file=sys.stderr)
+        bar.close()
+        saved = run is not None and run.checkpoints.latest_step == done
+        if run is not None and done > first and not saved and _alive(state):
+            _save(run, done, state, args, plan)
+            print(
+                f"interrupted: saved frame {done * plan.frames_per_chunk:,} to "
+                f"{run.checkpoints.directory}; continue with --resume {run.dir}.",
+                file=sys.stderr,
+            )
         else:
             print("interrupted.", file=sys.stderr)
-        return 130
+        code = 130
     finally:
         signal.signal(signal.SIGTERM, previous)
-    print(f"done: {chunks * frames_per_chunk:,} frames in {time.perf_counter() - start:.1f}s.")
-    return 0
+        bar.close()
+        if run is not None:
+            run.close()
+    if code == 0:
+        if run is not None:
+            (run.dir / "done").write_text("")
+        print(f"done: {plan.frames:,} frames in {time.perf_counter() - start:.1f}s.")
+    return code
 
 
-def _chunk(loop: Loop, state, args, i: int, frames_per_chunk: int, start: float, info, log):
-    """One chunk, its diagnostics and summary line (and JSON line in ``log``); returns the new
-    state, or ``None`` on a NaN loss."""
-    t0 = time.perf_counter()
-    new, m = loop.chunk(state)
-    m = jax.device_get(m)
-    dt = time.perf_counter() - t0
+def _report(loop, state, args, info, i, interval, frames, updates, start) -> dict:
+    """Diagnostics (once training started), evaluation when due, and the metrics row."""
+    plan: Plan = info["plan"]
     key = jax.random.fold_in(jax.random.key(args.seed + 1), i)
     diag = {}
-    if np.min(m["updates_done"]) > 0:
-        diag = jax.device_get(loop.diagnose(new, key))
-    last = i + 1 == info["chunks"]
+    if updates > 0:
+        diag = jax.device_get(loop.diagnose(state, key))
     evaluation = None
-    if info["eval_env"] is not None and ((i + 1) % args.eval_every == 0 or last):
-        ret = loop.evaluate(new, info["eval_env"], jax.random.fold_in(key, 1), info["eval_steps"])
+    report = math.ceil((i + 1) / plan.chunks_per_report)
+    last = i + 1 == plan.chunks
+    if info["eval_env"] is not None and (report % args.eval_every == 0 or last):
+        ret = loop.evaluate(state, info["eval_env"], jax.random.fold_in(key, 1), info["eval_steps"])
         evaluation = np.asarray(jax.device_get(ret), np.float64)
-    episodes = np.asarray(m["episodes"], np.float64)
-    ret = np.asarray(m["return_sum"], np.float64) / np.maximum(episodes, 1)
-    ret_text = f"{ret.mean():8.1f}" if episodes.min() > 0 else "       -"
-    bad = sorted(k for k, v in m.items() if k.endswith("loss") and not np.isfinite(v).all())
-    if bad:
-        print(f"error: non-finite {', '.join(bad)} in chunk {i + 1}; stopping.", file=sys.stderr)
-        return None
-    frames = (i + 1) * frames_per_chunk
-    if log is not None:
-        row = dict(
-            frames=frames,
-            elapsed_s=time.perf_counter() - start,
-            train_return=ret.tolist() if episodes.min() > 0 else None,
-            **{k: np.asarray(v).tolist() for k, v in {**m, **diag}.items()},
-        )
-        if evaluation is not None:
-            row["eval_return"] = evaluation.mean(-1).tolist()
-        with log.open("a") as f:
-            f.write(json.dumps(row) + "\n")
-    extra = ""
-    if diag:
-        extra += (
-            f"  kl1 {np.mean(diag['pred_kl_1']):6.3f}  kl{loop.config.diag_steps} "
-            f"{np.mean(diag['pred_kl_d']):6.3f}  gvar {np.mean(diag['grad_var']):9.3g}"
-        )
-    if evaluation is not None:
-        extra += f"  eval {evaluation.mean():8.1f}"
-    print(
-        f"frames {frames:>9,}  return {ret_text}  "
-        f"updates {int(np.asarray(m['updates_done']).mean()):>5}  "
-        f"fps {frames_per_chunk * args.seeds / dt:8.1f}  "
-        f"loss {np.asarray(m['loss']).mean():9.3f}  dyn {np.asarray(m['dyn_loss']).mean():6.3f}  "
-        f"rec {np.asarray(m['rec_loss']).mean():8.3f}  "
-        f"elapsed {time.perf_counter() - start:7.1f}s{extra}",
-        flush=True,
-    )
-    return new
+    elapsed = time.perf_counter() - start
+    return report_row(interval, frames, updates, elapsed, args.seeds, diag, evaluation)
 
 
 def _alive(state) -> bool:

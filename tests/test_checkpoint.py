@@ -9,7 +9,6 @@ import pytest
 from delayjax.checkpoint import CheckpointError, Checkpoints, config_diff
 from delayjax.dreamer import Dreamer, Loop, LoopConfig, preset
 from delayjax.envs import LinearEnv, VectorEnv
-from experiments import train
 
 ENV = LinearEnv(action_size=2, episode_length=12)
 
@@ -93,9 +92,30 @@ def test_missing_empty_and_mismatched_checkpoints_are_errors(loop, tmp_path):
         ck.restore(jax.eval_shape(other.init, jax.random.key(0)))
 
 
-def test_cli_resume_without_a_run_is_a_clear_error(tmp_path, capsys):
-    args = ["--preset", "debug", "--obs", "proprio", "--logdir", str(tmp_path / "x"), "--resume"]
-    assert train.main(args) == 2
-    assert "cannot resume: checkpoint directory" in capsys.readouterr().err
-    assert train.main(["--resume"]) == 2
-    assert "--resume needs --logdir" in capsys.readouterr().err
+def test_corrupt_checkpoint_is_an_error_not_a_fresh_start(loop, tmp_path):
+    state = loop.init(jax.random.key(1))
+    ck = Checkpoints(tmp_path)
+    ck.save(1, state, {"seed": 1}, meta={"replay": True})
+    assert ck.meta(1) == {"replay": True}
+    victims = [p for p in (tmp_path / "1" / "state").rglob("*") if p.is_file() and p.stat().st_size]
+    assert victims
+    for p in victims:  # every data file of the state cut short
+        p.write_bytes(p.read_bytes()[: p.stat().st_size // 3])
+    with pytest.raises(CheckpointError, match="cannot be restored"):
+        Checkpoints(tmp_path, create=False).restore(jax.eval_shape(loop.init, jax.random.key(1)))
+
+
+def test_a_state_without_its_replay_round_trips(loop, tmp_path):
+    state = loop.init(jax.random.key(3))
+    for _ in range(2):
+        state, _ = loop.chunk(state)
+    state = jax.device_get(state)
+    ck = Checkpoints(tmp_path)
+    ck.save(2, state.replace(replay=None), {}, meta={"replay": False})
+    like = jax.eval_shape(loop.init, jax.random.key(0)).replace(replay=None)
+    restored = ck.restore(like).replace(replay=loop.empty_replay())
+    for x, y in zip(
+        _leaves(state.replace(replay=None)), _leaves(restored.replace(replay=None)), strict=True
+    ):
+        np.testing.assert_array_equal(x, y)
+    assert int(restored.replay.filled) == 0 and int(state.replay.filled) > 0

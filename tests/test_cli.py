@@ -1,25 +1,35 @@
-"""The README's main command exists, validates its input and exits cleanly."""
+"""``experiments.train``: flags and their errors, the plan, the metrics rows, NaN stops."""
 
 from __future__ import annotations
 
+import argparse
+import io
+import json
 import subprocess
 import sys
 
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
-from experiments import train
+from experiments import schema, train
+from experiments.progress import Progress, format_duration, render
 
 
-def test_train_defaults_describe_the_recipe_run(capsys):
+def test_train_defaults_are_the_papers_protocol(capsys):
     assert train.main(["--task", "finger_spin", "--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert "task finger_spin" in out and "observation delay 0..8" in out
+    assert "task finger_spin, observation delay 0..8, action delay 0..4 (per_message)" in out
     assert "environment: MJX finger_spin, fast physics, obs pixels (64, 64, 3), 2 actions" in out
     assert "500 agent steps per episode, 16 envs" in out
-    assert "preset size12m, 10,491,078 parameters, bfloat16 compute, batch 16x64" in out
+    assert "method expected (K=4, exact model, estimated online delay pmf)" in out
+    # 10,494,158 (the official count) + the actor's and critic's inputs of 12 actions x 2
+    assert "preset size12m, 10,503,366 parameters, bfloat16 compute, batch 16x64" in out
     assert "train ratio 512 (8 updates per 1 env steps)" in out
-    # 1M frames: 31,250 env steps of 16 envs x 2 frames, in 101 chunks of 312 env steps
-    assert "plan: 101 chunks of 9,984 frames and 2496 updates each" in out
+    # 1M frames = 31,250 env steps of 16 envs x 2 frames; reports every 10k frames (312.5 env
+    # steps -> 312 blocks of one env step), cut into 10 chunks of 32 blocks (1,024 frames).
+    assert "plan: 1,000,448 frames in 98 reports of 10,240 frames and 2560 updates" in out
+    assert "(977 chunks of 1,024 frames)" in out
     assert "obs: uint8[64,64,3]" in out and "deter: bfloat16[2048]" in out
 
 
@@ -28,18 +38,38 @@ def test_debug_preset_defaults_are_a_short_cpu_run(capsys):
     out = capsys.readouterr().out
     assert "6 actions" in out and "4 envs" in out and "preset debug" in out
     assert "train ratio 32 (2 updates per 1 env steps)" in out
-    # 4000 frames = 500 env steps of 4 envs x 2 frames; a line every ~500 frames (62 env steps)
-    assert "plan: 9 chunks of 496 frames and 124 updates each" in out
+    # 4000 frames = 500 env steps of 4 envs x 2 frames; a report every ~500 frames (62 blocks
+    # of one env step -> 9 chunks of 7 blocks = 504 frames)
+    assert "plan: 4,032 frames in 8 reports of 504 frames and 126 updates" in out
+    assert "(72 chunks of 56 frames)" in out
     assert "float32 compute" in out
 
 
-def test_unknown_methods_and_bad_K_are_clear_errors(capsys):
-    with pytest.raises(SystemExit) as err:
-        train.main(["--method", "sac", "--dry-run"])
-    assert err.value.code == 2
-    assert "invalid choice: 'sac'" in capsys.readouterr().err
-    assert train.main(["--method", "expected", "--K", "0", "--dry-run"]) == 2
-    assert "--K must be >= 1" in capsys.readouterr().err
+@pytest.mark.parametrize(
+    ("frames", "envs", "repeat", "block", "report", "want"),
+    [
+        (4000, 4, 2, 1, None, (72, 9, 7, 56)),
+        (1_000_000, 16, 2, 1, None, (977, 10, 32, 1024)),
+        (1000, 2, 1, 4, 100, (63, 6, 2, 16)),  # 12 blocks per report: 6 chunks of 2
+        (1000, 2, 1, 4, 4, (125, 1, 1, 8)),  # reports shorter than a block: one per block
+        (300, 4, 2, 1, 4000, (1, 10, 50, 400)),  # one report longer than the run
+    ],
+)
+def test_plan_cuts_frames_into_whole_chunks_and_reports(frames, envs, repeat, block, report, want):
+    args = argparse.Namespace(
+        frames=frames, num_envs=envs, action_repeat=repeat, report_every=report
+    )
+    plan = train.make_plan(args, block)
+    assert (
+        plan.chunks,
+        plan.chunks_per_report,
+        plan.blocks_per_chunk,
+        plan.frames_per_chunk,
+    ) == want
+    assert plan.frames >= frames and plan.frames - frames < plan.frames_per_chunk
+    assert plan.frames_per_chunk == plan.blocks_per_chunk * block * envs * repeat
+    reports = [i for i in range(plan.chunks) if plan.is_report(i)]
+    assert reports[-1] == plan.chunks - 1 and len(reports) == plan.reports
 
 
 def test_delayed_method_describes_its_agent_and_replay(capsys):
@@ -50,25 +80,201 @@ def test_delayed_method_describes_its_agent_and_replay(capsys):
     assert "action_buffer: float32[12,1]" in out and "valid: bool[]" in out
     assert train.main([*argv, "--method", "latent", "--true-pmf", "--dry-run"]) == 0
     assert "method latent (true delay pmf)" in capsys.readouterr().out
-    assert train.main(["--seeds", "0", "--dry-run"]) == 2
-    assert "--seeds must be >= 1" in capsys.readouterr().err
+    assert train.main([*argv, "--method", "oracle", "--dry-run"]) == 0
+    assert "method oracle (no delays applied)" in capsys.readouterr().out
 
 
-def test_bad_action_repeat_is_a_clear_error(capsys):
-    assert train.main(["--task", "walker_walk", "--action-repeat", "0"]) == 2
-    assert "action_repeat must be in 1..1000, got 0" in capsys.readouterr().err
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--frames", "0"], "--frames must be >= 1, got 0"),
+        (["--num-envs", "0"], "--num-envs must be >= 1, got 0"),
+        (["--seeds", "0"], "--seeds must be >= 1, got 0"),
+        (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
+        (["--K", "0"], "--K must be >= 1, got 0"),
+        (["--keep-checkpoints", "0"], "--keep-checkpoints must be >= 1, got 0"),
+        (["--report-every", "0"], "--report-every must be >= 1, got 0"),
+        (["--eval-every", "-1"], "--eval-every must be >= 0, got -1"),
+        (["--checkpoint-every", "0"], "--checkpoint-every must be >= 1, got 0"),
+        (["--action-delay", "uniform:-3"], "bad delay spec 'uniform:-3': dmax must be a non-neg"),
+        (["--action-delay", "triangle:3"], "bad delay spec 'triangle:3'; valid forms: uniform"),
+        (["--obs-delay", "pmf:0.5,0.2"], "pmf"),
+        (["--action-repeat", "0"], "action_repeat must be in 1..1000, got 0"),
+        (["--train-ratio", "0.001"], "no block of <= 64 env steps realises"),
+        (["--logdir", "a", "--resume", "b"], "--logdir a and --resume b name different runs"),
+    ],
+)
+def test_bad_flags_are_clear_errors(argv, message, capsys):
+    assert train.main([*argv, "--preset", "debug", "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err
 
 
-def test_bad_delay_spec_is_a_clear_error(capsys):
-    assert train.main(["--action-delay", "uniform:-3"]) == 2
-    assert "bad delay spec 'uniform:-3'" in capsys.readouterr().err
-
-
-def test_unknown_task_lists_the_valid_ones(capsys):
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--method", "sac"], "invalid choice: 'sac'"),
+        (["--task", "finger_spn"], "walker_run"),
+        (["--execution-model", "mean"], "'paper', 'exact', 'collapsed'"),
+        (["--obs", "rgb"], "choose from 'pixels', 'proprio'"),
+        (["--delay-mode", "sometimes"], "per_message"),
+        (["--frames", "many"], "invalid int value: 'many'"),
+    ],
+)
+def test_unknown_choices_list_the_valid_ones(argv, message, capsys):
     with pytest.raises(SystemExit) as err:
-        train.main(["--task", "finger_spn"])
+        train.main(argv)
     assert err.value.code == 2
-    assert "walker_run" in capsys.readouterr().err
+    assert message in capsys.readouterr().err
+
+
+def test_resume_of_a_missing_or_foreign_directory_is_a_clear_error(tmp_path, capsys):
+    assert train.main(["--resume", str(tmp_path / "nope")]) == 2
+    assert "cannot resume: " in capsys.readouterr().err
+    (tmp_path / "config.json").write_text("[1, 2]")
+    assert train.main(["--resume", str(tmp_path)]) == 2
+    assert "is not a run config" in capsys.readouterr().err
+
+
+def test_resume_takes_the_saved_flags_and_names_a_changed_one(tmp_path, capsys):
+    saved = train.parse_args(["--task", "cartpole_balance", "--obs", "proprio", "--K", "2"])
+    (tmp_path / "config.json").write_text(json.dumps({"flags": vars(saved)}))
+    args = train.parse_args(["--resume", str(tmp_path), "--keep-checkpoints", "5"])
+    assert (args.task, args.obs, args.K, args.frames) == ("cartpole_balance", "proprio", 2, 10**6)
+    assert args.logdir == str(tmp_path) and args.keep_checkpoints == 5
+    assert train.parse_args(["--resume", str(tmp_path), "--K", "2"]).K == 2  # same value: fine
+    with pytest.raises(ValueError, match=r"flags differ .*K: 2 -> 4; task: 'cartpole_balance'"):
+        train.parse_args(["--resume", str(tmp_path), "--K", "4", "--task", "walker_walk"])
+    assert train.main(["--resume", str(tmp_path), "--method", "oracle"]) == 2
+    assert "method: 'expected' -> 'oracle'" in capsys.readouterr().err
+
+
+def _chunk_metrics(seeds, loss, updates=3.0):
+    m = dict(
+        loss=np.full(seeds, loss), dyn_loss=np.full(seeds, 1.5), rec_loss=np.full(seeds, 2.0),
+        updates_done=np.full(seeds, updates), episodes=np.full(seeds, 1.0),
+        return_sum=np.full(seeds, 10.0), length_sum=np.full(seeds, 500.0),
+    )  # fmt: skip
+    return m
+
+
+def test_interval_weights_means_by_updates_and_sums_episodes():
+    rng = np.random.default_rng(0)
+    interval, parts = train.Interval(), []
+    for _ in range(4):
+        m = dict(
+            loss=rng.normal(size=2), updates_done=rng.integers(0, 5, 2).astype(float),
+            episodes=rng.integers(0, 3, 2).astype(float), return_sum=rng.normal(size=2),
+        )  # fmt: skip
+        parts.append(m)
+        interval.add(m, frames=40, seconds=0.5)
+    w = np.array([p["updates_done"] for p in parts])
+    want = (np.array([p["loss"] for p in parts]) * w).sum(0) / np.maximum(w.sum(0), 1)
+    np.testing.assert_allclose(interval.means()["loss"], want)
+    np.testing.assert_allclose(interval.sums["episodes"], sum(p["episodes"] for p in parts))
+    assert interval.frames == 160 and interval.seconds == 2.0
+
+
+@pytest.mark.parametrize("seeds", [1, 3])
+def test_report_rows_follow_the_schema(seeds):
+    rng = np.random.default_rng(seeds)
+    interval = train.Interval()
+    m = {k: rng.random(seeds) for k in ("loss", "dyn_loss", "rec_loss", "kl", "grad_norm")}
+    counts = dict(updates_done=np.full(seeds, 4.0), episodes=np.full(seeds, 2.0))
+    sums = dict(return_sum=rng.random(seeds), length_sum=np.full(seeds, 9.0))
+    interval.add({**m, **counts, **sums}, 80, 2.0)
+    diag = {k: rng.random(seeds) for k in ("pred_kl_1", "pred_kl_d", "grad_var")}
+    evaluation = rng.random((seeds, 3)) if seeds > 1 else rng.random(3)
+    row = train.report_row(interval, 800, 40, 12.5, seeds, diag, evaluation)
+    schema.validate(json.loads(json.dumps(row)), seeds)
+    np.testing.assert_allclose(row["eval_return"], np.atleast_2d(evaluation).mean(-1))
+    assert row["fps"] == pytest.approx(80 * seeds / 2.0) and row["ups"] == pytest.approx(2.0)
+    np.testing.assert_allclose(row["loss"], m["loss"])
+    tb = train.tensorboard_scalars(row)
+    assert tb["dynamics/pred_kl_d"] == pytest.approx(np.mean(diag["pred_kl_d"]))
+    assert tb["return/eval_return"] == pytest.approx(np.mean(row["eval_return"]))
+    assert tb["train/loss"] == pytest.approx(np.mean(m["loss"])) and "speed/fps" in tb
+    line = train.summary_line(row, 8)
+    assert "frames       800" in line and "kl8" in line and "eval" in line
+
+
+def test_schema_rejects_rows_that_break_it():
+    row = dict(schema=1, frames=10, updates=2, elapsed_s=1.0, fps=1.0, ups=1.0,
+               train_return=None, episodes=[0.0], updates_done=[2.0], loss=[1.0])  # fmt: skip
+    schema.validate(row, 1)
+    for bad, message in [
+        (dict(row, loss=[1.0, 2.0]), "loss must be a list of 1 numbers"),
+        (dict(row, dyn_loss=[float("nan")]), "dyn_loss is not finite"),
+        (dict(row, mystery=[1.0]), "undocumented field 'mystery'"),
+        (dict(row, frames=1.5), "frames must be a non-negative int"),
+        (dict(row, schema=0), "schema 0"),
+        ({k: v for k, v in row.items() if k != "updates"}, "lacks ['updates']"),
+    ]:
+        with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
+            schema.validate(bad, 1)
+    assert "| `grad_var` | seed |" in schema.markdown()
+
+
+class _FakeLoop:
+    """Stands in for ``Loop`` in ``train._run``: chunk metrics from a list, no JAX programs."""
+
+    class _State:
+        def __init__(self, n):
+            self.train = argparse.Namespace(updates=jnp.asarray(n))
+
+    def __init__(self, losses):
+        self.losses = list(losses)
+        self.config = argparse.Namespace(diag_steps=8)
+        self.calls = 0
+
+    def init(self, key):
+        return self._State(0)
+
+    def chunk(self, state):
+        self.calls += 1
+        return self._State(3 * self.calls), _chunk_metrics(1, self.losses.pop(0))
+
+    def diagnose(self, state, key):
+        return dict(grad_var=np.ones(1), pred_kl_1=np.ones(1), pred_kl_d=np.ones(1))
+
+
+def test_a_nan_loss_stops_the_run_naming_step_loss_and_checkpoint(tmp_path, capsys, monkeypatch):
+    saved = []
+    monkeypatch.setattr(train, "_save", lambda run, done, *a: saved.append(done))
+    monkeypatch.setattr(train.Checkpoints, "latest_step", property(lambda self: 2))
+    args = train.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
+    args.checkpoint_every = 1
+    plan = train.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
+    info = dict(plan=plan, eval_env=None)
+    loop = _FakeLoop([1.0, 2.0, 3.0, float("nan"), 5.0, 6.0])
+    monkeypatch.setattr(train, "full_config", lambda *a: {"flags": {}})
+    assert train._run(loop, args, info, []) == 1
+    err = capsys.readouterr().err
+    assert "non-finite loss (seeds [0]) in the chunk ending at frame 224 (update 12)" in err
+    assert f"last good checkpoint: {tmp_path / 'checkpoints' / '2'} (frame 112)" in err
+    assert loop.calls == 4 and saved == [2]  # stopped at once; the NaN state was not saved
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["frames"] for r in rows] == [112] and not (tmp_path / "done").exists()
+
+
+def test_progress_bar_text_rates_and_eta():
+    now = [0.0]
+    out = io.StringIO()
+    bar = Progress(1000, stream=out, enabled=True, clock=lambda: now[0], window=2)
+    assert "- fps" in bar.update(0, 0, {"loss": 3.0})
+    now[0] = 10.0
+    line = bar.update(100, 50, {"return": 12.5, "loss": float("nan")})
+    assert "100/1,000 frames  10.0 fps  5.00 upd/s  ETA 1:30  return 12.5" in line
+    assert "loss" not in line and out.getvalue().count("\r\x1b[K") == 2
+    for t, f in ((20.0, 300), (30.0, 600)):
+        now[0] = t
+        line = bar.update(f, 0, {})
+    assert "25.0 fps" in line  # window of the last two steps: (600 - 100) / 20 s
+    assert format_duration(3725) == "1:02:05" and format_duration(float("nan")) == "?"
+    assert render(5, 10, 1.0, 1.0, 5.0, {}, width=4).startswith("[##..] 5/10 frames")
+    quiet = io.StringIO()
+    Progress(10, stream=quiet).update(5, 1, {})
+    assert quiet.getvalue() == ""  # not a terminal: no bar
 
 
 def test_module_entry_point_runs():
@@ -80,4 +286,4 @@ def test_module_entry_point_runs():
         check=False,
     )
     assert done.returncode == 0, done.stderr
-    assert "task walker_walk" in done.stdout
+    assert "plan:" in done.stdout

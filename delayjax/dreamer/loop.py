@@ -212,6 +212,13 @@ class Loop:
             episode_length=jnp.zeros((n,), jnp.int32),
         )
 
+    def empty_replay(self) -> rb.ReplayState:
+        """An empty replay for every seed (``[seeds]`` leading axis if ``seeds > 1``)."""
+        replay = rb.init(self.replay_config, self.agent.example_record())
+        if self.seeds == 1:
+            return replay
+        return jax.tree.map(lambda x: jnp.repeat(x[None], self.seeds, 0), replay)
+
     def _interact(self, state: LoopState, key: jax.Array) -> LoopState:
         """Act on the current observation, store the replay record, step the environments."""
         agent, env_state = self.agent, state.env

@@ -1,0 +1,220 @@
+"""The paper's experiment grid: ``python -m experiments.grid --preset reduced --root runs/reduced``.
+
+A grid is tasks x maximum action delays x methods (``expected`` once per merge period K), each
+cell one ``experiments.train`` process with its seeds vmapped, logging to ``ROOT/<cell>``. Cells
+run one after the other; a finished cell (its ``done`` marker) is skipped and an interrupted one
+(checkpoints, no marker) resumed, so the same command continues a grid. Flags after ``--`` go to
+every cell (e.g. ``-- --preset debug --train-ratio 64``). ``python -m experiments.report ROOT``
+then writes the tables and figures.
+
+Presets (``--preset``; the other flags override them):
+
+* ``paper``: Table 1 — the six tasks, action delays U[0, d] for d in {2, 4, 8}, observation
+  delay U[0, 8], dreamer, extended, latent and expected with K in {1, 2, 4, 6}, plus the
+  undelayed oracle once per task, five seeds, 1M frames.
+* ``reduced``: one accelerator session's worth — finger_turn_easy and walker_walk, d in {2, 4},
+  dreamer, latent and expected K=2, three seeds, 100k frames.
+* ``delays``: the model-based comparison of Sec. 5.1 (Fig. 5-6) — finger_turn_easy, d = 4,
+  dreamer, latent and expected with K in {1, 2, 4}, three seeds, 100k frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import pathlib
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+
+from delayjax.envs import TASKS
+from experiments.train import METHODS
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """What a grid runs; ``methods`` are ``experiments.train`` methods, ``K`` applies to
+    ``expected`` only and ``oracle`` (undelayed) runs once per task."""
+
+    tasks: tuple[str, ...]
+    action_dmax: tuple[int, ...]
+    methods: tuple[str, ...]
+    K: tuple[int, ...] = (4,)
+    seeds: int = 3
+    frames: int = 100_000
+    obs_dmax: int = 8
+
+    def __post_init__(self) -> None:
+        bad = [t for t in self.tasks if t not in TASKS]
+        if bad:
+            raise ValueError(f"unknown tasks {bad}; valid: {', '.join(TASKS)}")
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad:
+            raise ValueError(f"unknown methods {bad}; valid: {', '.join(METHODS)}")
+        if not self.tasks or not self.methods or not self.action_dmax:
+            raise ValueError("a grid needs at least one task, method and action delay")
+        if min(self.action_dmax) < 0 or self.obs_dmax < 0:
+            raise ValueError(f"delay maxima must be >= 0, got {self.action_dmax}, {self.obs_dmax}")
+        if not self.K or min(self.K) < 1 or self.seeds < 1 or self.frames < 1:
+            got = f"{self.K}, {self.seeds}, {self.frames}"
+            raise ValueError(f"K, seeds and frames must be >= 1, got {got}")
+
+
+PRESETS = {
+    "paper": Grid(
+        tasks=TASKS[:6],
+        action_dmax=(2, 4, 8),
+        methods=("oracle", "dreamer", "extended", "latent", "expected"),
+        K=(1, 2, 4, 6),
+        seeds=5,
+        frames=1_000_000,
+    ),
+    "reduced": Grid(
+        tasks=("finger_turn_easy", "walker_walk"),
+        action_dmax=(2, 4),
+        methods=("dreamer", "latent", "expected"),
+        K=(2,),
+    ),
+    "delays": Grid(
+        tasks=("finger_turn_easy",),
+        action_dmax=(4,),
+        methods=("dreamer", "latent", "expected"),
+        K=(1, 2, 4),
+    ),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One training run of a grid: its directory name and ``experiments.train`` flags."""
+
+    name: str
+    flags: tuple[str, ...]
+
+
+def cells(grid: Grid) -> list[Cell]:
+    """The grid's cells in run order (task, action delay, method, K)."""
+    out = []
+    for task in grid.tasks:
+        common = ("--task", task, "--seeds", str(grid.seeds), "--frames", str(grid.frames))
+        delay = ("--obs-delay", f"uniform:{grid.obs_dmax}")
+        if "oracle" in grid.methods:
+            out.append(Cell(f"{task}-oracle", (*common, "--method", "oracle")))
+        for d, method in itertools.product(grid.action_dmax, grid.methods):
+            flags = (*common, *delay, "--action-delay", f"uniform:{d}", "--method", method)
+            if method == "oracle":
+                continue
+            if method == "expected":
+                out += [Cell(f"{task}-a{d}-expected-K{k}", (*flags, "--K", str(k))) for k in grid.K]
+            else:
+                out.append(Cell(f"{task}-a{d}-{method}", flags))
+    return out
+
+
+def status(path: pathlib.Path) -> str:
+    """``done``, ``resume`` (checkpoints, no marker) or ``new``."""
+    if (path / "done").exists():
+        return "done"
+    if (path / "checkpoints").is_dir() and any((path / "checkpoints").iterdir()):
+        return "resume"
+    return "new"
+
+
+def command(cell: Cell, root: pathlib.Path, extra: Sequence[str]) -> list[str]:
+    """The ``experiments.train`` command line of a cell (``--resume`` if it has checkpoints)."""
+    path = root / cell.name
+    flags = [*cell.flags, *extra]
+    if status(path) == "resume":
+        return [sys.executable, "-m", "experiments.train", *flags, "--resume", str(path)]
+    return [sys.executable, "-m", "experiments.train", *flags, "--logdir", str(path)]
+
+
+def _subprocess(cmd: list[str]) -> int:
+    return subprocess.run(cmd, check=False).returncode
+
+
+def run_grid(
+    grid: Grid,
+    root: pathlib.Path,
+    extra: Sequence[str] = (),
+    runner: Callable[[list[str]], int] = _subprocess,
+    dry_run: bool = False,
+) -> int:
+    """Runs the unfinished cells; returns 0, 130 on Ctrl-C, or 1 if any cell failed (the
+    others still run)."""
+    todo = cells(grid)
+    failed = []
+    for i, cell in enumerate(todo, 1):
+        state = status(root / cell.name)
+        cmd = command(cell, root, extra)
+        print(f"== cell {i}/{len(todo)} {cell.name}: {state}", flush=True)
+        if dry_run:
+            if state != "done":
+                print("   " + " ".join(cmd[1:]))
+            continue
+        if state == "done":
+            continue
+        (root / cell.name).parent.mkdir(parents=True, exist_ok=True)
+        code = runner(cmd)
+        if code == 130:
+            print(f"interrupted in {cell.name}; the same command resumes the grid.")
+            return 130
+        if code != 0 or not (root / cell.name / "done").exists():
+            failed.append(f"{cell.name} (exit {code})")
+    if failed:
+        print(f"failed cells: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    if not dry_run:
+        print(f"grid finished; report: python -m experiments.report {root}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.grid",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="presets: " + "; ".join(f"{k}: {v}" for k, v in PRESETS.items()),
+    )
+    parser.add_argument("--preset", default="reduced", choices=sorted(PRESETS))
+    parser.add_argument("--root", default=None, help="grid directory (default runs/PRESET).")
+    parser.add_argument("--tasks", nargs="+", default=None, choices=TASKS)
+    parser.add_argument("--action-dmax", nargs="+", type=int, default=None)
+    parser.add_argument("--methods", nargs="+", default=None, choices=METHODS)
+    parser.add_argument("-K", "--K", nargs="+", type=int, default=None)
+    parser.add_argument("--seeds", type=int, default=None, help="vmapped seeds per cell.")
+    parser.add_argument("--frames", type=int, default=None)
+    parser.add_argument("--obs-dmax", type=int, default=None)
+    parser.add_argument(
+        "--dry-run", action="store_true", help="list the cells, their state and commands."
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra: list[str] = []
+    if "--" in argv:
+        cut = argv.index("--")
+        argv, extra = argv[:cut], argv[cut + 1 :]
+    args = build_parser().parse_args(argv)
+    fields = ("tasks", "action_dmax", "methods", "K", "seeds", "frames", "obs_dmax")
+    given = {f: getattr(args, f) for f in fields if getattr(args, f) is not None}
+    given = {f: tuple(v) if isinstance(v, list) else v for f, v in given.items()}
+    try:
+        grid = dataclasses.replace(PRESETS[args.preset], **given)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    per_cell = {"--logdir", "--resume", "--task", "--method", "--seeds", "--frames", "--K", "-K"}
+    clash = sorted((per_cell | {"--obs-delay", "--action-delay"}) & set(extra))
+    if clash:
+        print(f"error: {clash} are set per cell by the grid, not after --", file=sys.stderr)
+        return 2
+    root = pathlib.Path(args.root or f"runs/{args.preset}")
+    return run_grid(grid, root, extra, dry_run=args.dry_run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
