@@ -3,10 +3,11 @@
 # GPU machine where delayjax's dependencies import (MuJoCo included). Each finished benchmark is
 # appended at once to $OUT/<part>.jsonl (DELAYJAX_BENCH_JSONL, see benchmarks/conftest.py), so a
 # part cut short by its time cap keeps what it measured.
-#   benchmarks/run_device.sh [all|expected|env|render|train|core]  (OUT defaults to ./bench-out)
+#   benchmarks/run_device.sh [all|expected|env|render|train|core|delayed]  (OUT: ./bench-out)
 # (all = expected, env, render; train, the DreamerV3 speed benchmark, runs only when named;
 #  core = env and train in one call: the MJX env cases compile in the background while the
-#  DreamerV3 cases time on the GPU; for a lease that may allow only one call)
+#  DreamerV3 cases time on the GPU; for a lease that may allow only one call;
+#  delayed = the update cost of every delay-aware method and K, size12m pixels, to delayed.jsonl)
 # Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
 # python benchmarks/report_env.py $OUT/env.jsonl; render rates are in render.jsonl's extra_info.
 set -u
@@ -63,4 +64,8 @@ fi
 if [[ $part == train ]]; then
   DELAYJAX_BENCH_JSONL="$out/train.jsonl" timeout 560 "${bench[@]}" benchmarks/test_train_step.py \
     2>&1 | tail -3
+fi
+if [[ $part == delayed ]]; then
+  DELAYJAX_BENCH_JSONL="$out/delayed.jsonl" DELAYJAX_BENCH_PRESET=size12m timeout 560 \
+    "${bench[@]}" benchmarks/test_delayed_update.py 2>&1 | tail -3
 fi

@@ -29,7 +29,12 @@ import sys
 from collections.abc import Callable, Sequence
 
 from delayjax.envs import TASKS
+from experiments import train
 from experiments.train import METHODS
+
+#: train flags (destinations) that the grid sets per cell.
+PER_CELL = ("task", "method", "K", "seeds", "frames", "obs_delay", "action_delay", "logdir",
+            "resume", "dry_run")  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,11 +57,15 @@ class Grid:
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise ValueError(f"unknown methods {bad}; valid: {', '.join(METHODS)}")
-        if not self.tasks or not self.methods or not self.action_dmax:
-            raise ValueError("a grid needs at least one task, method and action delay")
+        for name in ("tasks", "action_dmax", "methods", "K"):
+            values = getattr(self, name)
+            if not values:
+                raise ValueError(f"a grid needs at least one of {name}, got none")
+            if len(set(values)) != len(values):
+                raise ValueError(f"{name} has duplicates: {values}")
         if min(self.action_dmax) < 0 or self.obs_dmax < 0:
             raise ValueError(f"delay maxima must be >= 0, got {self.action_dmax}, {self.obs_dmax}")
-        if not self.K or min(self.K) < 1 or self.seeds < 1 or self.frames < 1:
+        if min(self.K) < 1 or self.seeds < 1 or self.frames < 1:
             got = f"{self.K}, {self.seeds}, {self.frames}"
             raise ValueError(f"K, seeds and frames must be >= 1, got {got}")
 
@@ -131,7 +140,14 @@ def command(cell: Cell, root: pathlib.Path, extra: Sequence[str]) -> list[str]:
 
 
 def _subprocess(cmd: list[str]) -> int:
-    return subprocess.run(cmd, check=False).returncode
+    process = subprocess.Popen(cmd)
+    try:
+        return process.wait()
+    except KeyboardInterrupt:
+        # The cell got the Ctrl-C too: let it save its checkpoint (subprocess.run would kill it
+        # after 0.25 s), then stop the grid.
+        process.wait()
+        return 130
 
 
 def run_grid(
@@ -207,10 +223,17 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    per_cell = {"--logdir", "--resume", "--task", "--method", "--seeds", "--frames", "--K", "-K"}
-    clash = sorted((per_cell | {"--obs-delay", "--action-delay"}) & set(extra))
+    try:  # train's own parser: abbreviations and --flag=value forms count too
+        given = train._given_flags(extra)
+    except SystemExit:
+        print(
+            f"error: the flags after -- are not experiments.train flags: {extra}", file=sys.stderr
+        )
+        return 2
+    clash = sorted(given & set(PER_CELL))
     if clash:
-        print(f"error: {clash} are set per cell by the grid, not after --", file=sys.stderr)
+        names = ", ".join(f"--{k.replace('_', '-')}" for k in clash)
+        print(f"error: {names} are set per cell by the grid, not after --", file=sys.stderr)
         return 2
     root = pathlib.Path(args.root or f"runs/{args.preset}")
     return run_grid(grid, root, extra, dry_run=args.dry_run)

@@ -3,7 +3,8 @@
 One PNG per key (default: eval_return, train_return, dyn_loss, grad_var; keys no run has are
 skipped), one curve per run: the mean over seeds against environment frames with a ±std band
 (std over seeds, ddof=0; no band for one seed). Needs matplotlib (``pip install -e ".[plot]"``);
-figures are drawn with the Agg backend, without pyplot.
+figures are drawn with the Agg backend, without pyplot. ``--video`` adds an evaluation GIF per
+run from its latest checkpoint (``experiments.video``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 import types
 from collections.abc import Sequence
 
+from experiments import video
 from experiments.runs import Run, label, load_run, series
 
 DEFAULT_KEYS = ("eval_return", "train_return", "dyn_loss", "grad_var")
@@ -111,7 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help=f"metrics to plot (default: {' '.join(DEFAULT_KEYS)}).",
     )
+    video.add_arguments(parser)
     args = parser.parse_args(argv)
+    if args.video_steps < 1:
+        print(f"error: --video-steps must be >= 1, got {args.video_steps}", file=sys.stderr)
+        return 2
     try:
         runs = [load_run(path) for path in args.runs]
         for run in runs:
@@ -138,8 +144,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     # -- video ---------------------------------------------------------------------------
-    # (reserved for a --video option)
-
+    if args.video:
+        for run in runs:
+            try:
+                path = video.make(run.path, out / f"video_{run.name}.gif", args.video_steps)
+            except (ValueError, FileNotFoundError) as err:  # CheckpointError included
+                print(f"error: no video of {run.path}: {err}", file=sys.stderr)
+                return 2
+            print(f"wrote {path}")
     return 0
 
 

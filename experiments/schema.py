@@ -59,7 +59,10 @@ SEED_FIELDS: dict[str, str] = {
     "pred_kl_d": "d-step prediction KL (d = diag steps) against that posterior (nats)",
     "pred_h_1": "one-step relative squared error of the deterministic state h",
     "pred_h_d": "d-step relative squared error of h",
-    "grad_var": "world-model gradient variance: trace of the covariance over micro-batches",
+    "grad_var": "world-model gradient variance: trace of the covariance over micro-batches "
+    "(sum over parameters of the ddof-1 variance)",
+    "grad_mean_sq": "squared norm of the micro-batches' mean world-model gradient",
+    "grad_var_ratio": "grad_var / grad_mean_sq (noise-to-signal of the world-model gradient)",
 }
 
 #: Fields every row has.

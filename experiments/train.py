@@ -169,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         default=None,
         help="continue the run in DIR from its latest checkpoint, with its saved flags (flags "
-        "given here must match them, except the run-only ones: logdir, checkpoint and "
+        "given here must match them, except the run-only ones: evaluation, checkpoint and "
         "progress settings).",
     )
     parser.add_argument(
@@ -200,8 +200,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-#: Flags that do not change what is computed, so they may differ on --resume.
+#: Flags that do not change the training computation, so they may differ on --resume
+#: (evaluation draws its own keys).
 RUN_ONLY_FLAGS = (
+    "eval_every",
+    "eval_episodes",
     "logdir",
     "resume",
     "dry_run",

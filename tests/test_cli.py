@@ -257,6 +257,27 @@ def test_a_nan_loss_stops_the_run_naming_step_loss_and_checkpoint(tmp_path, caps
     assert [r["frames"] for r in rows] == [112] and not (tmp_path / "done").exists()
 
 
+class _InterruptedLoop(_FakeLoop):
+    def chunk(self, state):
+        if self.calls == 3:
+            raise KeyboardInterrupt
+        return super().chunk(state)
+
+
+def test_ctrl_c_saves_the_last_finished_chunk_and_says_how_to_resume(tmp_path, capsys, monkeypatch):
+    saved = []
+    monkeypatch.setattr(train, "_save", lambda run, done, *a: saved.append(done))
+    monkeypatch.setattr(train, "full_config", lambda *a: {"flags": {}})
+    args = train.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
+    plan = train.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
+    loop = _InterruptedLoop([1.0] * 6)
+    assert train._run(loop, args, dict(plan=plan, eval_env=None), []) == 130
+    err = capsys.readouterr().err
+    assert f"interrupted: saved frame 168 to {tmp_path / 'checkpoints'}" in err
+    assert f"continue with --resume {tmp_path}" in err
+    assert saved == [3] and not (tmp_path / "done").exists()
+
+
 def test_progress_bar_text_rates_and_eta():
     now = [0.0]
     out = io.StringIO()

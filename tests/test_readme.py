@@ -13,3 +13,9 @@ def test_readme_python_blocks_run():
     assert blocks, "the README shows a Python example"
     for code in blocks:
         exec(compile(code, "README.md", "exec"), {})
+
+
+def test_readme_documents_the_metrics_schema():
+    from experiments import schema
+
+    assert schema.markdown() in README.read_text(), "README's metrics table is out of date"

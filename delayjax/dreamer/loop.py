@@ -299,6 +299,43 @@ class Loop:
         (_, _, ret, _), _ = jax.lax.scan(step, init, jax.random.split(k_run, max_steps))
         return ret
 
+    def rollout(self, state: LoopState, env: Any, key: jax.Array, steps: int) -> dict:
+        """One evaluation run of ``steps`` agent steps of ``env`` (as :meth:`evaluate`) for the
+        first seed, recorded for videos: ``obs`` ``[T, N, ...]`` what the agent received (the
+        held observation on a delayed env),
+        ``action`` ``[T, N, A]`` the issued (clipped) actions, ``reward`` / ``done`` ``[T, N]``,
+        and, on a delayed env, ``executed`` ``[T, N, A]`` the action applied during each step and
+        ``true_obs`` ``[T, N, ...]`` the undelayed observation at its start."""
+        if self.seeds > 1:
+            state = jax.tree.map(lambda x: x[0], state)
+        fun = jax.jit(lambda s, k: self._rollout_one(s, env, k, steps))
+        return fun(state, key)
+
+    def _rollout_one(self, state: LoopState, env: Any, key: jax.Array, steps: int) -> dict:
+        agent, params = self.agent, state.train.params
+        n = env.num_envs
+        k_env, k_run = jax.random.split(key)
+        delay = agent.delay_input(state.train)
+        kwargs = {} if delay is None else dict(delay=delay)
+
+        def step(carry, k):
+            env_state, act = carry
+            action, act = agent.act(
+                params, act, env_state.obs, env_state.first, k, explore=False, **kwargs
+            )
+            action = jnp.clip(action, -1.0, 1.0)
+            nxt = env.step(env_state, action)
+            seen = getattr(env_state.obs, "latest", env_state.obs)  # DelayedEnv: held obs
+            out = dict(obs=seen, action=action, reward=nxt.reward, done=nxt.done)
+            info = getattr(nxt, "info", None)
+            if info is not None:
+                out.update(executed=info.executed_action, true_obs=env_state.info.true_obs)
+            return (nxt, act), out
+
+        init = (env.reset(k_env), agent.act_initial(n))
+        _, out = jax.lax.scan(step, init, jax.random.split(k_run, steps))
+        return out
+
     def _ready(self, state: LoopState) -> jax.Array:
         """Bool ``[]``: the replay holds a window and ``train_start`` steps per env."""
         filled = state.replay.filled

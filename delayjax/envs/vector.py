@@ -52,6 +52,11 @@ class VectorState:
         """The inner states' released records (``DelayedEnv``)."""
         return self.inner.record
 
+    @property
+    def info(self) -> Any:
+        """The inner states' ground truth (``DelayedEnv``)."""
+        return self.inner.info
+
 
 class VectorEnv:
     """See the module docstring. ``reset`` and ``step`` are pure and jittable."""

@@ -1,0 +1,390 @@
+"""``experiments.grid``: the cells of the presets, their ``experiments.train`` flags, the grid's
+validation, resuming and failures of ``run_grid`` (with a fake runner: nothing is trained) and
+the command line."""
+
+from __future__ import annotations
+
+import pathlib
+import re
+import subprocess
+import sys
+
+import pytest
+
+from experiments import grid, train
+
+_REAL_POPEN = subprocess.Popen
+
+#: The paper's six tasks (Table 1), written out rather than taken from ``delayjax.envs``.
+PAPER_TASKS = (
+    "finger_spin",
+    "finger_turn_easy",
+    "finger_turn_hard",
+    "walker_stand",
+    "walker_walk",
+    "walker_run",
+)
+CELL_NAME = re.compile(r"(?P<task>\w+)-(?:oracle|a(?P<d>\d+)-(?P<method>[a-z]+)(?:-K(?P<K>\d+))?)")
+
+
+@pytest.fixture(autouse=True)
+def _never_train(monkeypatch):
+    """A safety net: a test that reached the real runner would start a training process."""
+
+    def refuse(cmd, *args, **kwargs):
+        raise AssertionError(f"a test tried to start a process: {cmd}")
+
+    monkeypatch.setattr(grid.subprocess, "Popen", refuse)
+
+
+def expected_count(g: grid.Grid) -> int:
+    delayed = [m for m in g.methods if m not in ("oracle", "expected")]
+    per_delay = len(delayed) + (len(g.K) if "expected" in g.methods else 0)
+    oracle = len(g.tasks) if "oracle" in g.methods else 0
+    return len(g.tasks) * len(g.action_dmax) * per_delay + oracle
+
+
+def all_cells() -> list[tuple[str, grid.Cell]]:
+    return [(name, cell) for name, g in grid.PRESETS.items() for cell in grid.cells(g)]
+
+
+# -- cells ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("preset", "count"),
+    # paper: 6 tasks x 3 delays x (dreamer, extended, latent + 4 K) + 6 oracles
+    [("paper", 6 * 3 * (3 + 4) + 6), ("reduced", 2 * 2 * 3), ("delays", 1 * 1 * (2 + 3))],
+)
+def test_cell_count_is_the_product_of_the_axes(preset, count):
+    g = grid.PRESETS[preset]
+    out = grid.cells(g)
+    assert len(out) == expected_count(g) == count
+    names = [c.name for c in out]
+    assert len(set(names)) == len(names)
+
+
+def test_presets_are_the_documented_grids():
+    paper = grid.PRESETS["paper"]
+    assert paper.tasks == PAPER_TASKS
+    assert paper.action_dmax == (2, 4, 8) and paper.K == (1, 2, 4, 6)
+    assert set(paper.methods) == {"oracle", "dreamer", "extended", "latent", "expected"}
+    assert (paper.seeds, paper.frames, paper.obs_dmax) == (5, 1_000_000, 8)
+    delays = grid.PRESETS["delays"]
+    assert delays.tasks == ("finger_turn_easy",) and delays.action_dmax == (4,)
+    assert delays.K == (1, 2, 4) and (delays.seeds, delays.frames) == (3, 100_000)
+
+
+def test_reduced_preset_is_exactly_twelve_cells_in_run_order():
+    names = [c.name for c in grid.cells(grid.PRESETS["reduced"])]
+    assert names == [
+        f"{task}-a{d}-{method}"
+        for task in ("finger_turn_easy", "walker_walk")
+        for d in (2, 4)
+        for method in ("dreamer", "latent", "expected-K2")
+    ]
+    assert "finger_turn_easy-a2-expected-K2" in names and "walker_walk-a4-latent" in names
+
+
+def test_paper_preset_runs_the_oracle_once_per_task_first():
+    out = grid.cells(grid.PRESETS["paper"])
+    oracles = [c.name for c in out if c.name.endswith("-oracle")]
+    assert oracles == [f"{t}-oracle" for t in PAPER_TASKS]
+    per_task = [c.name for c in out if c.name.startswith("walker_run-")]
+    assert per_task[0] == "walker_run-oracle" and len(per_task) == 3 * 7 + 1
+    assert sum(c.name.startswith("finger_spin-a8-expected-K") for c in out) == 4
+
+
+@pytest.mark.parametrize(("preset", "cell"), all_cells(), ids=lambda x: getattr(x, "name", x))
+def test_every_cell_parses_with_the_intended_flags(preset, cell):
+    g = grid.PRESETS[preset]
+    m = CELL_NAME.fullmatch(cell.name)
+    assert m is not None, cell.name
+    args = train.parse_args([*cell.flags, "--dry-run"])
+    assert args.dry_run and args.task == m["task"]
+    assert (args.seeds, args.frames) == (g.seeds, g.frames)
+    if m["d"] is None:
+        assert args.method == "oracle"
+        assert "--action-delay" not in cell.flags and "--K" not in cell.flags
+        return
+    assert args.method == m["method"]
+    assert args.action_delay == f"uniform:{m['d']}" and args.obs_delay == "uniform:8"
+    if m["method"] == "expected":
+        assert m["K"] is not None and int(m["K"]) == args.K
+    else:
+        assert m["K"] is None and "--K" not in cell.flags
+
+
+def test_the_command_line_parses_with_its_logdir(tmp_path):
+    cell = grid.cells(grid.PRESETS["delays"])[-1]
+    cmd = grid.command(cell, tmp_path, ["--preset", "debug"])
+    assert cmd[:3] == [sys.executable, "-m", "experiments.train"]
+    args = train.parse_args([*cmd[3:], "--dry-run"])
+    assert args.logdir == str(tmp_path / "finger_turn_easy-a4-expected-K4")
+    assert (args.method, args.K, args.preset) == ("expected", 4, "debug")
+
+
+# -- validation ----------------------------------------------------------------------------------
+
+BASE = {"tasks": ("finger_spin",), "action_dmax": (2,), "methods": ("dreamer",)}
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        ({"tasks": ("finger_spin", "cheetah_run")}, ["cheetah_run", "finger_spin", "walker_run"]),
+        ({"methods": ("dreamer", "dcac")}, ["dcac", "oracle", "extended", "latent", "expected"]),
+        ({"methods": ()}, ["at least one", "method"]),
+        ({"tasks": ()}, ["at least one", "task"]),
+        ({"action_dmax": ()}, ["at least one", "action_dmax"]),
+        ({"action_dmax": (2, -1)}, [">= 0", "-1"]),
+        ({"obs_dmax": -3}, [">= 0", "-3"]),
+        ({"K": (2, 0)}, ["K", ">= 1", "(2, 0)"]),
+        ({"K": ()}, ["at least one of K"]),
+        ({"K": (2, 2)}, ["K has duplicates"]),
+        ({"seeds": 0}, ["seeds", ">= 1"]),
+        ({"frames": 0}, ["frames", ">= 1"]),
+    ],
+)
+def test_invalid_grids_name_the_problem(change, named):
+    with pytest.raises(ValueError) as err:
+        grid.Grid(**{**BASE, **change})
+    for text in named:
+        assert text in str(err.value)
+
+
+def test_unknown_names_list_every_valid_choice():
+    with pytest.raises(ValueError, match="unknown tasks") as err:
+        grid.Grid(**{**BASE, "tasks": ("cheetah_run",)})
+    assert all(t in str(err.value) for t in (*PAPER_TASKS, "cartpole_swingup"))
+    with pytest.raises(ValueError, match="unknown methods") as err:
+        grid.Grid(**{**BASE, "methods": ("dcac",)})
+    assert all(m in str(err.value) for m in train.METHODS)
+
+
+# -- run_grid ------------------------------------------------------------------------------------
+
+
+class FakeRunner:
+    """Records the commands; a cell's code comes from ``codes`` (default 0) and code 0 writes
+    the ``done`` marker unless the cell is in ``no_marker``."""
+
+    def __init__(self, codes: dict[str, int] | None = None, no_marker: tuple[str, ...] = ()):
+        self.codes, self.no_marker, self.commands = codes or {}, no_marker, []
+
+    def __call__(self, cmd: list[str]) -> int:
+        self.commands.append(cmd)
+        flag = "--resume" if "--resume" in cmd else "--logdir"
+        path = pathlib.Path(cmd[cmd.index(flag) + 1])
+        code = self.codes.get(path.name, 0)
+        if code == 0 and path.name not in self.no_marker:
+            path.mkdir(parents=True, exist_ok=True)
+            (path / "done").write_text("")
+        return code
+
+    @property
+    def cells(self) -> list[str]:
+        return [pathlib.Path(c[-1]).name for c in self.commands]
+
+
+REDUCED = grid.PRESETS["reduced"]
+NAMES = [c.name for c in grid.cells(REDUCED)]
+
+
+def finish(root: pathlib.Path, *names: str) -> None:
+    for name in names:
+        (root / name).mkdir(parents=True)
+        (root / name / "done").write_text("")
+
+
+def test_a_fresh_grid_runs_every_cell_in_order(tmp_path, capsys):
+    runner = FakeRunner()
+    assert grid.run_grid(REDUCED, tmp_path / "g", runner=runner) == 0
+    assert runner.cells == NAMES
+    for cmd, name in zip(runner.commands, NAMES, strict=True):
+        assert cmd[:3] == [sys.executable, "-m", "experiments.train"]
+        assert cmd[-2:] == ["--logdir", str(tmp_path / "g" / name)] and "--resume" not in cmd
+    out = capsys.readouterr().out
+    assert "== cell 1/12 finger_turn_easy-a2-dreamer: new" in out and "grid finished" in out
+    # the same command again: everything is done, nothing runs
+    again = FakeRunner()
+    assert grid.run_grid(REDUCED, tmp_path / "g", runner=again) == 0
+    assert again.commands == []
+    assert "== cell 12/12 walker_walk-a4-expected-K2: done" in capsys.readouterr().out
+
+
+def test_finished_cells_are_skipped_and_interrupted_ones_resumed(tmp_path):
+    finish(tmp_path, NAMES[0], NAMES[5])
+    (tmp_path / NAMES[1] / "checkpoints" / "100").mkdir(parents=True)  # interrupted
+    (tmp_path / NAMES[2] / "checkpoints").mkdir(parents=True)  # started, nothing saved
+    (tmp_path / NAMES[3] / "checkpoints" / "7").mkdir(parents=True)
+    (tmp_path / NAMES[3] / "done").write_text("")  # finished wins over checkpoints
+    runner = FakeRunner()
+    assert grid.run_grid(REDUCED, tmp_path, runner=runner) == 0
+    assert runner.cells == [n for i, n in enumerate(NAMES) if i not in (0, 3, 5)]
+    resumed = runner.commands[0]
+    assert resumed[-2:] == ["--resume", str(tmp_path / NAMES[1])] and "--logdir" not in resumed
+    assert runner.commands[1][-2:] == ["--logdir", str(tmp_path / NAMES[2])]
+    assert [grid.status(tmp_path / n) for n in NAMES[:4]] == ["done"] * 4
+
+
+def test_a_failing_cell_is_reported_and_the_others_still_run(tmp_path, capsys):
+    runner = FakeRunner(codes={NAMES[1]: 1}, no_marker=(NAMES[4],))
+    assert grid.run_grid(REDUCED, tmp_path, runner=runner) == 1
+    assert runner.cells == NAMES
+    err = capsys.readouterr().err
+    assert f"{NAMES[1]} (exit 1)" in err and f"{NAMES[4]} (exit 0)" in err
+    assert NAMES[0] not in err and NAMES[2] not in err
+    # the next invocation retries only the failed cells
+    retry = FakeRunner()
+    assert grid.run_grid(REDUCED, tmp_path, runner=retry) == 0
+    assert retry.cells == [NAMES[1], NAMES[4]]
+
+
+def test_ctrl_c_stops_the_grid_at_once(tmp_path, capsys):
+    runner = FakeRunner(codes={NAMES[2]: 130, NAMES[1]: 1})
+    assert grid.run_grid(REDUCED, tmp_path, runner=runner) == 130
+    assert runner.cells == NAMES[:3]
+    out = capsys.readouterr().out
+    assert f"interrupted in {NAMES[2]}" in out and "grid finished" not in out
+
+
+def test_dry_run_runs_nothing_and_prints_the_unfinished_commands(tmp_path, capsys):
+    root = tmp_path / "g"
+    finish(root, NAMES[0])
+    (root / NAMES[1] / "checkpoints" / "3").mkdir(parents=True)
+    runner = FakeRunner()
+    assert grid.run_grid(REDUCED, root, ["--preset", "debug"], runner=runner, dry_run=True) == 0
+    assert runner.commands == []
+    assert sorted(p.name for p in root.iterdir()) == sorted(NAMES[:2])  # nothing created
+    lines = capsys.readouterr().out.splitlines()
+    headers = [line for line in lines if line.startswith("== cell")]
+    commands = [line.strip() for line in lines if line.startswith("   ")]
+    assert len(headers) == 12 and headers[0].endswith(f"{NAMES[0]}: done")
+    assert headers[1].endswith(f"{NAMES[1]}: resume") and headers[2].endswith(": new")
+    assert len(commands) == 11
+    assert all(c.startswith("-m experiments.train --task ") for c in commands)
+    assert commands[0].endswith(f"--preset debug --resume {root / NAMES[1]}")
+    assert commands[1].endswith(f"--preset debug --logdir {root / NAMES[2]}")
+    assert not any(str(root / NAMES[0]) in c for c in commands)
+
+
+def test_extra_flags_reach_every_command(tmp_path):
+    (tmp_path / NAMES[3] / "checkpoints" / "1").mkdir(parents=True)
+    runner = FakeRunner()
+    extra = ["--preset", "debug", "--train-ratio", "64"]
+    assert grid.run_grid(REDUCED, tmp_path, extra, runner=runner) == 0
+    assert len(runner.commands) == 12
+    for cmd in runner.commands:
+        i = cmd.index("--preset")
+        assert cmd[i : i + 4] == extra
+
+
+def test_the_default_runner_waits_for_the_cell_on_ctrl_c(monkeypatch):
+    class Process:
+        waits = 0
+
+        def __init__(self, cmd):
+            self.cmd = cmd
+
+        def wait(self):
+            Process.waits += 1
+            if Process.waits == 1:
+                raise KeyboardInterrupt  # the Ctrl-C reached the grid while it waited
+            return -2
+
+    monkeypatch.setattr(grid.subprocess, "Popen", Process)
+    assert grid._subprocess(["train"]) == 130
+    assert Process.waits == 2  # the cell was waited for, not killed
+
+
+def test_the_default_runner_returns_the_exit_code(monkeypatch):
+    monkeypatch.setattr(grid.subprocess, "Popen", _REAL_POPEN)
+    assert grid._subprocess([sys.executable, "-c", "raise SystemExit(3)"]) == 3
+
+
+# -- main ----------------------------------------------------------------------------------------
+
+
+def test_flags_override_the_preset(tmp_path, capsys):
+    argv = "--tasks finger_spin --action-dmax 3 --methods dreamer expected -K 1 2"
+    argv += f" --seeds 2 --frames 500 --root {tmp_path} --dry-run"
+    assert grid.main(argv.split()) == 0
+    out = capsys.readouterr().out
+    names = re.findall(r"== cell \d/3 (\S+): new", out)
+    assert names == [
+        "finger_spin-a3-dreamer",
+        "finger_spin-a3-expected-K1",
+        "finger_spin-a3-expected-K2",
+    ]
+    commands = [line.split() for line in out.splitlines() if line.startswith("   ")]
+    assert len(commands) == 3
+    for cmd, name in zip(commands, names, strict=True):
+        args = train.parse_args([*cmd[2:], "--dry-run"])
+        assert (args.task, args.seeds, args.frames) == ("finger_spin", 2, 500)
+        assert args.action_delay == "uniform:3" and args.logdir == str(tmp_path / name)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_preset_keeps_the_fields_no_flag_overrides(tmp_path, capsys):
+    assert (
+        grid.main(["--preset", "delays", "--seeds", "2", "--root", str(tmp_path), "--dry-run"]) == 0
+    )
+    out = capsys.readouterr().out
+    assert out.count("== cell ") == 5 and "finger_turn_easy-a4-expected-K4" in out
+    assert out.count("--seeds 2 --frames 100000") == 5
+
+
+def test_the_default_root_is_runs_preset(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert grid.main(["--dry-run", "--", "--preset", "debug"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("== cell ") == 12 and out.count("--preset debug --logdir runs/reduced/") == 12
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--seeds", "4"],
+        ["--seeds=4"],
+        ["--action-delay", "uniform:2"],
+        ["--obs-delay=uniform:0"],
+        ["--preset", "debug", "-K", "2"],
+        ["--K=2"],
+        ["--task", "walker_walk"],
+        ["--method", "latent"],
+        ["--frames", "10"],
+        ["--logdir", "elsewhere"],
+        ["--resume", "elsewhere"],
+    ],
+)
+def test_per_cell_flags_after_the_separator_are_an_error(tmp_path, capsys, extra):
+    assert grid.main(["--root", str(tmp_path), "--dry-run", "--", *extra]) == 2
+    captured = capsys.readouterr()
+    flag = next(a for a in extra if a.startswith("-") and a != "--preset").split("=")[0]
+    flag = {"-K": "--K"}.get(flag, flag)
+    assert f"error: {flag} are set per cell" in captured.err
+    assert "== cell" not in captured.out
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["--action-dmax", "2", "-1"], ">= 0"),
+        (["-K", "0"], "K, seeds and frames must be >= 1"),
+        (["--seeds", "0"], "K, seeds and frames must be >= 1"),
+        (["--obs-dmax", "-2"], ">= 0"),
+    ],
+)
+def test_an_invalid_grid_is_an_error(tmp_path, capsys, argv, named):
+    assert grid.main([*argv, "--root", str(tmp_path), "--dry-run"]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.startswith("error: ") and named in captured.err
+    assert "== cell" not in captured.out
+
+
+def test_unknown_choices_are_argparse_errors(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        grid.main(["--methods", "dcac", "--dry-run"])
+    assert exit_.value.code == 2 and "invalid choice: 'dcac'" in capsys.readouterr().err
