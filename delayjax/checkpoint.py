@@ -126,19 +126,28 @@ class Checkpoints:
         return self._metadata(self._step(step))[0]
 
     def meta(self, step: int | None = None) -> dict:
-        """The ``meta`` saved with checkpoint ``step`` (default: the latest)."""
+        """The ``meta`` saved with checkpoint ``step`` (default: the latest; ``{}`` if none)."""
         step = self._step(step)
+        if not (self.directory / str(step) / "meta").exists():
+            return {}
         args = ocp.args.Composite(meta=ocp.args.JsonRestore())
         try:
             return dict(self._manager.restore(step, args=args)["meta"])
-        except (ValueError, KeyError, FileNotFoundError) as err:
-            raise CheckpointError(f"checkpoint {self.directory}/{step} has no meta: {err}") from err
+        except (ValueError, KeyError, TypeError, FileNotFoundError) as err:
+            raise CheckpointError(f"checkpoint {self.directory}/{step}: bad meta ({err})") from err
 
     def _metadata(self, step: int) -> tuple[dict, dict]:
         """The saved configuration and array layout of checkpoint ``step`` (one read)."""
         args = ocp.args.Composite(config=ocp.args.JsonRestore(), layout=ocp.args.JsonRestore())
-        restored = self._manager.restore(step, args=args)
-        return dict(restored["config"]), dict(restored["layout"])
+        try:
+            restored = self._manager.restore(step, args=args)
+            return dict(restored["config"]), dict(restored["layout"])
+        except (ValueError, KeyError, TypeError, FileNotFoundError) as err:
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} is incomplete or corrupt ({err}); "
+                f"the checkpoints there: {sorted(self._manager.all_steps())} (remove this one to "
+                "resume from an earlier one)"
+            ) from err
 
     def restore(self, like: Any, config: dict | None = None, step: int | None = None) -> Any:
         """The state of checkpoint ``step`` (default: the latest), shaped like ``like``.

@@ -24,6 +24,7 @@ import argparse
 import dataclasses
 import itertools
 import pathlib
+import signal
 import subprocess
 import sys
 from collections.abc import Callable, Sequence
@@ -125,8 +126,9 @@ def status(path: pathlib.Path) -> str:
     """``done``, ``resume`` (checkpoints, no marker) or ``new``."""
     if (path / "done").exists():
         return "done"
-    if (path / "checkpoints").is_dir() and any((path / "checkpoints").iterdir()):
-        return "resume"
+    ckpt = path / "checkpoints"
+    if ckpt.is_dir() and any(p.name.isdigit() and p.is_dir() for p in ckpt.iterdir()):
+        return "resume"  # a committed checkpoint (orbax renames its tmp dir to the step)
     return "new"
 
 
@@ -140,14 +142,22 @@ def command(cell: Cell, root: pathlib.Path, extra: Sequence[str]) -> list[str]:
 
 
 def _subprocess(cmd: list[str]) -> int:
+    """Runs a cell; Ctrl-C (which the cell gets too) or SIGTERM (passed on to it) lets the cell
+    save its checkpoint, then stops the grid with 130."""
     process = subprocess.Popen(cmd)
+
+    def forward(signum, frame):
+        process.send_signal(signal.SIGTERM)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, forward)
     try:
         return process.wait()
     except KeyboardInterrupt:
-        # The cell got the Ctrl-C too: let it save its checkpoint (subprocess.run would kill it
-        # after 0.25 s), then stop the grid.
         process.wait()
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_grid(

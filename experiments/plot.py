@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     video.add_arguments(parser)
     args = parser.parse_args(argv)
-    if args.video_steps < 1:
+    if args.video_steps is not None and args.video_steps < 1:
         print(f"error: --video-steps must be >= 1, got {args.video_steps}", file=sys.stderr)
         return 2
     try:

@@ -5,7 +5,8 @@ Every run directory under ROOT (one with ``config.json``, ``metrics.jsonl`` or `
 (oracle, memoryless, dcac, dtrpo, dreamer, extended, latent, expected K=1, 2, 4, ...), columns
 (task, maximum action delay) pairs such as ``finger_spin a≤4``, cells the final evaluation return,
 mean ± std over seeds (ddof=1; runs of one cell are pooled by concatenating their seeds), the best
-mean of a column in bold. A second table gives the dynamics loss and the gradient variance, each
+mean of a column in bold (the oracle, undelayed, is shown in every column of its task but
+never bold). A second table gives the dynamics loss and the gradient variance, each
 seed's mean over the last fifth of its rows, lowest in bold. With ``--out``, the markdown goes to
 FILE.md and, per (task, action delay) column, the curves of Fig. 5 (dynamics loss), Fig. 6
 (gradient variance) and the returns go beside it as PNGs (needs matplotlib).
@@ -14,6 +15,7 @@ FILE.md and, per (task, action delay) column, the curves of Fig. 5 (dynamics los
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -53,6 +55,21 @@ def group_of(run: Run) -> Group:
         if key not in run.config:
             raise ValueError(f"{run.path / 'config.json'} has no {key!r}")
     return str(run.config["task"]), dmax(run.config["action_delay"])
+
+
+def spread_oracle(runs: Sequence[Run]) -> list[Run]:
+    """Oracle runs (undelayed, so no action-delay axis) copied into every action-delay column
+    of their task that other runs have; the rest unchanged."""
+    delayed = [run for run in runs if run.config.get("method") != "oracle"]
+    out = list(delayed)
+    for run in runs:
+        if run.config.get("method") != "oracle":
+            continue
+        ds = sorted({group_of(r)[1] for r in delayed if r.config.get("task") == run.config["task"]})
+        for d in ds or [group_of(run)[1]]:
+            config = {**run.config, "action_delay": f"uniform:{d}"}
+            out.append(dataclasses.replace(run, config=config))
+    return out
 
 
 def column_name(group: Group) -> str:
@@ -103,8 +120,13 @@ def format_cell(values: np.ndarray, kind: str) -> str:
 
 
 def best_rows(cells: Mapping[tuple[str, str], np.ndarray], column: str, higher: bool) -> set[str]:
-    """The row labels of the best (highest or lowest) mean in ``column`` (all of them on a tie)."""
-    means = {row: float(np.mean(v)) for (row, col), v in cells.items() if col == column}
+    """The row labels of the best (highest or lowest) mean in ``column`` (all of them on a tie);
+    the undelayed oracle is a reference, not a contender."""
+    means = {
+        row: float(np.mean(v))
+        for (row, col), v in cells.items()
+        if col == column and row != "oracle"
+    }
     finite = [m for m in means.values() if np.isfinite(m)]
     if not finite:
         return set()
@@ -192,7 +214,7 @@ def render(
     lines = [
         f"# Report of {root}",
         "",
-        f"- runs: {len(runs)} finished",
+        f"- runs: {len({run.path for run in runs})} finished",
         f"- frames budget: {', '.join(f'{b:,}' for b in budgets) or '?'}",
         f"- observations: {_values(runs, 'obs')}; observation delays: "
         f"{_values(runs, 'obs_delay')}; action delays: {_values(runs, 'action_delay')}",
@@ -258,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     try:
-        runs = [load_run(path) for path in finished]
+        runs = spread_oracle([load_run(path) for path in finished])
         text = render(root, runs, skipped)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import pathlib
 import signal
 import sys
@@ -126,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="environment frames to train for (policy steps x action repeat); default 1M, "
-        "4000 with --preset debug.",
+        "2000 with --preset debug.",
     )
     parser.add_argument(
         "--num-envs",
@@ -215,7 +216,7 @@ RUN_ONLY_FLAGS = (
 )
 
 #: Defaults of --frames, --num-envs, --train-ratio: the recipe's, and a few CPU minutes for debug.
-RUN_DEFAULTS = {"recipe": (1_000_000, 16, 512.0), "debug": (4000, 4, 32.0)}
+RUN_DEFAULTS = {"recipe": (1_000_000, 16, 512.0), "debug": (2000, 4, 32.0)}
 
 #: Jitted chunks (progress-bar updates) per report, at most.
 TICKS_PER_REPORT = 10
@@ -445,7 +446,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.dry_run:
         return 0
-    return _run(loop, args, info, argv)
+    try:
+        return _run(loop, args, info, argv)
+    except KeyboardInterrupt:  # before the run's own handlers were installed
+        print("interrupted.", file=sys.stderr)
+        return 130
 
 
 def _method_text(args: argparse.Namespace) -> str:
@@ -479,12 +484,29 @@ def _jsonable(tree: dict) -> dict:
     return json.loads(json.dumps(tree, default=str))
 
 
-class _TerminatedError(Exception):
-    """SIGTERM arrived."""
+class _StopRequest:
+    """SIGINT / SIGTERM handlers that ask the run to stop after the current chunk (whose
+    input state XLA may already have consumed), so the state that chunk returns is saved; a
+    second signal aborts at once (``KeyboardInterrupt``)."""
 
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-def _on_sigterm(signum, frame):
-    raise _TerminatedError()
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __enter__(self) -> _StopRequest:
+        self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
 
 
 #: Chunk metrics that are sums over the chunk (the others are means over its updates).
@@ -512,9 +534,29 @@ class Interval:
         self.seconds += seconds
 
     def means(self) -> dict[str, np.ndarray]:
-        """Training metrics: means over the interval's updates (0 before training)."""
+        """Training metrics: means over the interval's updates (none before training)."""
+        if self.updates is None or np.max(self.updates) == 0:
+            return {}
         n = np.maximum(self.updates, 1.0)
         return {k: v / n for k, v in self.weighted.items()}
+
+    def to_json(self) -> dict:
+        """The totals as JSON (saved with a checkpoint taken in the middle of a report)."""
+        listed = lambda d: {k: np.asarray(v).tolist() for k, v in d.items()}  # noqa: E731
+        updates = None if self.updates is None else np.asarray(self.updates).tolist()
+        return dict(sums=listed(self.sums), weighted=listed(self.weighted), updates=updates,
+                    frames=self.frames, seconds=self.seconds)  # fmt: skip
+
+    @classmethod
+    def from_json(cls, data: dict | None) -> Interval:
+        out = cls()
+        if data:
+            out.sums = {k: np.asarray(v, np.float64) for k, v in data["sums"].items()}
+            out.weighted = {k: np.asarray(v, np.float64) for k, v in data["weighted"].items()}
+            if data["updates"] is not None:
+                out.updates = np.asarray(data["updates"], np.float64)
+            out.frames, out.seconds = data["frames"], data["seconds"]
+        return out
 
 
 def report_row(
@@ -570,10 +612,14 @@ def tensorboard_scalars(row: dict) -> dict[str, float]:
 def summary_line(row: dict, diag_steps: int) -> str:
     mean = lambda k: float(np.mean(row[k]))  # noqa: E731
     ret = "       -" if row["train_return"] is None else f"{mean('train_return'):8.1f}"
+    losses = "loss         -  dyn      -  rec        -"
+    if "loss" in row:
+        losses = (
+            f"loss {mean('loss'):9.3f}  dyn {mean('dyn_loss'):6.3f}  rec {mean('rec_loss'):8.3f}"
+        )
     text = (
         f"frames {row['frames']:>9,}  return {ret}  updates {row['updates']:>6}  "
-        f"fps {row['fps']:7.1f}  upd/s {row['ups']:6.2f}  loss {mean('loss'):9.3f}  "
-        f"dyn {mean('dyn_loss'):6.3f}  rec {mean('rec_loss'):8.3f}  "
+        f"fps {row['fps']:7.1f}  upd/s {row['ups']:6.2f}  {losses}  "
         f"elapsed {row['elapsed_s']:7.1f}s"
     )
     if "grad_var" in row:
@@ -597,16 +643,30 @@ def _non_finite(metrics: dict) -> list[str]:
 
 
 class _Run:
-    """The files of a run directory (``None`` without ``--logdir``)."""
+    """The files of a run directory: a fresh run refuses a directory that has checkpoints and
+    clears the logs of one that has none; a resumed run drops the rows after its checkpoint and
+    rewrites the TensorBoard events from the rows kept."""
 
     def __init__(self, args: argparse.Namespace, plan: Plan) -> None:
         self.dir = pathlib.Path(args.logdir)
+        fresh = args.resume is None
+        if fresh and (self.dir / "checkpoints").is_dir():
+            step = Checkpoints(self.dir / "checkpoints", create=False).latest_step
+            if step is not None:
+                raise CheckpointError(
+                    f"{self.dir} already holds a run (checkpoint at frame "
+                    f"{step * plan.frames_per_chunk:,}): continue it with --resume {self.dir}, "
+                    "or give another --logdir"
+                )
         self.checkpoints = Checkpoints(
-            self.dir / "checkpoints", keep=args.keep_checkpoints, create=args.resume is None
+            self.dir / "checkpoints", keep=args.keep_checkpoints, create=fresh
         )
         self.metrics = self.dir / "metrics.jsonl"
         self.plan = plan
         self.tb = None
+        if fresh:
+            for old in [self.metrics, self.dir / "done", *self.dir.glob("events.out.tfevents.*")]:
+                old.unlink(missing_ok=True)
 
     def last_good(self) -> str:
         step = self.checkpoints.latest_step
@@ -617,13 +677,27 @@ class _Run:
             f"(frame {step * self.plan.frames_per_chunk:,})"
         )
 
-    def truncate_metrics(self, frames: int) -> None:
-        """Drops rows written after the checkpoint a resumed run starts from."""
-        if not self.metrics.exists():
-            return
-        lines = self.metrics.read_text().splitlines()
-        keep = [line for line in lines if line.strip() and json.loads(line)["frames"] <= frames]
-        self.metrics.write_text("".join(line + "\n" for line in keep))
+    def rewind(self, frames: int) -> None:
+        """Keeps the rows up to ``frames`` (a torn last line is dropped), atomically, and
+        writes the TensorBoard events again from them."""
+        rows = []
+        if self.metrics.exists():
+            for line in self.metrics.read_text().splitlines():
+                try:
+                    row = json.loads(line)
+                except ValueError:
+                    continue  # a line cut short by a kill
+                if row["frames"] <= frames:
+                    rows.append(row)
+        tmp = self.metrics.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(json.dumps(row) + "\n" for row in rows))
+        os.replace(tmp, self.metrics)
+        for old in self.dir.glob("events.out.tfevents.*"):
+            old.unlink()
+        self.tb = EventWriter(self.dir)
+        for row in rows:
+            self.tb.scalars(tensorboard_scalars(row), step=row["frames"])
+        self.tb.flush()
 
     def log(self, row: dict) -> None:
         with self.metrics.open("a") as f:
@@ -636,25 +710,31 @@ class _Run:
     def close(self) -> None:
         if self.tb is not None:
             self.tb.close()
+        self.checkpoints.close()
 
 
-def _save(run: _Run, done: int, state, args: argparse.Namespace, plan: Plan) -> None:
+def _save(run: _Run, done: int, state, args: argparse.Namespace, plan: Plan, interval) -> None:
     saved = state if args.checkpoint_replay else state.replace(replay=None)
-    meta = dict(frames=done * plan.frames_per_chunk, replay=bool(args.checkpoint_replay))
+    meta = dict(
+        frames=done * plan.frames_per_chunk,
+        replay=bool(args.checkpoint_replay),
+        interval=None if plan.is_report(done - 1) else interval.to_json(),
+    )
     run.checkpoints.save(done, saved, run_config(args), meta=meta)
 
 
 def _restore(run: _Run, loop: Loop, args: argparse.Namespace):
-    """The latest checkpoint's state (with an empty replay if it was saved without one)."""
+    """``(state, chunk, exact, meta)`` of the latest checkpoint (with an empty replay if it
+    was saved without one)."""
     step = run.checkpoints.latest_step
     if step is None:
         raise CheckpointError(f"no checkpoint in {run.checkpoints.directory}")
     meta = run.checkpoints.meta(step)
     like = jax.eval_shape(loop.init, jax.random.key(args.seed))
     if meta.get("replay", True):
-        return run.checkpoints.restore(like, run_config(args)), step, True
+        return run.checkpoints.restore(like, run_config(args)), step, True, meta
     state = run.checkpoints.restore(like.replace(replay=None), run_config(args))
-    return state.replace(replay=loop.empty_replay()), step, False
+    return state.replace(replay=loop.empty_replay()), step, False, meta
 
 
 def _run(loop: Loop, args: argparse.Namespace, info: dict, argv: list[str] | None) -> int:
@@ -665,7 +745,7 @@ def _run(loop: Loop, args: argparse.Namespace, info: dict, argv: list[str] | Non
         try:
             run = _Run(args, plan)
         except CheckpointError as err:
-            print(f"error: cannot resume: {err}", file=sys.stderr)
+            print(f"error: {err}", file=sys.stderr)
             return 2
         what = "with" if args.checkpoint_replay else "without"
         print(
@@ -673,14 +753,15 @@ def _run(loop: Loop, args: argparse.Namespace, info: dict, argv: list[str] | Non
             f"checkpoints/ every {args.checkpoint_every} reports, last {args.keep_checkpoints} "
             f"kept, {what} the replay)."
         )
-    first = 0
+    first, interval = 0, Interval()
     if args.resume is not None:
         try:
-            state, first, exact = _restore(run, loop, args)
+            state, first, exact, meta = _restore(run, loop, args)
         except CheckpointError as err:
             print(f"error: cannot resume: {err}", file=sys.stderr)
             return 2
-        run.truncate_metrics(first * plan.frames_per_chunk)
+        run.rewind(first * plan.frames_per_chunk)
+        interval = Interval.from_json(meta.get("interval"))
         note = "" if exact else " with an empty replay (saved without it; not bit-identical)"
         print(f"resumed from frame {first * plan.frames_per_chunk:,}{note}.")
     else:
@@ -691,59 +772,64 @@ def _run(loop: Loop, args: argparse.Namespace, info: dict, argv: list[str] | Non
     on = {"on": True, "off": False}.get(args.progress)
     bar = Progress(plan.frames, enabled=on)
     bar.print(f"compiling and running the first chunk ({plan.frames_per_chunk:,} frames)...")
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
-    done, interval, code = first, Interval(), 0
+    done, code = first, 0
     latest: dict[str, float] = {}
     try:
-        for i in range(first, plan.chunks):
-            t0 = time.perf_counter()
-            new, m = loop.chunk(state)
-            m = jax.device_get(m)
-            frames = (i + 1) * plan.frames_per_chunk
-            updates = int(np.max(jax.device_get(new.train.updates)))
-            bad = _non_finite(m)
-            if bad:
-                where = run.last_good() if run is not None else "no --logdir, nothing saved"
-                bar.close()
+        with _StopRequest() as stop:
+            for i in range(first, plan.chunks):
+                t0 = time.perf_counter()
+                new, m = loop.chunk(state)
+                m = jax.device_get(m)
+                frames = (i + 1) * plan.frames_per_chunk
+                updates = int(np.max(jax.device_get(new.train.updates)))
+                bad = _non_finite(m)
+                if bad:
+                    where = run.last_good() if run is not None else "no --logdir, nothing saved"
+                    bar.close()
+                    print(
+                        f"error: non-finite {', '.join(bad)} in the chunk ending at frame "
+                        f"{frames:,} (update {updates:,}); stopping. {where}.",
+                        file=sys.stderr,
+                    )
+                    return 1
+                state, done = new, i + 1
+                interval.add(m, plan.frames_per_chunk, time.perf_counter() - t0)
+                if np.min(m["updates_done"]) > 0:
+                    latest.update(loss=float(np.mean(m["loss"])), dyn=float(np.mean(m["dyn_loss"])))
+                if plan.is_report(i):
+                    row = _report(loop, state, args, info, i, interval, frames, updates, start)
+                    interval = Interval()
+                    if row["train_return"] is not None:
+                        latest["return"] = float(np.mean(row["train_return"]))
+                    bar.print(summary_line(row, loop.config.diag_steps))
+                    if run is not None:
+                        run.log(row)
+                        reports = math.ceil(done / plan.chunks_per_report)
+                        if reports % args.checkpoint_every == 0 or done == plan.chunks:
+                            _save(run, done, state, args, plan, interval)
+                shown = {k: latest[k] for k in ("return", "loss", "dyn") if k in latest}
+                bar.update(frames, updates, shown)
+                if stop.requested and done < plan.chunks:
+                    code = 130
+                    break
+        if code == 130:
+            bar.close()
+            if run is None:
+                print("interrupted (no --logdir: nothing saved).", file=sys.stderr)
+            else:
+                if run.checkpoints.latest_step != done:
+                    _save(run, done, state, args, plan, interval)
                 print(
-                    f"error: non-finite {', '.join(bad)} in the chunk ending at frame "
-                    f"{frames:,} (update {updates:,}); stopping. {where}.",
+                    f"interrupted: saved frame {done * plan.frames_per_chunk:,} to "
+                    f"{run.checkpoints.directory}; continue with --resume {run.dir}.",
                     file=sys.stderr,
                 )
-                return 1
-            state, done = new, i + 1
-            interval.add(m, plan.frames_per_chunk, time.perf_counter() - t0)
-            if np.min(m["updates_done"]) > 0:
-                latest.update(loss=float(np.mean(m["loss"])), dyn=float(np.mean(m["dyn_loss"])))
-            if plan.is_report(i):
-                row = _report(loop, state, args, info, i, interval, frames, updates, start)
-                interval = Interval()
-                if row["train_return"] is not None:
-                    latest["return"] = float(np.mean(row["train_return"]))
-                bar.print(summary_line(row, loop.config.diag_steps))
-                if run is not None:
-                    run.log(row)
-                    reports = math.ceil(done / plan.chunks_per_report)
-                    if reports % args.checkpoint_every == 0 or done == plan.chunks:
-                        _save(run, done, state, args, plan)
-            bar.update(
-                frames, updates, {k: latest[k] for k in ("return", "loss", "dyn") if k in latest}
-            )
-    except (KeyboardInterrupt, _TerminatedError):
+    except KeyboardInterrupt:  # a second signal: stop now, without saving
         bar.close()
-        saved = run is not None and run.checkpoints.latest_step == done
-        if run is not None and done > first and not saved and _alive(state):
-            _save(run, done, state, args, plan)
-            print(
-                f"interrupted: saved frame {done * plan.frames_per_chunk:,} to "
-                f"{run.checkpoints.directory}; continue with --resume {run.dir}.",
-                file=sys.stderr,
-            )
-        else:
-            print("interrupted.", file=sys.stderr)
+        where = run.last_good() if run is not None else "nothing saved"
+        print(f"interrupted twice: stopped without saving; {where}.", file=sys.stderr)
         code = 130
     finally:
-        signal.signal(signal.SIGTERM, previous)
         bar.close()
         if run is not None:
             run.close()
@@ -769,11 +855,6 @@ def _report(loop, state, args, info, i, interval, frames, updates, start) -> dic
         evaluation = np.asarray(jax.device_get(ret), np.float64)
     elapsed = time.perf_counter() - start
     return report_row(interval, frames, updates, elapsed, args.seeds, diag, evaluation)
-
-
-def _alive(state) -> bool:
-    """False once ``loop.chunk`` has consumed (donated) the state's buffers."""
-    return not any(getattr(x, "is_deleted", lambda: False)() for x in jax.tree.leaves(state))
 
 
 if __name__ == "__main__":

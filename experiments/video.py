@@ -71,7 +71,7 @@ def write_gif(images: list, path: pathlib.Path, fps: int = 25) -> pathlib.Path:
     return path
 
 
-def record(run_dir: pathlib.Path, steps: int, seed: int = 0) -> dict:
+def record(run_dir: pathlib.Path, steps: int | None = None, seed: int = 0) -> dict:
     """One recorded evaluation episode of the run's latest checkpoint (numpy, ``[T, ...]``).
 
     Raises ``ValueError`` for a run without pixels or checkpoints."""
@@ -88,12 +88,13 @@ def record(run_dir: pathlib.Path, steps: int, seed: int = 0) -> dict:
     state = ck.restore(like if with_replay else like.replace(replay=None))
     if not with_replay:
         state = state.replace(replay=loop.empty_replay())
+    steps = info["eval_steps"] if steps is None else steps
     out = loop.rollout(state, info["eval_env"], jax.random.key(seed), steps)
     return {k: np.asarray(v)[:, 0] for k, v in jax.device_get(out).items()}
 
 
-def make(run_dir: pathlib.Path, out: pathlib.Path, steps: int = 250) -> pathlib.Path:
-    """Records and writes ``out`` (a GIF)."""
+def make(run_dir: pathlib.Path, out: pathlib.Path, steps: int | None = None) -> pathlib.Path:
+    """Records and writes ``out`` (a GIF; ``steps`` default: one whole episode)."""
     rec = record(run_dir, steps)
     images = frames(rec["obs"], rec["action"], rec.get("true_obs"), rec.get("executed"))
     return write_gif(images, out)
@@ -108,5 +109,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "executed action).",
     )
     parser.add_argument(
-        "--video-steps", type=int, default=250, help="agent steps in the video (default 250)."
+        "--video-steps",
+        type=int,
+        default=None,
+        help="agent steps in the video (default: one whole episode and the delay drain).",
     )

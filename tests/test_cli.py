@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
+import signal
 import subprocess
 import sys
 
@@ -38,10 +40,10 @@ def test_debug_preset_defaults_are_a_short_cpu_run(capsys):
     out = capsys.readouterr().out
     assert "6 actions" in out and "4 envs" in out and "preset debug" in out
     assert "train ratio 32 (2 updates per 1 env steps)" in out
-    # 4000 frames = 500 env steps of 4 envs x 2 frames; a report every ~500 frames (62 blocks
+    # 2000 frames = 250 env steps of 4 envs x 2 frames; a report every ~500 frames (62 blocks
     # of one env step -> 9 chunks of 7 blocks = 504 frames)
-    assert "plan: 4,032 frames in 8 reports of 504 frames and 126 updates" in out
-    assert "(72 chunks of 56 frames)" in out
+    assert "plan: 2,016 frames in 4 reports of 504 frames and 126 updates" in out
+    assert "(36 chunks of 56 frames)" in out
     assert "float32 compute" in out
 
 
@@ -258,15 +260,17 @@ def test_a_nan_loss_stops_the_run_naming_step_loss_and_checkpoint(tmp_path, caps
 
 
 class _InterruptedLoop(_FakeLoop):
+    """Ctrl-C arrives while the third chunk runs (after XLA took its input state)."""
+
     def chunk(self, state):
-        if self.calls == 3:
-            raise KeyboardInterrupt
+        if self.calls == 2:
+            os.kill(os.getpid(), signal.SIGINT)
         return super().chunk(state)
 
 
 def test_ctrl_c_saves_the_last_finished_chunk_and_says_how_to_resume(tmp_path, capsys, monkeypatch):
     saved = []
-    monkeypatch.setattr(train, "_save", lambda run, done, *a: saved.append(done))
+    monkeypatch.setattr(train, "_save", lambda run, done, *a: saved.append((done, a[-1])))
     monkeypatch.setattr(train, "full_config", lambda *a: {"flags": {}})
     args = train.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
     plan = train.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
@@ -275,7 +279,37 @@ def test_ctrl_c_saves_the_last_finished_chunk_and_says_how_to_resume(tmp_path, c
     err = capsys.readouterr().err
     assert f"interrupted: saved frame 168 to {tmp_path / 'checkpoints'}" in err
     assert f"continue with --resume {tmp_path}" in err
-    assert saved == [3] and not (tmp_path / "done").exists()
+    assert loop.calls == 3 and [d for d, _ in saved] == [3] and not (tmp_path / "done").exists()
+    # the half-finished report's totals go with the checkpoint, so the resumed row is whole
+    interval = train.Interval.from_json(saved[0][1].to_json())
+    assert interval.frames == 56 and interval.updates.tolist() == [3.0]
+    np.testing.assert_allclose(interval.means()["loss"], [1.0])
+
+
+def test_a_fresh_run_refuses_a_directory_that_holds_a_run(tmp_path):
+    args = train.parse_args(["--preset", "debug", "--logdir", str(tmp_path)])
+    plan = train.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
+    (tmp_path / "metrics.jsonl").write_text('{"frames": 1}\n')
+    (tmp_path / "done").write_text("")
+    run = train._Run(args, plan)  # no checkpoint: the old logs are cleared
+    assert not (tmp_path / "metrics.jsonl").exists() and not (tmp_path / "done").exists()
+    run.checkpoints.save(4, {"x": np.ones(3)}, {})
+    run.close()
+    with pytest.raises(train.CheckpointError, match=r"already holds a run .* frame 224.*--resume"):
+        train._Run(args, plan)
+
+
+def test_rewind_keeps_rows_up_to_the_checkpoint_and_drops_a_torn_line(tmp_path):
+    args = train.parse_args(["--preset", "debug", "--logdir", str(tmp_path)])
+    plan = train.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
+    run = train._Run(args, plan)
+    rows = [dict(frames=f, fps=1.0, ups=1.0, loss=[float(f)]) for f in (112, 224, 336)]
+    text = "".join(json.dumps(r) + "\n" for r in rows) + '{"frames": 44'
+    (tmp_path / "metrics.jsonl").write_text(text)
+    run.rewind(224)
+    kept = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert kept == rows[:2] and len(list(tmp_path.glob("events.out.tfevents.*"))) == 1
+    run.close()
 
 
 def test_progress_bar_text_rates_and_eta():

@@ -214,6 +214,7 @@ def test_report_tables_match_numpy_and_bold_the_best(tmp_path, capsys):
 
     expected = {
         ("oracle", "finger_spin a≤4"): ret("oracle"),
+        ("oracle", "finger_spin a≤2"): ret("oracle"),  # undelayed: in every column of its task
         ("dreamer", "finger_spin a≤4"): ret("dreamer-a", "dreamer-b"),  # 5 pooled seeds
         ("latent", "finger_spin a≤4"): ret("latent"),
         ("expected K=1", "finger_spin a≤4"): ret("expected-K1"),  # one seed: just the mean
@@ -228,7 +229,8 @@ def test_report_tables_match_numpy_and_bold_the_best(tmp_path, capsys):
     assert set(returns) == {(r, c) for r in rows for c in cols}
     for col in cols:
         in_col = {r: v for (r, c), v in expected.items() if c == col}
-        best = max(in_col, key=lambda r, in_col=in_col: in_col[r].mean())
+        contenders = [r for r in in_col if r != "oracle"]  # the oracle is never bold
+        best = max(contenders, key=lambda r, in_col=in_col: in_col[r].mean())
         for r in rows:
             if r not in in_col:
                 assert returns[r, col] == "-"
@@ -251,7 +253,7 @@ def test_report_tables_match_numpy_and_bold_the_best(tmp_path, capsys):
             "expected K=1": _tail(w["expected-K1"], key),
             "expected K=2": _tail(w["expected-K2"], key),
         }
-        best = min(tails, key=lambda r, tails=tails: tails[r].mean())
+        best = min((r for r in tails if r != "oracle"), key=lambda r: tails[r].mean())
         for r, v in tails.items():
             cell = _cell(v, ".3g")
             assert losses[r, col] == (f"**{cell}**" if r == best else cell), (r, col)

@@ -87,7 +87,9 @@ def test_a_debug_run_writes_everything_it_promises(straight):
     assert config["flags"]["eval_every"] == 1
     assert (logdir / "done").exists()
     ck = Checkpoints(logdir / "checkpoints", create=False)
-    assert ck.latest_step == 20 and ck.meta() == {"frames": 320, "replay": True}  # 16-frame chunks
+    meta = ck.meta()
+    assert ck.latest_step == 20 and meta["frames"] == 320 and meta["replay"]  # 16-frame chunks
+    assert meta["interval"] is None  # saved at a report: no partial totals
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     events = EventAccumulator(str(logdir))
