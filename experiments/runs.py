@@ -1,4 +1,4 @@
-"""Reading the log directory of one ``experiments.train --logdir RUN_DIR`` run (numpy only).
+"""Reading the log directory of one ``experiments.train --logdir RUN_DIR`` run.
 
 A run directory holds ``config.json`` (the run's flags under ``"flags"``; a flat dict of flags
 is read too), ``metrics.jsonl`` (one JSON
@@ -16,6 +16,8 @@ import re
 
 import numpy as np
 
+from delayjax import delays
+
 #: Row order of the methods in tables (unknown methods come after, alphabetically).
 METHOD_ORDER = (
     "oracle",
@@ -29,7 +31,6 @@ METHOD_ORDER = (
 )
 #: Order of the execution models of one method and K (``exact`` is shown without a suffix).
 MODEL_ORDER = ("exact", "paper", "collapsed")
-DELAY_SPEC_FORMS = "uniform:DMAX, constant:D, geometric:DMAX:P, or pmf:P0,P1,...,PDMAX"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,26 +157,10 @@ def label_order(text: str) -> tuple:
 
 
 def dmax(spec: str) -> int:
-    """The largest delay of a delay spec: ``uniform:D`` and ``constant:D`` give ``D``,
-    ``geometric:DMAX:P`` gives ``DMAX``, ``pmf:P0,...,PD`` gives ``D``. ``ValueError`` otherwise."""
-    kind, _, rest = str(spec).strip().partition(":")
-    args = rest.split(":") if rest else []
-    try:
-        if kind in ("uniform", "constant") and len(args) == 1:
-            d = int(args[0])
-        elif kind == "geometric" and len(args) == 2:
-            d, p = int(args[0]), float(args[1])
-            if not 0.0 < p <= 1.0:
-                raise ValueError(f"arrival probability {p} is not in (0, 1]")
-        elif kind == "pmf" and len(args) == 1:
-            d = len([float(x) for x in args[0].split(",")]) - 1
-        else:
-            raise ValueError(f"valid forms: {DELAY_SPEC_FORMS}")
-    except ValueError as err:
-        raise ValueError(f"bad delay spec {spec!r}: {err}") from None
-    if d < 0:
-        raise ValueError(f"bad delay spec {spec!r}: negative delay {d}")
-    return d
+    """The largest delay of a delay spec (``delays.parse``'s forms: ``uniform:D`` and
+    ``constant:D`` give ``D``, ``geometric:DMAX:P`` gives ``DMAX``, ``pmf:P0,...,PD`` gives
+    ``D``). ``ValueError`` naming the spec otherwise."""
+    return len(delays.parse(spec)) - 1
 
 
 __all__ = [
