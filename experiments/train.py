@@ -264,18 +264,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if not path.is_file():
         raise CheckpointError(f"cannot resume: {path} does not exist (is {run} a run directory?)")
     try:
-        saved = json.loads(path.read_text())["flags"]
+        saved = run_config(argparse.Namespace(**json.loads(path.read_text())["flags"]))
     except (ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"cannot resume: {path} is not a run config ({err})") from err
     given = _given_flags(argv)
-    merged = {**vars(args), **{k: v for k, v in saved.items() if k not in RUN_ONLY_FLAGS}}
+    merged = {**vars(args), **saved}
     merged.update({k: getattr(args, k) for k in given if k not in RUN_ONLY_FLAGS})
     resumed = argparse.Namespace(**merged)
     resumed.logdir = args.resume
     _check_args(resumed)
-    diff = config_diff(
-        {k: v for k, v in saved.items() if k not in RUN_ONLY_FLAGS}, run_config(resumed)
-    )
+    diff = config_diff(saved, run_config(resumed))
     if diff:
         raise ValueError(
             f"--resume {args.resume}: flags differ from the run's (saved -> given): "
@@ -650,17 +648,17 @@ class _Run:
     def __init__(self, args: argparse.Namespace, plan: Plan) -> None:
         self.dir = pathlib.Path(args.logdir)
         fresh = args.resume is None
-        if fresh and (self.dir / "checkpoints").is_dir():
-            step = Checkpoints(self.dir / "checkpoints", create=False).latest_step
-            if step is not None:
-                raise CheckpointError(
-                    f"{self.dir} already holds a run (checkpoint at frame "
-                    f"{step * plan.frames_per_chunk:,}): continue it with --resume {self.dir}, "
-                    "or give another --logdir"
-                )
         self.checkpoints = Checkpoints(
             self.dir / "checkpoints", keep=args.keep_checkpoints, create=fresh
         )
+        step = self.checkpoints.latest_step
+        if fresh and step is not None:
+            self.checkpoints.close()
+            raise CheckpointError(
+                f"{self.dir} already holds a run (checkpoint at frame "
+                f"{step * plan.frames_per_chunk:,}): continue it with --resume {self.dir}, "
+                "or give another --logdir"
+            )
         self.metrics = self.dir / "metrics.jsonl"
         self.plan = plan
         self.tb = None
@@ -694,17 +692,19 @@ class _Run:
         os.replace(tmp, self.metrics)
         for old in self.dir.glob("events.out.tfevents.*"):
             old.unlink()
-        self.tb = EventWriter(self.dir)
-        for row in rows:
-            self.tb.scalars(tensorboard_scalars(row), step=row["frames"])
-        self.tb.flush()
+        self._events(rows)
 
     def log(self, row: dict) -> None:
         with self.metrics.open("a") as f:
             f.write(json.dumps(row) + "\n")
+        self._events([row])
+
+    def _events(self, rows: list[dict]) -> None:
+        """Writes ``rows`` to TensorBoard (opening the run's event file on first use)."""
         if self.tb is None:
             self.tb = EventWriter(self.dir)
-        self.tb.scalars(tensorboard_scalars(row), step=row["frames"])
+        for row in rows:
+            self.tb.scalars(tensorboard_scalars(row), step=row["frames"])
         self.tb.flush()
 
     def close(self) -> None:
@@ -723,17 +723,17 @@ def _save(run: _Run, done: int, state, args: argparse.Namespace, plan: Plan, int
     run.checkpoints.save(done, saved, run_config(args), meta=meta)
 
 
-def _restore(run: _Run, loop: Loop, args: argparse.Namespace):
-    """``(state, chunk, exact, meta)`` of the latest checkpoint (with an empty replay if it
-    was saved without one)."""
-    step = run.checkpoints.latest_step
+def restore(checkpoints: Checkpoints, loop: Loop, config: dict | None = None):
+    """``(state, chunk, exact, meta)`` of the latest checkpoint, checked against ``config`` if
+    given; with an empty replay (``exact`` false) if it was saved without one."""
+    step = checkpoints.latest_step
     if step is None:
-        raise CheckpointError(f"no checkpoint in {run.checkpoints.directory}")
-    meta = run.checkpoints.meta(step)
-    like = jax.eval_shape(loop.init, jax.random.key(args.seed))
+        raise CheckpointError(f"no checkpoint in {checkpoints.directory}")
+    meta = checkpoints.meta(step)
+    like = jax.eval_shape(loop.init, jax.random.key(0))
     if meta.get("replay", True):
-        return run.checkpoints.restore(like, run_config(args)), step, True, meta
-    state = run.checkpoints.restore(like.replace(replay=None), run_config(args))
+        return checkpoints.restore(like, config), step, True, meta
+    state = checkpoints.restore(like.replace(replay=None), config)
     return state.replace(replay=loop.empty_replay()), step, False, meta
 
 
@@ -756,7 +756,7 @@ def _run(loop: Loop, args: argparse.Namespace, info: dict, argv: list[str] | Non
     first, interval = 0, Interval()
     if args.resume is not None:
         try:
-            state, first, exact, meta = _restore(run, loop, args)
+            state, first, exact, meta = restore(run.checkpoints, loop, run_config(args))
         except CheckpointError as err:
             print(f"error: cannot resume: {err}", file=sys.stderr)
             return 2

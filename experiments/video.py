@@ -83,11 +83,7 @@ def record(run_dir: pathlib.Path, steps: int | None = None, seed: int = 0) -> di
         raise ValueError(f"{run_dir} trained from {args.obs} observations: a video needs pixels")
     loop, info = train.build(args, train.delay_config(args))
     ck = Checkpoints(pathlib.Path(run_dir) / "checkpoints", create=False)
-    like = jax.eval_shape(loop.init, jax.random.key(0))
-    with_replay = ck.meta().get("replay", True)
-    state = ck.restore(like if with_replay else like.replace(replay=None))
-    if not with_replay:
-        state = state.replace(replay=loop.empty_replay())
+    state = train.restore(ck, loop)[0]
     steps = info["eval_steps"] if steps is None else steps
     out = loop.rollout(state, info["eval_env"], jax.random.key(seed), steps)
     return {k: np.asarray(v)[:, 0] for k, v in jax.device_get(out).items()}

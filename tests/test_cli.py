@@ -243,7 +243,10 @@ class _FakeLoop:
 def test_a_nan_loss_stops_the_run_naming_step_loss_and_checkpoint(tmp_path, capsys, monkeypatch):
     saved = []
     monkeypatch.setattr(train, "_save", lambda run, done, *a: saved.append(done))
-    monkeypatch.setattr(train.Checkpoints, "latest_step", property(lambda self: 2))
+    # the stand-in save "writes" chunk 2 (a fresh run checks the directory holds none first)
+    monkeypatch.setattr(
+        train.Checkpoints, "latest_step", property(lambda self: 2 if saved else None)
+    )
     args = train.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
     args.checkpoint_every = 1
     plan = train.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)

@@ -278,24 +278,34 @@ class Loop:
             self._evaluate[(env, max_steps)] = fun
         return fun(state, self._seed_keys(key))
 
-    def _evaluate_one(self, state: LoopState, env: Any, key: jax.Array, max_steps: int):
+    def _policy(self, state: LoopState):
+        """``act(env_state, act_state, key) -> (clipped mean action, act_state)`` of the
+        trained agent in ``state``, as evaluation runs it."""
         agent, params = self.agent, state.train.params
-        n = env.num_envs
-        k_env, k_run = jax.random.split(key)
         delay = agent.delay_input(state.train)
         kwargs = {} if delay is None else dict(delay=delay)
 
+        def act(env_state, carry, key):
+            action, carry = agent.act(
+                params, carry, env_state.obs, env_state.first, key, explore=False, **kwargs
+            )
+            return jnp.clip(action, -1.0, 1.0), carry
+
+        return act
+
+    def _evaluate_one(self, state: LoopState, env: Any, key: jax.Array, max_steps: int):
+        policy, n = self._policy(state), env.num_envs
+        k_env, k_run = jax.random.split(key)
+
         def step(carry, k):
             env_state, act, ret, done = carry
-            action, act = agent.act(
-                params, act, env_state.obs, env_state.first, k, explore=False, **kwargs
-            )
+            action, act = policy(env_state, act, k)
             ret = ret + jnp.where(done | env_state.first, 0.0, env_state.reward)
             done = done | env_state.done
-            env_state = env.step(env_state, jnp.clip(action, -1.0, 1.0))
+            env_state = env.step(env_state, action)
             return (env_state, act, ret, done), None
 
-        init = (env.reset(k_env), agent.act_initial(n), jnp.zeros(n), jnp.zeros(n, bool))
+        init = (env.reset(k_env), self.agent.act_initial(n), jnp.zeros(n), jnp.zeros(n, bool))
         (_, _, ret, _), _ = jax.lax.scan(step, init, jax.random.split(k_run, max_steps))
         return ret
 
@@ -312,18 +322,12 @@ class Loop:
         return fun(state, key)
 
     def _rollout_one(self, state: LoopState, env: Any, key: jax.Array, steps: int) -> dict:
-        agent, params = self.agent, state.train.params
-        n = env.num_envs
+        policy = self._policy(state)
         k_env, k_run = jax.random.split(key)
-        delay = agent.delay_input(state.train)
-        kwargs = {} if delay is None else dict(delay=delay)
 
         def step(carry, k):
             env_state, act = carry
-            action, act = agent.act(
-                params, act, env_state.obs, env_state.first, k, explore=False, **kwargs
-            )
-            action = jnp.clip(action, -1.0, 1.0)
+            action, act = policy(env_state, act, k)
             nxt = env.step(env_state, action)
             seen = getattr(env_state.obs, "latest", env_state.obs)  # DelayedEnv: held obs
             out = dict(obs=seen, action=action, reward=nxt.reward, done=nxt.done)
@@ -332,7 +336,7 @@ class Loop:
                 out.update(executed=info.executed_action, true_obs=env_state.info.true_obs)
             return (nxt, act), out
 
-        init = (env.reset(k_env), agent.act_initial(n))
+        init = (env.reset(k_env), self.agent.act_initial(env.num_envs))
         _, out = jax.lax.scan(step, init, jax.random.split(k_run, steps))
         return out
 
