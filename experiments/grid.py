@@ -111,10 +111,9 @@ def cells(grid: Grid) -> list[Cell]:
         delay = ("--obs-delay", f"uniform:{grid.obs_dmax}")
         if "oracle" in grid.methods:
             out.append(Cell(f"{task}-oracle", (*common, "--method", "oracle")))
-        for d, method in itertools.product(grid.action_dmax, grid.methods):
+        delayed = [m for m in grid.methods if m != "oracle"]
+        for d, method in itertools.product(grid.action_dmax, delayed):
             flags = (*common, *delay, "--action-delay", f"uniform:{d}", "--method", method)
-            if method == "oracle":
-                continue
             if method == "expected":
                 out += [Cell(f"{task}-a{d}-expected-K{k}", (*flags, "--K", str(k))) for k in grid.K]
             else:
