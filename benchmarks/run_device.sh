@@ -33,7 +33,7 @@ if [[ $part == all || $part == env || $part == core ]]; then
     for t in ${tasks//,/ }; do
       DELAYJAX_BENCH_COMPILE_ONLY=1 DELAYJAX_BENCH_NUM_ENVS=$n DELAYJAX_BENCH_TASKS=$t \
         XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 300 "${bench[@]}" \
-        benchmarks/test_env_throughput.py -k "mjx" >"$out/compile_${t}_$n.log" 2>&1 &
+        benchmarks/test_env_throughput.py -k "mjx" >"${LOGS:-/tmp}/compile_${t}_$n.log" 2>&1 &
     done
   done
 fi
