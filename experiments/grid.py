@@ -2,10 +2,11 @@
 
 A grid is tasks x maximum action delays x methods (``expected`` once per merge period K), each
 cell one ``experiments.train`` process with its seeds vmapped, logging to ``ROOT/<cell>``. Cells
-run one after the other; a finished cell (its ``done`` marker) is skipped and an interrupted one
-(checkpoints, no marker) resumed, so the same command continues a grid. Flags after ``--`` go to
-every cell (e.g. ``-- --preset debug --train-ratio 64``). ``python -m experiments.report ROOT``
-then writes the tables and figures.
+run one after the other, or ``--jobs N`` at once (sharing the accelerator; each cell's output
+then goes to ``ROOT/<cell>.log``). A finished cell (its ``done`` marker) is skipped and an
+interrupted one (checkpoints, no marker) resumed, so the same command continues a grid. Flags
+after ``--`` go to every cell (e.g. ``-- --preset debug --train-ratio 64``).
+``python -m experiments.report ROOT`` then writes the tables and figures.
 
 Presets (``--preset``; the other flags override them):
 
@@ -14,6 +15,8 @@ Presets (``--preset``; the other flags override them):
   undelayed oracle once per task, five seeds, 1M frames.
 * ``reduced``: one accelerator session's worth — finger_turn_easy and walker_walk, d in {2, 4},
   dreamer, latent and expected K=2, three seeds, 100k frames.
+* ``lease``: ``reduced`` from proprioception (``size1m``) at train ratio 64, which fits one
+  30-minute accelerator lease with ``--jobs 4`` (``benchmarks/results/reduced.md``).
 * ``delays``: the model-based comparison of Sec. 5.1 (Fig. 5-6) — finger_turn_easy, d = 4,
   dreamer, latent and expected with K in {1, 2, 4}, three seeds, 100k frames.
 """
@@ -23,10 +26,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import os
 import pathlib
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Sequence
 
 from delayjax.envs import TASKS
@@ -50,6 +55,7 @@ class Grid:
     seeds: int = 3
     frames: int = 100_000
     obs_dmax: int = 8
+    flags: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         bad = [t for t in self.tasks if t not in TASKS]
@@ -69,6 +75,9 @@ class Grid:
         if min(self.K) < 1 or self.seeds < 1 or self.frames < 1:
             got = f"{self.K}, {self.seeds}, {self.frames}"
             raise ValueError(f"K, seeds and frames must be >= 1, got {got}")
+        clash = sorted(train._given_flags(list(self.flags)) & set(PER_CELL))
+        if clash:
+            raise ValueError(f"Grid.flags may not set per-cell flags {clash}")
 
 
 PRESETS = {
@@ -85,6 +94,15 @@ PRESETS = {
         action_dmax=(2, 4),
         methods=("dreamer", "latent", "expected"),
         K=(2,),
+    ),
+    # reduced, sized to one 30-minute accelerator lease from the H100 measurements of
+    # benchmarks/results/reduced.md: proprio (size1m), train ratio 64.
+    "lease": Grid(
+        tasks=("finger_turn_easy", "walker_walk"),
+        action_dmax=(2, 4),
+        methods=("dreamer", "latent", "expected"),
+        K=(2,),
+        flags=("--obs", "proprio", "--train-ratio", "64"),
     ),
     "delays": Grid(
         tasks=("finger_turn_easy",),
@@ -108,6 +126,7 @@ def cells(grid: Grid) -> list[Cell]:
     out = []
     for task in grid.tasks:
         common = ("--task", task, "--seeds", str(grid.seeds), "--frames", str(grid.frames))
+        common += grid.flags
         delay = ("--obs-delay", f"uniform:{grid.obs_dmax}")
         if "oracle" in grid.methods:
             out.append(Cell(f"{task}-oracle", (*common, "--method", "oracle")))
@@ -159,34 +178,102 @@ def _subprocess(cmd: list[str]) -> int:
         signal.signal(signal.SIGTERM, previous)
 
 
+def _launch(cmd: list[str], log: pathlib.Path) -> subprocess.Popen:
+    """Starts a cell in the background, its output appended to ``log``. Cells that share an
+    accelerator must not each preallocate most of its memory (JAX's default)."""
+    env = dict(os.environ)
+    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    with open(log, "ab") as out:
+        return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
+
+
+def _finished(root: pathlib.Path, name: str, code: int, failed: list[str]) -> None:
+    if code != 0 or not (root / name / "done").exists():
+        failed.append(f"{name} (exit {code})")
+
+
+def _run_parallel(
+    todo: list[tuple[str, Callable[[], list[str]]]],
+    root: pathlib.Path,
+    jobs: int,
+    launcher: Callable[[list[str], pathlib.Path], subprocess.Popen],
+    poll_s: float,
+    failed: list[str],
+) -> bool:
+    """Keeps up to ``jobs`` cells running until all ran; False if Ctrl-C or SIGTERM stopped it
+    (the running cells then save their checkpoints: Ctrl-C reaches them itself, SIGTERM is
+    passed on) ."""
+    pending, running = list(todo), {}
+
+    def forward(signum, frame):
+        for process in running.values():
+            process.send_signal(signal.SIGTERM)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, forward)
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                name, cmd = pending.pop(0)
+                running[name] = launcher(cmd(), root / f"{name}.log")
+                print(f"== {name}: started (log {root / name}.log)", flush=True)
+            for name, process in list(running.items()):
+                code = process.poll()
+                if code is not None:
+                    del running[name]
+                    _finished(root, name, code, failed)
+                    print(f"== {name}: exit {code}", flush=True)
+            time.sleep(poll_s)
+    except KeyboardInterrupt:
+        for process in running.values():
+            process.wait()
+        return False
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return True
+
+
 def run_grid(
     grid: Grid,
     root: pathlib.Path,
     extra: Sequence[str] = (),
     runner: Callable[[list[str]], int] = _subprocess,
     dry_run: bool = False,
+    jobs: int = 1,
+    launcher: Callable[[list[str], pathlib.Path], subprocess.Popen] = _launch,
+    poll_s: float = 5.0,
 ) -> int:
-    """Runs the unfinished cells; returns 0, 130 on Ctrl-C, or 1 if any cell failed (the
-    others still run)."""
-    todo = cells(grid)
-    failed = []
-    for i, cell in enumerate(todo, 1):
+    """Runs the unfinished cells, ``jobs`` at a time (``runner`` runs one cell in the
+    foreground, ``launcher`` starts one in the background); returns 0, 130 on Ctrl-C, or 1 if
+    any cell failed (the others still run)."""
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if jobs > 1 and "progress" not in train._given_flags(list(extra)):
+        extra = [*extra, "--progress", "off"]  # bars of several cells in one log clash
+    all_cells = cells(grid)
+    failed: list[str] = []
+    todo = []
+    for i, cell in enumerate(all_cells, 1):
         state = status(root / cell.name)
-        cmd = command(cell, root, extra)
-        print(f"== cell {i}/{len(todo)} {cell.name}: {state}", flush=True)
+        print(f"== cell {i}/{len(all_cells)} {cell.name}: {state}", flush=True)
         if dry_run:
             if state != "done":
-                print("   " + " ".join(cmd[1:]))
+                print("   " + " ".join(command(cell, root, extra)[1:]))
             continue
         if state == "done":
             continue
         (root / cell.name).parent.mkdir(parents=True, exist_ok=True)
-        code = runner(cmd)
+        if jobs > 1:  # the command is made at launch: a cell's state may change until then
+            todo.append((cell.name, lambda cell=cell: command(cell, root, extra)))
+            continue
+        code = runner(command(cell, root, extra))
         if code == 130:
             print(f"interrupted in {cell.name}; the same command resumes the grid.")
             return 130
-        if code != 0 or not (root / cell.name / "done").exists():
-            failed.append(f"{cell.name} (exit {code})")
+        _finished(root, cell.name, code, failed)
+    if todo and not _run_parallel(todo, root, jobs, launcher, poll_s, failed):
+        print("interrupted; the same command resumes the grid.")
+        return 130
     if failed:
         print(f"failed cells: {', '.join(failed)}", file=sys.stderr)
         return 1
@@ -211,6 +298,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", type=int, default=None, help="vmapped seeds per cell.")
     parser.add_argument("--frames", type=int, default=None)
     parser.add_argument("--obs-dmax", type=int, default=None)
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="cells run at once (sharing the accelerator; output to ROOT/<cell>.log).",
+    )
     parser.add_argument(
         "--dry-run", action="store_true", help="list the cells, their state and commands."
     )
@@ -244,8 +337,11 @@ def main(argv: list[str] | None = None) -> int:
         names = ", ".join(f"--{k.replace('_', '-')}" for k in clash)
         print(f"error: {names} are set per cell by the grid, not after --", file=sys.stderr)
         return 2
+    if args.jobs < 1:
+        print(f"error: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
+        return 2
     root = pathlib.Path(args.root or f"runs/{args.preset}")
-    return run_grid(grid, root, extra, dry_run=args.dry_run)
+    return run_grid(grid, root, extra, dry_run=args.dry_run, jobs=args.jobs)
 
 
 if __name__ == "__main__":

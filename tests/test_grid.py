@@ -54,7 +54,12 @@ def all_cells() -> list[tuple[str, grid.Cell]]:
 @pytest.mark.parametrize(
     ("preset", "count"),
     # paper: 6 tasks x 3 delays x (dreamer, extended, latent + 4 K) + 6 oracles
-    [("paper", 6 * 3 * (3 + 4) + 6), ("reduced", 2 * 2 * 3), ("delays", 1 * 1 * (2 + 3))],
+    [
+        ("paper", 6 * 3 * (3 + 4) + 6),
+        ("reduced", 2 * 2 * 3),
+        ("lease", 2 * 2 * 3),
+        ("delays", 1 * 1 * (2 + 3)),
+    ],
 )
 def test_cell_count_is_the_product_of_the_axes(preset, count):
     g = grid.PRESETS[preset]
@@ -278,6 +283,112 @@ def test_extra_flags_reach_every_command(tmp_path):
     for cmd in runner.commands:
         i = cmd.index("--preset")
         assert cmd[i : i + 4] == extra
+
+
+def test_the_lease_preset_is_reduced_from_proprio_at_train_ratio_64():
+    lease, reduced = grid.cells(grid.PRESETS["lease"]), grid.cells(REDUCED)
+    assert [c.name for c in lease] == NAMES
+    for a, b in zip(lease, reduced, strict=True):
+        args = train.parse_args(list(a.flags))
+        assert (args.obs, args.train_ratio) == ("proprio", 64)  # proprio means size1m
+        assert set(a.flags) - set(b.flags) == {"--obs", "proprio", "--train-ratio", "64"}
+
+
+def test_preset_flags_may_not_set_what_the_grid_sets_per_cell():
+    with pytest.raises(ValueError, match=r"per-cell flags.*seeds"):
+        grid.Grid(**{**BASE, "flags": ("--seeds", "2")})
+
+
+class FakeProcess:
+    """A background cell: finishes (writing ``done`` if ``code == 0``) after ``polls`` polls."""
+
+    def __init__(self, cmd, log, pool, polls=2, code=0):
+        self.cmd, self.log, self.pool, self.left, self.code = cmd, log, pool, polls, code
+        self.signals, self.waited = [], False
+
+    def poll(self):
+        self.pool.peak = max(self.pool.peak, sum(p.left > 0 for p in self.pool.started))
+        self.left -= 1
+        if self.left > 0:
+            return None
+        if self.code == 0:
+            path = pathlib.Path(self.cmd[self.cmd.index("--logdir") + 1])
+            path.mkdir(parents=True, exist_ok=True)
+            (path / "done").write_text("")
+        return self.code
+
+    def send_signal(self, signum):
+        self.signals.append(signum)
+
+    def wait(self):
+        self.waited = True
+        return 0
+
+
+class FakeLauncher:
+    def __init__(self, codes=None, polls=None):
+        self.codes, self.polls, self.started, self.peak = codes or {}, polls or {}, [], 0
+
+    def __call__(self, cmd, log):
+        name = pathlib.Path(cmd[-1]).name
+        process = FakeProcess(cmd, log, self, self.polls.get(name, 2), self.codes.get(name, 0))
+        self.started.append(process)
+        return process
+
+
+def test_jobs_run_cells_side_by_side_at_most_jobs_at_once(tmp_path):
+    launcher = FakeLauncher(codes={NAMES[5]: 1}, polls={NAMES[0]: 6})
+    finish(tmp_path, NAMES[2])
+    code = grid.run_grid(REDUCED, tmp_path, jobs=3, launcher=launcher, poll_s=0.0)
+    assert code == 1  # one cell failed, every other one ran
+    launched = [pathlib.Path(p.cmd[-1]).name for p in launcher.started]
+    assert launched == [n for n in NAMES if n != NAMES[2]]
+    assert launcher.peak == 3
+    for p in launcher.started:
+        assert p.log == tmp_path / f"{pathlib.Path(p.cmd[-1]).name}.log"
+        assert p.cmd[p.cmd.index("--progress") + 1] == "off"
+
+
+def test_jobs_keep_a_progress_flag_given_after_the_dashes(tmp_path):
+    launcher = FakeLauncher()
+    extra = ["--progress", "on"]
+    assert grid.run_grid(REDUCED, tmp_path, extra, jobs=2, launcher=launcher, poll_s=0.0) == 0
+    assert all(p.cmd.count("--progress") == 1 for p in launcher.started)
+
+
+def test_sigterm_reaches_every_running_cell_and_stops_the_grid(tmp_path):
+    import os
+    import signal
+
+    class Terminating(FakeLauncher):
+        def __call__(self, cmd, log):
+            process = super().__call__(cmd, log)
+            if len(self.started) == 2:  # the signal arrives while two cells run
+                process.poll = lambda: os.kill(os.getpid(), signal.SIGTERM)
+            return process
+
+    launcher = Terminating(polls={n: 100 for n in NAMES})
+    assert grid.run_grid(REDUCED, tmp_path, jobs=2, launcher=launcher, poll_s=0.0) == 130
+    assert len(launcher.started) == 2
+    for p in launcher.started:
+        assert p.signals == [signal.SIGTERM] and p.waited
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def test_the_default_launcher_logs_and_lets_jax_share_the_accelerator(monkeypatch, tmp_path):
+    monkeypatch.setattr(grid.subprocess, "Popen", _REAL_POPEN)
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
+    log = tmp_path / "cell.log"
+    code = "import os; print(os.environ['XLA_PYTHON_CLIENT_PREALLOCATE'])"
+    assert grid._launch([sys.executable, "-c", code], log).wait() == 0
+    assert log.read_text() == "false\n"
+
+
+def test_jobs_must_be_positive(tmp_path, capsys):
+    with pytest.raises(ValueError, match="jobs"):
+        grid.run_grid(REDUCED, tmp_path, jobs=0)
+    assert grid.main(["--jobs", "0", "--root", str(tmp_path)]) == 2
+    assert "--jobs must be >= 1" in capsys.readouterr().err
 
 
 def test_the_default_runner_waits_for_the_cell_on_ctrl_c(monkeypatch):
