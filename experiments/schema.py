@@ -33,7 +33,7 @@ SEED_FIELDS: dict[str, str] = {
     "eval_return": "mean return of the evaluation episodes (mean action), if one ran",
     # the interval's updates
     "updates_done": "updates in the interval",
-    "loss": "total DreamerV3 loss (scaled sum of the terms below)",
+    "loss": "total loss (DreamerV3: scaled sum of the terms below; model-free: critic + actor)",
     "rec_loss": "observation reconstruction loss (nats per step)",
     "rew_loss": "reward two-hot loss",
     "con_loss": "continue loss",
@@ -54,6 +54,19 @@ SEED_FIELDS: dict[str, str] = {
     "policy_std": "actor standard deviation",
     "replay_return": "mean lambda-return on replayed data",
     "grad_norm": "global gradient norm before clipping",
+    # model-free baselines (delayjax.baselines)
+    "critic_loss": "critic loss: squared error of the twin critics against their target / 2",
+    "actor_loss": "actor loss (memoryless: alpha log pi - min Q; dcac: minus the n*-step "
+    "objective)",
+    "alpha_loss": "temperature loss (towards the entropy -A)",
+    "alpha": "temperature (entropy weight) after the update",
+    "entropy": "policy entropy estimate -log pi(a|x_0) of a sampled action (nats)",
+    "valid_frac": "fraction of sampled windows with a target (dcac: n* >= 0; else x_0 not last)",
+    "q": "memoryless: mean twin Q(x_0, a_0)",
+    "target_q": "memoryless: mean soft one-step target",
+    "value": "dcac: mean twin V(x_0)",
+    "value_target": "dcac: mean n*-step value target",
+    "n_star": "dcac: mean n* of the windows that have a target",
     # diagnostics (delayjax.dreamer.diagnostics), on a fresh replay batch each report
     "pred_kl_1": "one-step prediction KL against the executed-action posterior (nats)",
     "pred_kl_d": "d-step prediction KL (d = diag steps) against that posterior (nats)",

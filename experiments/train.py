@@ -26,6 +26,7 @@ import jax
 import numpy as np
 
 from delayjax import __version__, delays, envs
+from delayjax.baselines import DCAC, MemorylessSAC, ModelFreeLoop, SACConfig
 from delayjax.checkpoint import CheckpointError, Checkpoints, config_diff
 from delayjax.delays import DelayConfig, DelayedEnv
 from delayjax.dreamer import PRESETS, Dreamer, Loop, LoopConfig, block_shape, param_count, preset
@@ -39,7 +40,9 @@ from experiments import schema
 from experiments.progress import Progress
 from experiments.tensorboard import EventWriter
 
-METHODS = ("oracle", *DELAYED_METHODS)
+#: The paper's model-free baselines (``delayjax.baselines``).
+MODEL_FREE = ("memoryless", "dcac")
+METHODS = ("oracle", *DELAYED_METHODS, *MODEL_FREE)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,7 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=METHODS,
         help="expected (default): the paper's expected latents; oracle: DreamerV3 without "
         "delays; dreamer: DreamerV3 on the delayed task; extended: plus the last dmax_o + dmax_a "
-        "actions; latent: imagines the current state along the most likely execution path.",
+        "actions; latent: imagines the current state along the most likely execution path; "
+        "model-free baselines: memoryless (SAC on the latest observation), dcac (delay-"
+        "correcting actor-critic).",
     )
     parser.add_argument(
         "-K", "--K", type=int, default=4, help="merge period of the expected latent (expected)."
@@ -224,6 +229,10 @@ TICKS_PER_REPORT = 10
 
 def _check_args(args: argparse.Namespace) -> None:
     frames, num_envs, ratio = RUN_DEFAULTS["debug" if args.preset == "debug" else "recipe"]
+    if args.method in MODEL_FREE:
+        if args.precision == "bfloat16":
+            raise ValueError("the model-free baselines compute in float32; drop --precision")
+        ratio = float(sac_config(args, delay_config(args)).batch_size)  # an update per step
     args.frames = frames if args.frames is None else args.frames
     args.num_envs = num_envs if args.num_envs is None else args.num_envs
     args.train_ratio = ratio if args.train_ratio is None else args.train_ratio
@@ -347,9 +356,27 @@ def make_plan(args: argparse.Namespace, env_steps_per_block: int) -> Plan:
     )
 
 
-def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
-    """The loop for the parsed arguments and a dict describing the run."""
-    env, train_env = _envs(args, delay, args.num_envs)
+def sac_config(args: argparse.Namespace, delay: DelayConfig) -> SACConfig:
+    """The model-free baselines' settings: DrQ's networks (1024 hidden units) from pixels,
+    rlrd's (256) from proprio, tiny ones for ``--preset debug``; DCAC's windows span the
+    action buffer (``n = dmax_o + dmax_a``, beyond which ``n*`` cannot reach)."""
+    window = delay.buffer_size + 1 if args.method == "dcac" else 2
+    if args.preset == "debug":
+        return SACConfig(batch_size=16, window=window, hidden=(32, 32), features=16, depth=8)
+    hidden = (1024, 1024) if args.obs == "pixels" else (256, 256)
+    batch = 128 if args.method == "dcac" else 256  # rlrd's DCAC batch; SAC's
+    return SACConfig(batch_size=batch, window=window, hidden=hidden)
+
+
+def _agent(args: argparse.Namespace, delay: DelayConfig, env) -> tuple[object, str]:
+    """The agent of ``args.method`` and its preset's name."""
+    if args.method in MODEL_FREE:
+        config = sac_config(args, delay)
+        name = "debug" if args.preset == "debug" else "default"
+        if args.method == "memoryless":
+            return MemorylessSAC(config, env.observation_shape, env.action_size), name
+        dmax = (delay.dmax_obs, delay.dmax_action)
+        return DCAC(config, env.observation_shape, env.action_size, *dmax), name
     name = args.preset or ("size12m" if args.obs == "pixels" else "size1m")
     overrides = {} if args.precision is None else {"compute_dtype": args.precision}
     config = preset(name, **overrides)
@@ -369,6 +396,13 @@ def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
             true_pmf=delay.action_delay if args.true_pmf else None,
             pred_steps=max(1, min(delay.dmax_obs, config.batch_length)),
         )
+    return agent, name
+
+
+def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
+    """The loop for the parsed arguments and a dict describing the run."""
+    env, train_env = _envs(args, delay, args.num_envs)
+    agent, name = _agent(args, delay, env)
     c = agent.config
     probe = LoopConfig(num_envs=args.num_envs, train_ratio=args.train_ratio)
     env_steps, _ = block_shape(probe, c.batch_size, c.batch_length)
@@ -387,6 +421,8 @@ def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
     )
     if args.method == "oracle":
         loop = Loop(agent, train_env, config, seeds=args.seeds)
+    elif args.method in MODEL_FREE:
+        loop = ModelFreeLoop(agent, train_env, config, seeds=args.seeds)
     else:
         loop = DelayedLoop(agent, train_env, config, seeds=args.seeds)
     eval_env = None
@@ -428,10 +464,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     params = jax.eval_shape(agent.init_params, jax.random.key(0))
     c = agent.config
+    family = "model-free" if args.method in MODEL_FREE else "DreamerV3"
     print(
-        f"agent: DreamerV3, method {args.method}{_method_text(args)}, preset {info['preset']}, "
-        f"{param_count(params):,} parameters, {c.compute_dtype} compute, batch "
-        f"{c.batch_size}x{c.batch_length}, train ratio {args.train_ratio:g} "
+        f"agent: {family}, method {args.method}{_method_text(args)}, preset {info['preset']}, "
+        f"{param_count(params):,} parameters, {getattr(c, 'compute_dtype', 'float32')} "
+        f"compute, batch {_batch_text(c)}, train ratio {args.train_ratio:g} "
         f"({loop.updates} updates per {loop.env_steps} env steps), seeds {args.seeds}."
     )
     print(f"{loop.describe_replay()} per seed.")
@@ -451,9 +488,17 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def _batch_text(c) -> str:
+    if isinstance(c, SACConfig):
+        return f"{c.batch_size} windows of {c.window} steps"
+    return f"{c.batch_size}x{c.batch_length}"
+
+
 def _method_text(args: argparse.Namespace) -> str:
     if args.method == "oracle":
         return " (no delays applied)"
+    if args.method in MODEL_FREE:
+        return " (SAC, DrQ encoder from pixels)" if args.obs == "pixels" else " (SAC)"
     pmf = "true" if args.true_pmf else "estimated online"
     extra = f"K={args.K}, {args.execution_model} model, " if args.method == "expected" else ""
     train = f", trained with {args.train_actions} actions" if args.train_actions else ""
@@ -611,9 +656,14 @@ def summary_line(row: dict, diag_steps: int) -> str:
     mean = lambda k: float(np.mean(row[k]))  # noqa: E731
     ret = "       -" if row["train_return"] is None else f"{mean('train_return'):8.1f}"
     losses = "loss         -  dyn      -  rec        -"
-    if "loss" in row:
+    if "dyn_loss" in row:
         losses = (
             f"loss {mean('loss'):9.3f}  dyn {mean('dyn_loss'):6.3f}  rec {mean('rec_loss'):8.3f}"
+        )
+    elif "critic_loss" in row:
+        losses = (
+            f"loss {mean('loss'):9.3f}  critic {mean('critic_loss'):8.3f}  "
+            f"alpha {mean('alpha'):7.4f}"
         )
     text = (
         f"frames {row['frames']:>9,}  return {ret}  updates {row['updates']:>6}  "
