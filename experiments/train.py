@@ -845,7 +845,9 @@ def _run(loop: Loop, args: argparse.Namespace, info: dict, argv: list[str] | Non
                 state, done = new, i + 1
                 interval.add(m, plan.frames_per_chunk, time.perf_counter() - t0)
                 if np.min(m["updates_done"]) > 0:
-                    latest.update(loss=float(np.mean(m["loss"])), dyn=float(np.mean(m["dyn_loss"])))
+                    name = "dyn" if "dyn_loss" in m else "critic"  # model-free: no dynamics
+                    latest.update(loss=float(np.mean(m["loss"])))
+                    latest[name] = float(np.mean(m[f"{name}_loss"]))
                 if plan.is_report(i):
                     row = _report(loop, state, args, info, i, interval, frames, updates, start)
                     interval = Interval()
@@ -857,7 +859,7 @@ def _run(loop: Loop, args: argparse.Namespace, info: dict, argv: list[str] | Non
                         reports = math.ceil(done / plan.chunks_per_report)
                         if reports % args.checkpoint_every == 0 or done == plan.chunks:
                             _save(run, done, state, args, plan, interval)
-                shown = {k: latest[k] for k in ("return", "loss", "dyn") if k in latest}
+                shown = {k: latest[k] for k in ("return", "loss", "dyn", "critic") if k in latest}
                 bar.update(frames, updates, shown)
                 if stop.requested and done < plan.chunks:
                     code = 130

@@ -138,7 +138,7 @@ BASE = {"tasks": ("finger_spin",), "action_dmax": (2,), "methods": ("dreamer",)}
     ("change", "named"),
     [
         ({"tasks": ("finger_spin", "cheetah_run")}, ["cheetah_run", "finger_spin", "walker_run"]),
-        ({"methods": ("dreamer", "dcac")}, ["dcac", "oracle", "extended", "latent", "expected"]),
+        ({"methods": ("dreamer", "ppo")}, ["ppo", "oracle", "extended", "latent", "dcac"]),
         ({"methods": ()}, ["at least one", "method"]),
         ({"tasks": ()}, ["at least one", "task"]),
         ({"action_dmax": ()}, ["at least one", "action_dmax"]),
@@ -163,7 +163,7 @@ def test_unknown_names_list_every_valid_choice():
         grid.Grid(**{**BASE, "tasks": ("cheetah_run",)})
     assert all(t in str(err.value) for t in (*PAPER_TASKS, "cartpole_swingup"))
     with pytest.raises(ValueError, match="unknown methods") as err:
-        grid.Grid(**{**BASE, "methods": ("dcac",)})
+        grid.Grid(**{**BASE, "methods": ("ppo",)})
     assert all(m in str(err.value) for m in train.METHODS)
 
 
@@ -497,5 +497,5 @@ def test_an_invalid_grid_is_an_error(tmp_path, capsys, argv, named):
 
 def test_unknown_choices_are_argparse_errors(capsys):
     with pytest.raises(SystemExit) as exit_:
-        grid.main(["--methods", "dcac", "--dry-run"])
-    assert exit_.value.code == 2 and "invalid choice: 'dcac'" in capsys.readouterr().err
+        grid.main(["--methods", "ppo", "--dry-run"])
+    assert exit_.value.code == 2 and "invalid choice: 'ppo'" in capsys.readouterr().err
