@@ -11,12 +11,15 @@ after ``--`` go to every cell (e.g. ``-- --preset debug --train-ratio 64``).
 Presets (``--preset``; the other flags override them):
 
 * ``paper``: Table 1 — the six tasks, action delays U[0, d] for d in {2, 4, 8}, observation
-  delay U[0, 8], dreamer, extended, latent and expected with K in {1, 2, 4, 6}, plus the
-  undelayed oracle once per task, five seeds, 1M frames.
+  delay U[0, 8], the model-free memoryless, dcac and dtrpo, dreamer, extended, latent and
+  expected with K in {1, 2, 4, 6}, plus the undelayed oracle once per task, five seeds, 1M
+  frames.
 * ``reduced``: one accelerator session's worth — finger_turn_easy and walker_walk, d in {2, 4},
   dreamer, latent and expected K=2, three seeds, 100k frames.
 * ``lease``: ``reduced`` from proprioception (``size1m``) at train ratio 64, which fits one
   30-minute accelerator lease with ``--jobs 4`` (``benchmarks/results/reduced.md``).
+* ``baselines``: the model-free baselines (memoryless, dcac, dtrpo) on ``lease``'s cells at
+  their own update rates; ``--root`` the same directory as ``lease`` for one report.
 * ``delays``: the model-based comparison of Sec. 5.1 (Fig. 5-6) — finger_turn_easy, d = 4,
   dreamer, latent and expected with K in {1, 2, 4}, three seeds, 100k frames.
 """
@@ -84,7 +87,16 @@ PRESETS = {
     "paper": Grid(
         tasks=TASKS[:6],
         action_dmax=(2, 4, 8),
-        methods=("oracle", "dreamer", "extended", "latent", "expected"),
+        methods=(
+            "oracle",
+            "memoryless",
+            "dcac",
+            "dtrpo",
+            "dreamer",
+            "extended",
+            "latent",
+            "expected",
+        ),
         K=(1, 2, 4, 6),
         seeds=5,
         frames=1_000_000,
@@ -103,6 +115,13 @@ PRESETS = {
         methods=("dreamer", "latent", "expected"),
         K=(2,),
         flags=("--obs", "proprio", "--train-ratio", "64"),
+    ),
+    # the model-free baselines on lease's cells (same root: one report for both)
+    "baselines": Grid(
+        tasks=("finger_turn_easy", "walker_walk"),
+        action_dmax=(2, 4),
+        methods=("memoryless", "dcac", "dtrpo"),
+        flags=("--obs", "proprio"),
     ),
     "delays": Grid(
         tasks=("finger_turn_easy",),

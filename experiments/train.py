@@ -26,7 +26,15 @@ import jax
 import numpy as np
 
 from delayjax import __version__, delays, envs
-from delayjax.baselines import DCAC, MemorylessSAC, ModelFreeLoop, SACConfig
+from delayjax.baselines import (
+    DCAC,
+    DTRPO,
+    MemorylessSAC,
+    ModelFreeLoop,
+    OnPolicyLoop,
+    SACConfig,
+    TRPOConfig,
+)
 from delayjax.checkpoint import CheckpointError, Checkpoints, config_diff
 from delayjax.delays import DelayConfig, DelayedEnv
 from delayjax.dreamer import PRESETS, Dreamer, Loop, LoopConfig, block_shape, param_count, preset
@@ -41,7 +49,7 @@ from experiments.progress import Progress
 from experiments.tensorboard import EventWriter
 
 #: The paper's model-free baselines (``delayjax.baselines``).
-MODEL_FREE = ("memoryless", "dcac")
+MODEL_FREE = ("memoryless", "dcac", "dtrpo")
 METHODS = ("oracle", *DELAYED_METHODS, *MODEL_FREE)
 
 
@@ -87,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
         "delays; dreamer: DreamerV3 on the delayed task; extended: plus the last dmax_o + dmax_a "
         "actions; latent: imagines the current state along the most likely execution path; "
         "model-free baselines: memoryless (SAC on the latest observation), dcac (delay-"
-        "correcting actor-critic).",
+        "correcting actor-critic), dtrpo (TRPO on a learned belief, on-policy).",
     )
     parser.add_argument(
         "-K", "--K", type=int, default=4, help="merge period of the expected latent (expected)."
@@ -232,7 +240,11 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.method in MODEL_FREE:
         if args.precision == "bfloat16":
             raise ValueError("the model-free baselines compute in float32; drop --precision")
-        ratio = float(sac_config(args, delay_config(args)).batch_size)  # an update per step
+        if args.method == "dtrpo" and args.train_ratio is not None:
+            raise ValueError("dtrpo is on-policy (one update per rollout); drop --train-ratio")
+        ratio = 1.0  # dtrpo: unused
+        if args.method != "dtrpo":  # SAC: an update per policy step
+            ratio = float(sac_config(args, delay_config(args)).batch_size)
     args.frames = frames if args.frames is None else args.frames
     args.num_envs = num_envs if args.num_envs is None else args.num_envs
     args.train_ratio = ratio if args.train_ratio is None else args.train_ratio
@@ -368,15 +380,33 @@ def sac_config(args: argparse.Namespace, delay: DelayConfig) -> SACConfig:
     return SACConfig(batch_size=batch, window=window, hidden=hidden)
 
 
+def trpo_config(args: argparse.Namespace) -> TRPOConfig:
+    """D-TRPO's settings (the paper code's), tiny ones for ``--preset debug``."""
+    if args.preset == "debug":
+        small = dict(hidden=(32, 32), features=16, depth=8, belief_width=16, flow_blocks=2)
+        return TRPOConfig(rollout=32, value_steps=5, belief_steps=5, **small)
+    return TRPOConfig()
+
+
 def _agent(args: argparse.Namespace, delay: DelayConfig, env) -> tuple[object, str]:
     """The agent of ``args.method`` and its preset's name."""
+    if args.method == "dtrpo":
+        agent = DTRPO(
+            trpo_config(args),
+            env.observation_shape,
+            env.action_size,
+            delay.dmax_obs,
+            delay.dmax_action,
+        )
+        return agent, "debug" if args.preset == "debug" else "default"
     if args.method in MODEL_FREE:
         config = sac_config(args, delay)
         name = "debug" if args.preset == "debug" else "default"
         if args.method == "memoryless":
             return MemorylessSAC(config, env.observation_shape, env.action_size), name
-        dmax = (delay.dmax_obs, delay.dmax_action)
-        return DCAC(config, env.observation_shape, env.action_size, *dmax), name
+        return DCAC(
+            config, env.observation_shape, env.action_size, delay.dmax_obs, delay.dmax_action
+        ), name
     name = args.preset or ("size12m" if args.obs == "pixels" else "size1m")
     overrides = {} if args.precision is None else {"compute_dtype": args.precision}
     config = preset(name, **overrides)
@@ -404,8 +434,11 @@ def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
     env, train_env = _envs(args, delay, args.num_envs)
     agent, name = _agent(args, delay, env)
     c = agent.config
-    probe = LoopConfig(num_envs=args.num_envs, train_ratio=args.train_ratio)
-    env_steps, _ = block_shape(probe, c.batch_size, c.batch_length)
+    if args.method == "dtrpo":  # on-policy: a block is one rollout
+        env_steps = c.rollout
+    else:
+        probe = LoopConfig(num_envs=args.num_envs, train_ratio=args.train_ratio)
+        env_steps, _ = block_shape(probe, c.batch_size, c.batch_length)
     plan = make_plan(args, env_steps)
     capacity = max(
         plan.chunks * plan.blocks_per_chunk * env_steps, c.batch_length + c.replay_context
@@ -417,10 +450,12 @@ def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
         blocks_per_chunk=plan.blocks_per_chunk,
         max_replay_bytes=_replay_budget(),
         diag_steps=max(1, min(delay.dmax_obs or 8, c.batch_length)),
-        diag_micro=min(4, c.batch_size),
+        diag_micro=max(2, min(4, c.batch_size)),
     )
     if args.method == "oracle":
         loop = Loop(agent, train_env, config, seeds=args.seeds)
+    elif args.method == "dtrpo":
+        loop = OnPolicyLoop(agent, train_env, config, seeds=args.seeds)
     elif args.method in MODEL_FREE:
         loop = ModelFreeLoop(agent, train_env, config, seeds=args.seeds)
     else:
@@ -468,8 +503,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"agent: {family}, method {args.method}{_method_text(args)}, preset {info['preset']}, "
         f"{param_count(params):,} parameters, {getattr(c, 'compute_dtype', 'float32')} "
-        f"compute, batch {_batch_text(c)}, train ratio {args.train_ratio:g} "
-        f"({loop.updates} updates per {loop.env_steps} env steps), seeds {args.seeds}."
+        f"compute, batch {_batch_text(c)}, {_ratio_text(args, loop)}, seeds {args.seeds}."
     )
     print(f"{loop.describe_replay()} per seed.")
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}).")
@@ -488,7 +522,14 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def _ratio_text(args: argparse.Namespace, loop) -> str:
+    per = f"{loop.updates} updates per {loop.env_steps} env steps"
+    return per if args.method == "dtrpo" else f"train ratio {args.train_ratio:g} ({per})"
+
+
 def _batch_text(c) -> str:
+    if isinstance(c, TRPOConfig):
+        return f"on-policy rollouts of {c.rollout} steps"
     if isinstance(c, SACConfig):
         return f"{c.batch_size} windows of {c.window} steps"
     return f"{c.batch_size}x{c.batch_length}"
@@ -498,7 +539,9 @@ def _method_text(args: argparse.Namespace) -> str:
     if args.method == "oracle":
         return " (no delays applied)"
     if args.method in MODEL_FREE:
-        return " (SAC, DrQ encoder from pixels)" if args.obs == "pixels" else " (SAC)"
+        family = "TRPO on a belief" if args.method == "dtrpo" else "SAC"
+        pixels = ", DrQ encoder from pixels" if args.obs == "pixels" else ""
+        return f" ({family}{pixels})"
     pmf = "true" if args.true_pmf else "estimated online"
     extra = f"K={args.K}, {args.execution_model} model, " if args.method == "expected" else ""
     train = f", trained with {args.train_actions} actions" if args.train_actions else ""
@@ -665,6 +708,11 @@ def summary_line(row: dict, diag_steps: int) -> str:
             f"loss {mean('loss'):9.3f}  critic {mean('critic_loss'):8.3f}  "
             f"alpha {mean('alpha'):7.4f}"
         )
+    elif "belief_loss" in row:
+        losses = (
+            f"loss {mean('loss'):9.3f}  value {mean('value_loss'):8.3f}  "
+            f"belief {mean('belief_loss'):8.3f}"
+        )
     text = (
         f"frames {row['frames']:>9,}  return {ret}  updates {row['updates']:>6}  "
         f"fps {row['fps']:7.1f}  upd/s {row['ups']:6.2f}  {losses}  "
@@ -678,6 +726,11 @@ def summary_line(row: dict, diag_steps: int) -> str:
     if "eval_return" in row:
         text += f"  eval {mean('eval_return'):8.1f}"
     return text
+
+
+#: The loss the progress bar shows beside the total: DreamerV3's dynamics loss, else the
+#: critic's (SAC agents) or the belief's (D-TRPO).
+_SHOWN_LOSSES = ("dyn", "critic", "belief")
 
 
 def _non_finite(metrics: dict) -> list[str]:
@@ -845,8 +898,8 @@ def _run(loop: Loop, args: argparse.Namespace, info: dict, argv: list[str] | Non
                 state, done = new, i + 1
                 interval.add(m, plan.frames_per_chunk, time.perf_counter() - t0)
                 if np.min(m["updates_done"]) > 0:
-                    name = "dyn" if "dyn_loss" in m else "critic"  # model-free: no dynamics
-                    latest.update(loss=float(np.mean(m["loss"])))
+                    latest["loss"] = float(np.mean(m["loss"]))
+                    name = next(k for k in _SHOWN_LOSSES if f"{k}_loss" in m)
                     latest[name] = float(np.mean(m[f"{name}_loss"]))
                 if plan.is_report(i):
                     row = _report(loop, state, args, info, i, interval, frames, updates, start)
@@ -859,7 +912,7 @@ def _run(loop: Loop, args: argparse.Namespace, info: dict, argv: list[str] | Non
                         reports = math.ceil(done / plan.chunks_per_report)
                         if reports % args.checkpoint_every == 0 or done == plan.chunks:
                             _save(run, done, state, args, plan, interval)
-                shown = {k: latest[k] for k in ("return", "loss", "dyn", "critic") if k in latest}
+                shown = {k: latest[k] for k in ("return", "loss", *_SHOWN_LOSSES) if k in latest}
                 bar.update(frames, updates, shown)
                 if stop.requested and done < plan.chunks:
                     code = 130

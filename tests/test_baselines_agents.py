@@ -262,3 +262,104 @@ def test_memoryless_sac_learns_the_linear_task():
         state, _ = loop.chunk(state)
     after = float(loop.evaluate(state, eval_envs, jax.random.key(1), 25).mean())
     assert after > before + 30 and after > 40, (before, after)
+
+
+# -- pixels ----------------------------------------------------------------------------------
+
+
+def test_a_dcac_update_from_pixels_trains_the_encoder_through_the_critic_only():
+    rng = np.random.default_rng(11)
+    agent = DCAC(
+        SACConfig(batch_size=2, window=3, hidden=(8,), features=4, depth=4), (64, 64, 3), A, 1, 1
+    )
+    state = agent.init(jax.random.key(0))
+    batch = _window_batch(rng, agent, 3, 2)
+    batch["obs"] = jnp.asarray(rng.integers(0, 256, size=(2, 3, 64, 64, 3)), jnp.uint8)
+    no = jnp.zeros((2, 3), bool)
+    batch.update(first=no, last=no, age=jnp.ones((2, 3), jnp.int32))  # both windows have n* >= 0
+    new, metrics = jax.jit(agent.train)(state, batch, jax.random.key(1))
+    moved = jax.tree.map(
+        lambda a, b: float(jnp.abs(a - b).max()), new.params["encoder"], state.params["encoder"]
+    )
+    assert max(jax.tree.leaves(moved)) > 0
+    # the actor's loss does not reach the encoder: its gradient w.r.t. it is exactly zero
+    grads = jax.grad(lambda p: agent.actor_loss(p, 0.1, batch, jax.random.key(2))[0])(state.params)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads["encoder"]))
+    assert np.isfinite(float(metrics["loss"]))
+
+
+# -- dtrpo -----------------------------------------------------------------------------------
+
+
+def _gae_reference(reward, last, terminal, value, boot, gamma, lam):
+    """A_t = sum_l (gamma lam)^l delta_{t+l} within x_t's episode, delta from the definition:
+    delta_s = r_{s+1} + gamma (1 - terminal_{s+1}) V(x_{s+1}) - V(x_s), stopping after the step
+    whose next state ends the episode; invalid (x_t last) steps get 0."""
+    T = len(reward)
+    r = np.append(reward[1:], boot["reward"])
+    nl = np.append(last[1:], boot["last"])
+    nt = np.append(terminal[1:], boot["terminal"])
+    v_next = np.append(value[1:], boot["value"])
+    adv = np.zeros(T)
+    for t in range(T):
+        if last[t]:
+            continue
+        total, scale = 0.0, 1.0
+        for s in range(t, T):
+            delta = r[s] + gamma * (1 - nt[s]) * v_next[s] - value[s]
+            total += scale * delta
+            if nl[s]:
+                break
+            scale *= gamma * lam
+        adv[t] = total
+    return adv, adv + value
+
+
+def test_dtrpo_advantages_against_the_definition():
+    from delayjax.baselines import DTRPO, TRPOConfig
+
+    rng = np.random.default_rng(12)
+    agent = DTRPO(TRPOConfig(rollout=9, gamma=0.9, lam=0.8), OBS, A, 1, 1)
+    last = np.array([0, 0, 1, 0, 0, 0, 1, 0, 0], bool)  # a terminal, then a time limit
+    terminal = np.array([0, 0, 1, 0, 0, 0, 0, 0, 0], bool)
+    reward = rng.normal(size=9)
+    reward[[0, 3, 7]] = 0.0  # the first observations of episodes carry no reward
+    value = rng.normal(size=9)
+    boot = dict(value=rng.normal(), reward=rng.normal(), last=False, terminal=False)
+    rollout = dict(
+        reward=jnp.asarray(reward, jnp.float32),
+        last=jnp.asarray(last),
+        terminal=jnp.asarray(terminal),
+    )
+    adv, target, valid = agent.advantages(
+        rollout, jnp.asarray(value, jnp.float32), {k: jnp.asarray(v) for k, v in boot.items()}
+    )
+    want_adv, want_target = _gae_reference(reward, last, terminal, value, boot, 0.9, 0.8)
+    np.testing.assert_array_equal(np.asarray(valid), ~last)
+    np.testing.assert_allclose(np.asarray(adv), want_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(target)[~last], want_target[~last], rtol=1e-5, atol=1e-5)
+
+
+def test_dtrpo_learns_the_linear_task_within_its_trust_region():
+    from delayjax.baselines import DTRPO, OnPolicyLoop, TRPOConfig
+
+    envs = _linear_envs(8, [0.5, 0.5], [0.5, 0.5], length=20)
+    config = TRPOConfig(
+        rollout=32, hidden=(32, 32), belief_width=16, flow_blocks=2, value_steps=10, belief_steps=5
+    )
+    agent = DTRPO(config, (3,), 1, 1, 1)
+    loop = OnPolicyLoop(
+        agent, envs, LoopConfig(num_envs=8, train_ratio=1, blocks_per_chunk=5), fused=True
+    )
+    state = loop.init(jax.random.key(0))
+    eval_envs = _linear_envs(16, [0.5, 0.5], [0.5, 0.5], length=20)
+    before = float(loop.evaluate(state, eval_envs, jax.random.key(1), 25).mean())
+    kls, belief = [], []
+    for _ in range(6):
+        state, m = loop.chunk(state)
+        kls.append(float(m["trpo_kl"]))
+        belief.append(float(m["belief_loss"]))
+    after = float(loop.evaluate(state, eval_envs, jax.random.key(1), 25).mean())
+    assert max(kls) <= config.max_kl * 1.0001 and min(kls) > 0
+    assert belief[-1] < belief[0]
+    assert after > before + 20, (before, after)

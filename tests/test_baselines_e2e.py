@@ -1,6 +1,6 @@
-"""``experiments.train --method memoryless|dcac`` end to end: a debug run per method in a
-subprocess (proprio, 2 vmapped seeds, 2 reports, evaluation, checkpoints), one from pixels, and
-the checkpoint of a model-free loop state round-tripping exactly."""
+"""``experiments.train --method memoryless|dcac|dtrpo`` end to end: a debug run per method in a
+subprocess (evaluation, checkpoints; the SAC agents from proprio with 2 vmapped seeds, D-TRPO
+from pixels), and the checkpoint of a model-free loop state round-tripping exactly."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ BASE = [
     "--eval-episodes", "1",
 ]  # fmt: skip
 PROPRIO = ["--obs", "proprio", "--frames", "320", "--report-every", "160", "--seeds", "2"]
-PIXELS = ["--obs", "pixels", "--frames", "160", "--seeds", "1"]
+PIXELS = ["--obs", "pixels", "--frames", "256", "--seeds", "1"]
 
 
 def _train(flags: list[str], logdir) -> str:
@@ -41,7 +41,7 @@ def _rows(logdir) -> list[dict]:
 
 @pytest.mark.parametrize(
     ("method", "flags", "seeds", "reports"),
-    [("memoryless", PROPRIO, 2, 2), ("dcac", PROPRIO, 2, 2), ("memoryless", PIXELS, 1, 1)],
+    [("memoryless", PROPRIO, 2, 2), ("dcac", PROPRIO, 2, 2), ("dtrpo", PIXELS, 1, 1)],
 )
 def test_a_debug_run_of_each_baseline_trains_logs_and_checkpoints(
     tmp_path, method, flags, seeds, reports
@@ -57,12 +57,14 @@ def test_a_debug_run_of_each_baseline_trains_logs_and_checkpoints(
         schema.validate(row, seeds)
     last = rows[-1]
     assert last["updates"] > 0 and min(last["updates_done"]) > 0
-    for key in ("loss", "critic_loss", "actor_loss", "alpha", "eval_return"):
+    losses = ("belief_loss", "value_loss") if method == "dtrpo" else ("critic_loss", "alpha")
+    for key in ("loss", "eval_return", *losses):
         assert np.all(np.isfinite(last[key])), key
     if method == "dcac":
         assert 0 <= np.mean(last["n_star"]) <= 11 and 0 < np.mean(last["valid_frac"]) <= 1
     config = json.loads((tmp_path / "config.json").read_text())
-    assert config["flags"]["method"] == method and "window" in config["agent"]
+    assert config["flags"]["method"] == method
+    assert ("rollout" if method == "dtrpo" else "window") in config["agent"]
     assert Checkpoints(tmp_path / "checkpoints", create=False).latest_step is not None
     assert (tmp_path / "done").exists()
 

@@ -53,11 +53,12 @@ def all_cells() -> list[tuple[str, grid.Cell]]:
 
 @pytest.mark.parametrize(
     ("preset", "count"),
-    # paper: 6 tasks x 3 delays x (dreamer, extended, latent + 4 K) + 6 oracles
+    # paper: 6 tasks x 3 delays x (3 model-free, dreamer, extended, latent + 4 K) + 6 oracles
     [
-        ("paper", 6 * 3 * (3 + 4) + 6),
+        ("paper", 6 * 3 * (3 + 3 + 4) + 6),
         ("reduced", 2 * 2 * 3),
         ("lease", 2 * 2 * 3),
+        ("baselines", 2 * 2 * 3),
         ("delays", 1 * 1 * (2 + 3)),
     ],
 )
@@ -73,7 +74,11 @@ def test_presets_are_the_documented_grids():
     paper = grid.PRESETS["paper"]
     assert paper.tasks == PAPER_TASKS
     assert paper.action_dmax == (2, 4, 8) and paper.K == (1, 2, 4, 6)
-    assert set(paper.methods) == {"oracle", "dreamer", "extended", "latent", "expected"}
+    model_free = {"memoryless", "dcac", "dtrpo"}
+    assert (
+        set(paper.methods) == {"oracle", "dreamer", "extended", "latent", "expected"} | model_free
+    )
+    assert set(grid.PRESETS["baselines"].methods) == model_free
     assert (paper.seeds, paper.frames, paper.obs_dmax) == (5, 1_000_000, 8)
     delays = grid.PRESETS["delays"]
     assert delays.tasks == ("finger_turn_easy",) and delays.action_dmax == (4,)
@@ -96,7 +101,7 @@ def test_paper_preset_runs_the_oracle_once_per_task_first():
     oracles = [c.name for c in out if c.name.endswith("-oracle")]
     assert oracles == [f"{t}-oracle" for t in PAPER_TASKS]
     per_task = [c.name for c in out if c.name.startswith("walker_run-")]
-    assert per_task[0] == "walker_run-oracle" and len(per_task) == 3 * 7 + 1
+    assert per_task[0] == "walker_run-oracle" and len(per_task) == 3 * 10 + 1
     assert sum(c.name.startswith("finger_spin-a8-expected-K") for c in out) == 4
 
 

@@ -11,8 +11,12 @@ is one update per policy step, as in SAC.
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from delayjax import replay as rb
 from delayjax.delays.wrapper import DelayedEnv
@@ -20,7 +24,7 @@ from delayjax.dreamer.loop import Loop, LoopConfig, LoopState
 from delayjax.envs.protocol import truncated as _truncated
 from delayjax.envs.vector import VectorEnv
 
-__all__ = ["ModelFreeLoop"]
+__all__ = ["ModelFreeLoop", "OnPolicyLoop"]
 
 
 class ModelFreeLoop(Loop):
@@ -66,3 +70,54 @@ class ModelFreeLoop(Loop):
     def _diagnose_one(self, state: LoopState, key: jax.Array) -> dict:
         """No world model, so none of DreamerV3's prediction diagnostics."""
         return {}
+
+
+class OnPolicyLoop(ModelFreeLoop):
+    """:class:`ModelFreeLoop` for :class:`delayjax.baselines.DTRPO`: a block is a rollout of
+    ``agent.config.rollout`` steps of every environment, stored in order in a replay of exactly
+    that many steps, then one update on all of it (``train_ratio`` and ``capacity`` of the
+    config are ignored)."""
+
+    def __init__(self, agent, env: VectorEnv, config: LoopConfig, seeds: int = 1, fused=None):
+        steps = agent.config.rollout
+        config = dataclasses.replace(
+            config,
+            train_ratio=1.0 / (steps * config.num_envs),  # block_shape: (steps, 1)
+            capacity=steps,
+            train_start=0,
+            max_denominator=max(steps, config.max_denominator),
+        )
+        super().__init__(agent, env, config, seeds, fused)
+        if (self.env_steps, self.updates) != (steps, 1):
+            raise ValueError(f"a rollout of {steps} steps does not fit one block")
+
+    def _interact(self, state: LoopState, key: jax.Array) -> LoopState:
+        env_state = state.env
+        first, last = env_state.first, env_state.done
+        terminal = last & ~_truncated(env_state)
+        params = state.train.params
+        action, act = self.agent.act(params, state.act, env_state.obs, first, key)
+        record = self.agent.record(
+            params, env_state.obs, action, env_state.reward, first, last, terminal,
+            env_state.info.true_obs,
+        )  # fmt: skip
+        next_env = self.env.step(env_state, jnp.clip(action, -1.0, 1.0))
+        return state.replace(env=next_env, act=act, replay=rb.add(state.replay, record))
+
+    def _train_step(self, state: LoopState, key: jax.Array):
+        # ``capacity`` adds per block: the ring's slots are the rollout in time order.
+        rollout = state.replay.data
+        env = state.env
+        last = _LastStep(env.obs, env.reward, env.done, env.done & ~_truncated(env))
+        train, metrics = self.agent.train(state.train, rollout, last, key)
+        return state.replace(train=train), metrics
+
+
+@struct.dataclass
+class _LastStep:
+    """The batched env state after a rollout, as ``DTRPO.train`` reads it."""
+
+    obs: Any
+    reward: jax.Array
+    done: jax.Array
+    terminal: jax.Array
