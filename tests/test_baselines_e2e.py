@@ -20,7 +20,16 @@ BASE = [
     "--eval-episodes", "1",
 ]  # fmt: skip
 PROPRIO = ["--obs", "proprio", "--frames", "320", "--report-every", "160", "--seeds", "2"]
-PIXELS = ["--obs", "pixels", "--frames", "256", "--seeds", "1"]
+PIXELS = [
+    "--obs",
+    "pixels",
+    "--frames",
+    "256",
+    "--seeds",
+    "1",
+    "--eval-every",
+    "0",
+]  # an evaluation episode from pixels takes minutes on a CPU
 
 
 def _train(flags: list[str], logdir) -> str:
@@ -58,7 +67,8 @@ def test_a_debug_run_of_each_baseline_trains_logs_and_checkpoints(
     last = rows[-1]
     assert last["updates"] > 0 and min(last["updates_done"]) > 0
     losses = ("belief_loss", "value_loss") if method == "dtrpo" else ("critic_loss", "alpha")
-    for key in ("loss", "eval_return", *losses):
+    evaluated = ("eval_return",) if "--eval-every" not in flags else ()
+    for key in ("loss", *evaluated, *losses):
         assert np.all(np.isfinite(last[key])), key
     if method == "dcac":
         assert 0 <= np.mean(last["n_star"]) <= 11 and 0 < np.mean(last["valid_frac"]) <= 1
