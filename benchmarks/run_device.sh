@@ -3,11 +3,17 @@
 # GPU machine where delayjax's dependencies import (MuJoCo included). Each finished benchmark is
 # appended at once to $OUT/<part>.jsonl (DELAYJAX_BENCH_JSONL, see benchmarks/conftest.py), so a
 # part cut short by its time cap keeps what it measured.
-#   benchmarks/run_device.sh [all|expected|env|render|train|core|delayed]  (OUT: ./bench-out)
+#   benchmarks/run_device.sh [all|expected|env|render|train|core|delayed|baselines|lease]
+#   (OUT: ./bench-out)
 # (all = expected, env, render; train, the DreamerV3 speed benchmark, runs only when named;
 #  core = env and train in one call: the MJX env cases compile in the background while the
 #  DreamerV3 cases time on the GPU; for a lease that may allow only one call;
-#  delayed = the update cost of every delay-aware method and K, size12m pixels, to delayed.jsonl)
+#  delayed = the update cost of every delay-aware method and K, size12m pixels, to delayed.jsonl;
+#  baselines = the model-free baselines' update cost, proprio and pixels, to baselines.jsonl;
+#  lease = issues 7 and 8's grids (presets lease and baselines in runs/lease, 4 cells at a time)
+#  for DELAYJAX_LEASE_S seconds (default 540): a SIGTERM then lets running cells checkpoint and
+#  the same call on the still-warm machine resumes them; then the report (reduced.md and a
+#  tarball of its figures and the runs' logs, 3 files))
 # Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
 # python benchmarks/report_env.py $OUT/env.jsonl; render rates are in render.jsonl's extra_info.
 set -u
@@ -68,4 +74,25 @@ fi
 if [[ $part == delayed ]]; then
   DELAYJAX_BENCH_JSONL="$out/delayed.jsonl" DELAYJAX_BENCH_PRESET=size12m timeout 560 \
     "${bench[@]}" benchmarks/test_delayed_update.py 2>&1 | tail -3
+fi
+if [[ $part == baselines ]]; then
+  for obs in proprio pixels; do
+    DELAYJAX_BENCH_JSONL="$out/baselines.jsonl" DELAYJAX_BENCH_OBS=$obs timeout 200 \
+      "${bench[@]}" benchmarks/test_baselines_update.py 2>&1 | tail -2
+  done
+fi
+if [[ $part == lease ]]; then
+  end=$((SECONDS + ${DELAYJAX_LEASE_S:-540}))
+  for preset in lease baselines; do
+    left=$((end - SECONDS))
+    ((left > 30)) || break
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -s TERM -k 90 $left python3 -m experiments.grid \
+      --preset $preset --root runs/lease --jobs ${DELAYJAX_LEASE_JOBS:-4} | tail -n 30
+  done
+  mkdir -p /tmp/lease-report
+  python3 -m experiments.report runs/lease --out /tmp/lease-report/reduced.md | tail -n 3
+  cp /tmp/lease-report/reduced.md "$out/" 2>/dev/null
+  tar -C /tmp/lease-report -czf "$out/reduced-figures.tgz" .
+  tar -czf "$out/lease-runs.tgz" runs/lease/*.log runs/lease/*/metrics.jsonl \
+    runs/lease/*/config.json runs/lease/*/done 2>/dev/null
 fi

@@ -87,16 +87,7 @@ PRESETS = {
     "paper": Grid(
         tasks=TASKS[:6],
         action_dmax=(2, 4, 8),
-        methods=(
-            "oracle",
-            "memoryless",
-            "dcac",
-            "dtrpo",
-            "dreamer",
-            "extended",
-            "latent",
-            "expected",
-        ),
+        methods=METHODS,
         K=(1, 2, 4, 6),
         seeds=5,
         frames=1_000_000,

@@ -18,7 +18,8 @@ import numpy as np
 
 from delayjax import delays
 
-#: Row order of the methods in tables (unknown methods come after, alphabetically).
+#: Row order of the methods in tables, ``experiments.train.METHODS`` (a test keeps them equal;
+#: unknown methods come after, alphabetically).
 METHOD_ORDER = (
     "oracle",
     "memoryless",

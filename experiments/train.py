@@ -50,7 +50,7 @@ from experiments.tensorboard import EventWriter
 
 #: The paper's model-free baselines (``delayjax.baselines``).
 MODEL_FREE = ("memoryless", "dcac", "dtrpo")
-METHODS = ("oracle", *DELAYED_METHODS, *MODEL_FREE)
+METHODS = ("oracle", *MODEL_FREE, *DELAYED_METHODS)  # the order of Table 1's rows
 
 
 def build_parser() -> argparse.ArgumentParser:

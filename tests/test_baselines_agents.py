@@ -363,3 +363,25 @@ def test_dtrpo_learns_the_linear_task_within_its_trust_region():
     assert max(kls) <= config.max_kl * 1.0001 and min(kls) > 0
     assert belief[-1] < belief[0]
     assert after > before + 20, (before, after)
+
+
+def test_a_model_free_loop_state_round_trips_through_a_checkpoint(tmp_path):
+    from delayjax.checkpoint import Checkpoints
+
+    envs = _linear_envs(2, [0.5, 0.5], [0.5, 0.5])
+    agent = DCAC(SACConfig(batch_size=4, window=3, hidden=(8,)), (3,), 1, 1, 1)
+    config = LoopConfig(num_envs=2, train_ratio=4, capacity=30, blocks_per_chunk=12)
+    loop = ModelFreeLoop(agent, envs, config, seeds=2, fused=True)
+    state, _ = loop.chunk(loop.init(jax.random.key(0)))
+    assert int(state.train.updates[0]) > 0
+    saved = jax.device_get(state)
+    checkpoints = Checkpoints(tmp_path / "ckpt")
+    checkpoints.save(1, state, {"run": 1})
+    restored = jax.device_get(checkpoints.restore(jax.eval_shape(loop.init, jax.random.key(0))))
+    leaves, tree = jax.tree.flatten(saved)
+    again, tree_again = jax.tree.flatten(restored)
+    assert tree == tree_again
+    for a, b in zip(leaves, again, strict=True):
+        if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key):
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -1,6 +1,6 @@
 """``experiments.train --method memoryless|dcac|dtrpo`` end to end: a debug run per method in a
-subprocess (evaluation, checkpoints; the SAC agents from proprio with 2 vmapped seeds, D-TRPO
-from pixels), and the checkpoint of a model-free loop state round-tripping exactly."""
+subprocess (checkpoints; the SAC agents from proprio with 2 vmapped seeds, memoryless with an
+evaluation, D-TRPO from pixels)."""
 
 from __future__ import annotations
 
@@ -8,12 +8,11 @@ import json
 import subprocess
 import sys
 
-import jax
 import numpy as np
 import pytest
 
 from delayjax.checkpoint import Checkpoints
-from experiments import schema, train
+from experiments import schema
 
 BASE = [
     "--task", "cartpole_balance", "--preset", "debug", "--seed", "5", "--eval-every", "1",
@@ -50,7 +49,11 @@ def _rows(logdir) -> list[dict]:
 
 @pytest.mark.parametrize(
     ("method", "flags", "seeds", "reports"),
-    [("memoryless", PROPRIO, 2, 2), ("dcac", PROPRIO, 2, 2), ("dtrpo", PIXELS, 1, 1)],
+    [
+        ("memoryless", PROPRIO, 2, 2),
+        ("dcac", [*PROPRIO, "--eval-every", "0"], 2, 2),  # evaluation: as memoryless's
+        ("dtrpo", PIXELS, 1, 1),
+    ],
 )
 def test_a_debug_run_of_each_baseline_trains_logs_and_checkpoints(
     tmp_path, method, flags, seeds, reports
@@ -77,28 +80,3 @@ def test_a_debug_run_of_each_baseline_trains_logs_and_checkpoints(
     assert ("rollout" if method == "dtrpo" else "window") in config["agent"]
     assert Checkpoints(tmp_path / "checkpoints", create=False).latest_step is not None
     assert (tmp_path / "done").exists()
-
-
-def test_a_model_free_loop_state_round_trips_through_a_checkpoint(tmp_path):
-    argv = [*BASE, "--method", "dcac", *PROPRIO]
-    args = train.parse_args(argv)
-    loop, _ = train.build(args, train.delay_config(args))
-    state = loop.init(jax.random.key(0))
-    state, _ = loop.chunk(state)
-    expected = jax.device_get(state)
-    checkpoints = Checkpoints(tmp_path / "ckpt")
-    checkpoints.save(1, state, train.run_config(args))
-    like = jax.eval_shape(loop.init, jax.random.key(0))
-    restored = checkpoints.restore(like, train.run_config(args))
-    leaves_a, tree_a = jax.tree.flatten(expected)
-    leaves_b, tree_b = jax.tree.flatten(jax.device_get(restored))
-    assert tree_a == tree_b
-    for a, b in zip(leaves_a, leaves_b, strict=True):
-        np.testing.assert_array_equal(
-            np.asarray(jax.random.key_data(a) if _is_key(a) else a),
-            np.asarray(jax.random.key_data(b) if _is_key(b) else b),
-        )
-
-
-def _is_key(x) -> bool:
-    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)

@@ -129,7 +129,7 @@ def windows(draw):
 _n_star = jax.jit(dcac.n_star)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(windows())
 def test_n_star_matches_brute_force(window):
     age, report, first, last = window

@@ -175,6 +175,12 @@ def test_labels_and_their_order():
     assert sorted(shuffled, key=runs.label_order) == ordered
 
 
+def test_tables_order_every_method_of_the_trainer():
+    from experiments import train
+
+    assert runs.METHOD_ORDER == train.METHODS
+
+
 # -- report ----------------------------------------------------------------------------------
 
 
