@@ -118,8 +118,9 @@ def test_dtrpo_update(benchmark):
             latest=last["obs"], age=last["age"], executed_age=last["executed_age"],
             action_buffer=last["action_buffer"],
         )  # fmt: skip
+        truncated = last["last"] & ~last["terminal"]
         after = argparse.Namespace(
-            obs=obs, reward=last["reward"], done=last["last"], terminal=last["terminal"]
+            obs=obs, reward=last["reward"], done=last["last"], truncated=truncated
         )
         state, metrics = agent.train(state, rollout, after, key)
         return (state, rollout, last), metrics["loss"]

@@ -244,7 +244,7 @@ def _check_args(args: argparse.Namespace) -> None:
             raise ValueError("dtrpo is on-policy (one update per rollout); drop --train-ratio")
         ratio = 1.0  # dtrpo: unused
         if args.method != "dtrpo":  # SAC: an update per policy step
-            ratio = float(sac_config(args, delay_config(args)).batch_size)
+            ratio = float(_sac_batch_size(args))
     args.frames = frames if args.frames is None else args.frames
     args.num_envs = num_envs if args.num_envs is None else args.num_envs
     args.train_ratio = ratio if args.train_ratio is None else args.train_ratio
@@ -373,11 +373,17 @@ def sac_config(args: argparse.Namespace, delay: DelayConfig) -> SACConfig:
     rlrd's (256) from proprio, tiny ones for ``--preset debug``; DCAC's windows span the
     action buffer (``n = dmax_o + dmax_a``, beyond which ``n*`` cannot reach)."""
     window = delay.buffer_size + 1 if args.method == "dcac" else 2
+    batch = _sac_batch_size(args)
     if args.preset == "debug":
-        return SACConfig(batch_size=16, window=window, hidden=(32, 32), features=16, depth=8)
+        return SACConfig(batch_size=batch, window=window, hidden=(32, 32), features=16, depth=8)
     hidden = (1024, 1024) if args.obs == "pixels" else (256, 256)
-    batch = 128 if args.method == "dcac" else 256  # rlrd's DCAC batch; SAC's
     return SACConfig(batch_size=batch, window=window, hidden=hidden)
+
+
+def _sac_batch_size(args: argparse.Namespace) -> int:
+    if args.preset == "debug":
+        return 16
+    return 128 if args.method == "dcac" else 256  # rlrd's DCAC batch; SAC's
 
 
 def trpo_config(args: argparse.Namespace) -> TRPOConfig:
@@ -390,23 +396,15 @@ def trpo_config(args: argparse.Namespace) -> TRPOConfig:
 
 def _agent(args: argparse.Namespace, delay: DelayConfig, env) -> tuple[object, str]:
     """The agent of ``args.method`` and its preset's name."""
-    if args.method == "dtrpo":
-        agent = DTRPO(
-            trpo_config(args),
-            env.observation_shape,
-            env.action_size,
-            delay.dmax_obs,
-            delay.dmax_action,
-        )
-        return agent, "debug" if args.preset == "debug" else "default"
     if args.method in MODEL_FREE:
-        config = sac_config(args, delay)
         name = "debug" if args.preset == "debug" else "default"
+        shapes = (env.observation_shape, env.action_size)
         if args.method == "memoryless":
-            return MemorylessSAC(config, env.observation_shape, env.action_size), name
-        return DCAC(
-            config, env.observation_shape, env.action_size, delay.dmax_obs, delay.dmax_action
-        ), name
+            return MemorylessSAC(sac_config(args, delay), *shapes), name
+        dmax = (delay.dmax_obs, delay.dmax_action)
+        if args.method == "dcac":
+            return DCAC(sac_config(args, delay), *shapes, *dmax), name
+        return DTRPO(trpo_config(args), *shapes, *dmax), name
     name = args.preset or ("size12m" if args.obs == "pixels" else "size1m")
     overrides = {} if args.precision is None else {"compute_dtype": args.precision}
     config = preset(name, **overrides)

@@ -174,3 +174,21 @@ def test_polyak_interpolates_and_endpoints_are_exact(tau, seed):
     for c, k, t, n in zip(*(jax.tree.leaves(x) for x in (copy, keep, target, online)), strict=True):
         np.testing.assert_array_equal(np.asarray(c), n)
         np.testing.assert_array_equal(np.asarray(k), t)
+
+
+def test_a_mask_averages_the_losses_over_the_kept_samples_only():
+    rng = np.random.default_rng(21)
+    q, y = rng.normal(size=(7, 2)), rng.normal(size=7)
+    log_prob, mask = rng.normal(size=7), np.array([1, 0, 1, 1, 0, 1, 0], bool)
+    keep = np.flatnonzero(mask)
+    pairs = [
+        (sac.critic_loss(jnp.asarray(q), jnp.asarray(y), jnp.asarray(mask)),
+         sac.critic_loss(jnp.asarray(q[keep]), jnp.asarray(y[keep]))),
+        (sac.actor_loss(jnp.asarray(q), jnp.asarray(log_prob), 0.3, jnp.asarray(mask)),
+         sac.actor_loss(jnp.asarray(q[keep]), jnp.asarray(log_prob[keep]), 0.3)),
+        (sac.temperature_loss(0.2, jnp.asarray(log_prob), -2.0, jnp.asarray(mask)),
+         sac.temperature_loss(0.2, jnp.asarray(log_prob[keep]), -2.0)),
+    ]  # fmt: skip
+    for masked, subset in pairs:
+        np.testing.assert_allclose(float(masked), float(subset), rtol=1e-6)
+    assert float(sac.masked_mean(jnp.asarray(y), jnp.zeros(7, bool))) == 0.0

@@ -102,14 +102,10 @@ class SACState:
     updates: jax.Array
 
 
-def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
-    w = mask.astype(jnp.float32)
-    return jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)
-
-
 class SACBase:
     """Encoder, networks, optimisers and the update skeleton; subclasses define the agent's
-    input (``inputs``), its record and ``losses``."""
+    input (``inputs``, ``critic_inputs``), its record fields (``rest_of``, ``example_rest``),
+    ``critic_loss`` and ``actor_loss``."""
 
     def __init__(self, config: SACConfig, observation_shape: tuple[int, ...], action_size: int):
         self.config, self.action_size = config, int(action_size)
@@ -271,8 +267,7 @@ class SACBase:
         mask = actor_metrics.pop("mask")
 
         def alpha_part(log_alpha):
-            one = lambda lp: sac.temperature_loss(log_alpha, lp[None], self.target_entropy)  # noqa: E731
-            return _masked_mean(jax.vmap(one)(log_prob), mask)
+            return sac.temperature_loss(log_alpha, log_prob, self.target_entropy, mask)
 
         alpha_loss, g_alpha = jax.value_and_grad(alpha_part)(state.log_alpha)
         updates, alpha_opt = self._alpha_opt.update(g_alpha, state.opt["alpha"], state.log_alpha)
@@ -287,7 +282,7 @@ class SACBase:
             actor_loss=actor_loss,
             alpha_loss=alpha_loss,
             alpha=jnp.exp(log_alpha),
-            entropy=-_masked_mean(log_prob, mask),
+            entropy=-sac.masked_mean(log_prob, mask),
             valid_frac=mask.astype(jnp.float32).mean(),
         )
         opt = dict(critic=critic_opt, actor=actor_opt, alpha=alpha_opt)
@@ -323,9 +318,8 @@ class MemorylessSAC(SACBase):
         reward = c.reward_scale * batch["reward"][:, 1]
         y = sac.soft_q_target(reward, discount, next_q, next_log_prob, alpha)
         q = self.critic.apply({"params": params["critic"]}, feat[:, 0], batch["action"][:, 0])
-        terms = jax.vmap(lambda qi, yi: sac.critic_loss(qi[None], yi[None]))(q, y)
-        metrics = dict(q=_masked_mean(q.mean(-1), mask), target_q=_masked_mean(y, mask))
-        return _masked_mean(terms, mask), metrics
+        metrics = dict(q=sac.masked_mean(q.mean(-1), mask), target_q=sac.masked_mean(y, mask))
+        return sac.critic_loss(q, y, mask), metrics
 
     def actor_loss(self, params, alpha, batch, key):
         """``E[alpha log π(a|x_0) - min_k Q_k(x_0, a)]``, ``a ~ π(·|x_0)``, critic held fixed."""
@@ -334,5 +328,4 @@ class MemorylessSAC(SACBase):
         action, log_prob = self.policy(params, x0, key)
         critic = jax.lax.stop_gradient(params["critic"])
         q = self.critic.apply({"params": critic}, x0, action)
-        terms = jax.vmap(lambda qi, lp: sac.actor_loss(qi[None], lp[None], alpha))(q, log_prob)
-        return _masked_mean(terms, mask), dict(log_prob=log_prob, mask=mask)
+        return sac.actor_loss(q, log_prob, alpha, mask), dict(log_prob=log_prob, mask=mask)

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from delayjax.baselines import dcac, nets, sac
-from delayjax.baselines.agent import SACBase, SACConfig, _masked_mean
+from delayjax.baselines.agent import SACBase, SACConfig
 
 __all__ = ["DCAC"]
 
@@ -139,13 +139,12 @@ class DCAC(SACBase):
         )
         x0 = self.inputs(feat[:, 0], {k: batch[k][:, 0] for k in _REST})
         v = self.critic.apply({"params": params["critic"]}, x0)  # [B, 2]
-        terms = jax.vmap(lambda vi, yi: sac.critic_loss(vi[None], yi[None]))(v, v_hat)
         metrics = dict(
-            value=_masked_mean(v.mean(-1), mask),
-            value_target=_masked_mean(v_hat, mask),
-            n_star=_masked_mean(n_star.astype(jnp.float32), mask),
+            value=sac.masked_mean(v.mean(-1), mask),
+            value_target=sac.masked_mean(v_hat, mask),
+            n_star=sac.masked_mean(n_star.astype(jnp.float32), mask),
         )
-        return _masked_mean(terms, mask), metrics
+        return sac.critic_loss(v, v_hat, mask), metrics
 
     def actor_loss(self, params, alpha, batch, key):
         c = self.config
@@ -157,4 +156,4 @@ class DCAC(SACBase):
         value = self._min_value(jax.lax.stop_gradient(params["critic"]), x_pi)
         one = lambda lp, v, t, n: dcac.actor_objective(lp, v, t, n, c.gamma, alpha)  # noqa: E731
         objective = jax.vmap(one)(log_prob, value, batch["terminal"], n_star)
-        return -_masked_mean(objective, mask), dict(log_prob=log_prob[:, 0], mask=mask)
+        return -sac.masked_mean(objective, mask), dict(log_prob=log_prob[:, 0], mask=mask)

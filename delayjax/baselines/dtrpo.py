@@ -34,6 +34,7 @@ import optax
 from flax import struct
 
 from delayjax.baselines import belief, nets, trpo
+from delayjax.envs.protocol import truncated
 
 __all__ = ["DTRPO", "TRPOConfig", "TRPOState"]
 
@@ -243,21 +244,26 @@ class DTRPO:
             executed_age=obs.executed_age.astype(jnp.int32),
         )
 
+    def sample(self, params: dict, obs, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """A Gaussian action ``[N, A]`` for the agent observations and its log-density ``[N]``."""
+        mean, log_std, _ = self._heads(params, self.feature(params, self._fields(obs)))
+        action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        return action, trpo.diag_gaussian_log_prob(mean, log_std, action)
+
     def act(self, params, carry, obs, first, key, explore: bool = True, **_) -> tuple:
         """``[N, A]`` actions: a Gaussian sample, or its mean with ``explore=False``."""
-        mean, log_std, _ = self._heads(params, self.feature(params, self._fields(obs)))
-        if not explore:
-            return mean, carry
-        return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), carry
+        if explore:
+            return self.sample(params, obs, key)[0], carry
+        mean, _, _ = self._heads(params, self.feature(params, self._fields(obs)))
+        return mean, carry
 
-    def record(self, params, obs, action, reward, first, last, terminal, true_obs) -> dict:
+    def record(self, obs, action, log_prob, reward, first, last, terminal, true_obs) -> dict:
         """The rollout record of one step of every environment (leaves ``[N, ...]``)."""
-        mean, log_std, _ = self._heads(params, self.feature(params, self._fields(obs)))
         return dict(
             self._fields(obs),
             obs=obs.latest.astype(self.example_observation().dtype),
             action=action,
-            log_prob=trpo.diag_gaussian_log_prob(mean, log_std, action),
+            log_prob=log_prob,
             reward=reward.astype(jnp.float32),
             first=first,
             last=last,
@@ -287,18 +293,18 @@ class DTRPO:
         adv, target = trpo.generalized_advantage(reward, discount, values, c.lam)
         return adv, target, valid
 
-    def train(self, state: TRPOState, rollout: dict, last_obs, key: jax.Array):
-        """One D-TRPO update on ``rollout`` ``[N, T, ...]``; ``last_obs``: the state after it
-        (``obs``, ``reward``, ``done``, ``terminal`` of the batched env)."""
+    def train(self, state: TRPOState, rollout: dict, after, key: jax.Array):
+        """One D-TRPO update on ``rollout`` ``[N, T, ...]``; ``after``: the batched env state
+        after it (its ``obs``, ``reward``, ``done`` and ``truncated``)."""
         c, params = self.config, state.params
         z = self.feature(params, rollout)  # [N, T, Z]
         mean_old, log_std_old, value = self._heads(params, z)
-        z_last = self.feature(params, self._fields(last_obs.obs))
+        z_last = self.feature(params, self._fields(after.obs))
         boot = dict(
             value=self._heads(params, z_last)[2],
-            reward=last_obs.reward.astype(jnp.float32),
-            last=last_obs.done,
-            terminal=last_obs.terminal,
+            reward=after.reward.astype(jnp.float32),
+            last=after.done,
+            terminal=after.done & ~truncated(after),
         )
         adv, target, valid = jax.vmap(self.advantages)(rollout, value, boot)
         w = valid.astype(jnp.float32)

@@ -12,11 +12,9 @@ is one update per policy step, as in SAC.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
 from delayjax import replay as rb
 from delayjax.delays.wrapper import DelayedEnv
@@ -51,13 +49,18 @@ class ModelFreeLoop(Loop):
         super().__init__(agent, env, config, seeds, fused)
 
     def _interact(self, state: LoopState, key: jax.Array) -> LoopState:
+        action, act, record = self._act(state, key)
+        next_env = self.env.step(state.env, jnp.clip(action, -1.0, 1.0))
+        return state.replace(env=next_env, act=act, replay=rb.add(state.replay, record))
+
+    def _act(self, state: LoopState, key: jax.Array):
+        """``(action, act state, replay record)`` of the agent on the current observation."""
         env_state = state.env
         first, last = env_state.first, env_state.done
         terminal = last & ~_truncated(env_state)
         action, act = self.agent.act(state.train.params, state.act, env_state.obs, first, key)
         record = self.agent.record(env_state.obs, action, env_state.reward, first, last, terminal)
-        next_env = self.env.step(env_state, jnp.clip(action, -1.0, 1.0))
-        return state.replace(env=next_env, act=act, replay=rb.add(state.replay, record))
+        return action, act, record
 
     def _train_step(self, state: LoopState, key: jax.Array):
         k_sample, k_train = jax.random.split(key)
@@ -91,33 +94,18 @@ class OnPolicyLoop(ModelFreeLoop):
         if (self.env_steps, self.updates) != (steps, 1):
             raise ValueError(f"a rollout of {steps} steps does not fit one block")
 
-    def _interact(self, state: LoopState, key: jax.Array) -> LoopState:
+    def _act(self, state: LoopState, key: jax.Array):
         env_state = state.env
         first, last = env_state.first, env_state.done
         terminal = last & ~_truncated(env_state)
-        params = state.train.params
-        action, act = self.agent.act(params, state.act, env_state.obs, first, key)
+        action, log_prob = self.agent.sample(state.train.params, env_state.obs, key)
         record = self.agent.record(
-            params, env_state.obs, action, env_state.reward, first, last, terminal,
+            env_state.obs, action, log_prob, env_state.reward, first, last, terminal,
             env_state.info.true_obs,
         )  # fmt: skip
-        next_env = self.env.step(env_state, jnp.clip(action, -1.0, 1.0))
-        return state.replace(env=next_env, act=act, replay=rb.add(state.replay, record))
+        return action, state.act, record
 
     def _train_step(self, state: LoopState, key: jax.Array):
         # ``capacity`` adds per block: the ring's slots are the rollout in time order.
-        rollout = state.replay.data
-        env = state.env
-        last = _LastStep(env.obs, env.reward, env.done, env.done & ~_truncated(env))
-        train, metrics = self.agent.train(state.train, rollout, last, key)
+        train, metrics = self.agent.train(state.train, state.replay.data, state.env, key)
         return state.replace(train=train), metrics
-
-
-@struct.dataclass
-class _LastStep:
-    """The batched env state after a rollout, as ``DTRPO.train`` reads it."""
-
-    obs: Any
-    reward: jax.Array
-    done: jax.Array
-    terminal: jax.Array
