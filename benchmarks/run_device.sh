@@ -10,8 +10,8 @@
 #  DreamerV3 cases time on the GPU; for a lease that may allow only one call;
 #  delayed = the update cost of every delay-aware method and K, size12m pixels, to delayed.jsonl;
 #  baselines = the model-free baselines' update cost, proprio and pixels, to baselines.jsonl;
-#  lease = issues 7 and 8's grids (presets lease and baselines in runs/lease, 4 cells at a time)
-#  for DELAYJAX_LEASE_S seconds (default 540): a SIGTERM then lets running cells checkpoint and
+#  lease = issues 7 and 8's grids (presets lease and baselines in runs/lease side by side, 4 cells
+#  at a time each) for DELAYJAX_LEASE_S seconds (default 480): a SIGTERM then lets running cells checkpoint and
 #  the same call on the still-warm machine resumes them; then the report (reduced.md and a
 #  tarball of its figures and the runs' logs, 3 files))
 # Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
@@ -82,13 +82,16 @@ if [[ $part == baselines ]]; then
   done
 fi
 if [[ $part == lease ]]; then
-  end=$((SECONDS + ${DELAYJAX_LEASE_S:-540}))
-  for preset in lease baselines; do
-    left=$((end - SECONDS))
-    ((left > 30)) || break
-    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -s TERM -k 90 $left python3 -m experiments.grid \
-      --preset $preset --root runs/lease --jobs ${DELAYJAX_LEASE_JOBS:-4} | tail -n 30
+  # both grids side by side (8 cells at once: compilation is CPU-bound and the card has room),
+  # stopped by SIGTERM after DELAYJAX_LEASE_S so that cells checkpoint and the report still fits
+  # in one 600 s call
+  for preset in ${DELAYJAX_LEASE_PRESETS:-lease baselines}; do
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -s TERM -k 45 ${DELAYJAX_LEASE_S:-480} \
+      python3 -m experiments.grid --preset $preset --root runs/lease \
+      --jobs ${DELAYJAX_LEASE_JOBS:-4} >"/tmp/grid-$preset.out" 2>&1 &
   done
+  wait
+  tail -n 14 /tmp/grid-*.out
   mkdir -p /tmp/lease-report
   python3 -m experiments.report runs/lease --out /tmp/lease-report/reduced.md | tail -n 3
   cp /tmp/lease-report/reduced.md "$out/" 2>/dev/null
