@@ -11,7 +11,8 @@
 #  delayed = the update cost of every delay-aware method and K, size12m pixels, to delayed.jsonl;
 #  baselines = the model-free baselines' update cost, proprio and pixels, to baselines.jsonl;
 #  lease = issues 7 and 8's grids (presets lease and baselines in runs/lease side by side, 4 cells
-#  at a time each) for DELAYJAX_LEASE_S seconds (default 480): a SIGTERM then lets running cells checkpoint and
+#  at a time each; DELAYJAX_LEASE_ARGS adds grid flags, e.g. "--tasks finger_turn_easy") for
+#  DELAYJAX_LEASE_S seconds (default 480): a SIGTERM then lets running cells checkpoint and
 #  the same call on the still-warm machine resumes them; then the report (reduced.md and a
 #  tarball of its figures and the runs' logs, 3 files))
 # Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
@@ -88,7 +89,7 @@ if [[ $part == lease ]]; then
   for preset in ${DELAYJAX_LEASE_PRESETS:-lease baselines}; do
     XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -s TERM -k 45 ${DELAYJAX_LEASE_S:-480} \
       python3 -m experiments.grid --preset $preset --root runs/lease \
-      --jobs ${DELAYJAX_LEASE_JOBS:-4} >"/tmp/grid-$preset.out" 2>&1 &
+      --jobs ${DELAYJAX_LEASE_JOBS:-4} ${DELAYJAX_LEASE_ARGS:-} >"/tmp/grid-$preset.out" 2>&1 &
   done
   wait
   tail -n 14 /tmp/grid-*.out

@@ -1,6 +1,30 @@
-"""Session setup: MuJoCo picks its OpenGL backend when first imported, so choose the headless
-one (OSMesa) before any test module imports mujoco or dm_control."""
+"""Session setup.
+
+* MuJoCo picks its OpenGL backend when first imported, so choose the headless one (OSMesa)
+  before any test module imports mujoco or dm_control.
+* One persistent XLA compilation cache per test session, shared by the xdist workers and the
+  ``experiments.train`` subprocesses (they inherit the environment): many tests compile the same
+  debug-sized programs, and loading them is much cheaper than compiling them again
+  (``tests/test_dreamer_loop.py`` alone: 181 s -> 135 s from a cold cache). It starts empty, so
+  no result depends on an earlier session, and is removed at the end. A cache set by the caller
+  (``JAX_COMPILATION_CACHE_DIR``) is used as it is and kept.
+"""
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+_OWN_CACHE = "DELAYJAX_TEST_OWN_JAX_CACHE"
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the controller (or a plain pytest run)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="delayjax-test-xla-")
+    os.environ[_OWN_CACHE] = os.environ["JAX_COMPILATION_CACHE_DIR"]
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+
+
+def pytest_sessionfinish(session):
+    """The controller removes the cache it made (workers share it and leave it alone)."""
+    own = os.environ.get(_OWN_CACHE)
+    if own and not hasattr(session.config, "workerinput"):
+        shutil.rmtree(own, ignore_errors=True)
