@@ -4,7 +4,6 @@ way that resumes to a bit-identical state."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -28,40 +27,16 @@ NO_EVAL = ["--eval-every", "0"]
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """A persistent compilation cache shared by the runs of this module (they compile the same
-    programs: the resumed runs then load them instead of compiling again)."""
-    path = str(tmp_path_factory.mktemp("jax-cache"))
-    names = (
-        "jax_compilation_cache_dir",
-        "jax_persistent_cache_min_compile_time_secs",
-        "jax_persistent_cache_min_entry_size_bytes",
-    )
-    old = [getattr(jax.config, name) for name in names]
-    for name, value in zip(names, (path, 0.0, -1), strict=True):
-        jax.config.update(name, value)
-    yield path
-    for name, value in zip(names, old, strict=True):
-        jax.config.update(name, value)
-
-
-@pytest.fixture(scope="module")
-def straight(tmp_path_factory, cache):
-    """A whole run from the command line, in its own process."""
+def straight(tmp_path_factory):
+    """A whole run from the command line, in its own process (it shares the session's
+    compilation cache, tests/conftest.py, with the resumed run below)."""
     logdir = tmp_path_factory.mktemp("straight")
-    env = dict(
-        os.environ,
-        JAX_COMPILATION_CACHE_DIR=cache,
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1",
-    )
     done = subprocess.run(
         [sys.executable, "-m", "experiments.train", *FLAGS, *EVAL, "--logdir", str(logdir)],
         capture_output=True,
         text=True,
         timeout=900,
         check=False,
-        env=env,
     )
     assert done.returncode == 0, done.stderr[-3000:]
     return logdir, done.stdout
