@@ -11,7 +11,8 @@
 #  delayed = the update cost of every delay-aware method and K, size12m pixels, to delayed.jsonl;
 #  baselines = the model-free baselines' update cost, proprio and pixels, to baselines.jsonl;
 #  lease = issues 7 and 8's grids (presets lease and baselines in runs/lease side by side, 4 cells
-#  at a time each; DELAYJAX_LEASE_ARGS adds grid flags, e.g. "--tasks finger_turn_easy") for
+#  at a time each; DELAYJAX_LEASE_ARGS adds grid flags, e.g. "--tasks finger_turn_easy";
+#  DELAYJAX_LEASE_PRESETS replaces "lease baselines") for
 #  DELAYJAX_LEASE_S seconds (default 480): a SIGTERM then lets running cells checkpoint and
 #  the same call on the still-warm machine resumes them; then the report (reduced.md and a
 #  tarball of its figures and the runs' logs, 3 files))

@@ -16,15 +16,17 @@ import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
-_OWN_CACHE = "DELAYJAX_TEST_OWN_JAX_CACHE"
+#: The cache this process made, or None: in the xdist workers (they inherit the controller's
+#: environment) and when the caller set one.
+_OWN_CACHE = None
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the controller (or a plain pytest run)
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="delayjax-test-xla-")
-    os.environ[_OWN_CACHE] = os.environ["JAX_COMPILATION_CACHE_DIR"]
+    _OWN_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(
+        prefix="delayjax-test-xla-"
+    )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
 
 
 def pytest_sessionfinish(session):
-    """The controller removes the cache it made (workers share it and leave it alone)."""
-    own = os.environ.get(_OWN_CACHE)
-    if own and not hasattr(session.config, "workerinput"):
-        shutil.rmtree(own, ignore_errors=True)
+    """The process that made the cache removes it."""
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)

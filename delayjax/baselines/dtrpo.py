@@ -34,7 +34,7 @@ import optax
 from flax import struct
 
 from delayjax.baselines import belief, nets, trpo
-from delayjax.envs.protocol import truncated
+from delayjax.envs.protocol import terminated
 
 __all__ = ["DTRPO", "TRPOConfig", "TRPOState"]
 
@@ -304,7 +304,7 @@ class DTRPO:
             value=self._heads(params, z_last)[2],
             reward=after.reward.astype(jnp.float32),
             last=after.done,
-            terminal=after.done & ~truncated(after),
+            terminal=terminated(after),
         )
         adv, target, valid = jax.vmap(self.advantages)(rollout, value, boot)
         w = valid.astype(jnp.float32)

@@ -14,12 +14,11 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 
 from delayjax import replay as rb
 from delayjax.delays.wrapper import DelayedEnv
 from delayjax.dreamer.loop import Loop, LoopConfig, LoopState
-from delayjax.envs.protocol import truncated as _truncated
+from delayjax.envs.protocol import terminated
 from delayjax.envs.vector import VectorEnv
 
 __all__ = ["ModelFreeLoop", "OnPolicyLoop"]
@@ -48,16 +47,9 @@ class ModelFreeLoop(Loop):
             )
         super().__init__(agent, env, config, seeds, fused)
 
-    def _interact(self, state: LoopState, key: jax.Array) -> LoopState:
-        action, act, record = self._act(state, key)
-        next_env = self.env.step(state.env, jnp.clip(action, -1.0, 1.0))
-        return state.replace(env=next_env, act=act, replay=rb.add(state.replay, record))
-
     def _act(self, state: LoopState, key: jax.Array):
-        """``(action, act state, replay record)`` of the agent on the current observation."""
         env_state = state.env
-        first, last = env_state.first, env_state.done
-        terminal = last & ~_truncated(env_state)
+        first, last, terminal = env_state.first, env_state.done, terminated(env_state)
         action, act = self.agent.act(state.train.params, state.act, env_state.obs, first, key)
         record = self.agent.record(env_state.obs, action, env_state.reward, first, last, terminal)
         return action, act, record
@@ -96,8 +88,7 @@ class OnPolicyLoop(ModelFreeLoop):
 
     def _act(self, state: LoopState, key: jax.Array):
         env_state = state.env
-        first, last = env_state.first, env_state.done
-        terminal = last & ~_truncated(env_state)
+        first, last, terminal = env_state.first, env_state.done, terminated(env_state)
         action, log_prob = self.agent.sample(state.train.params, env_state.obs, key)
         record = self.agent.record(
             env_state.obs, action, log_prob, env_state.reward, first, last, terminal,

@@ -41,7 +41,7 @@ import numpy as np
 from flax import struct
 
 from delayjax.delays.distributions import check_dmax, constant, quantile, validate_pmf
-from delayjax.envs.protocol import Env, truncated
+from delayjax.envs.protocol import Env, terminated, truncated
 from delayjax.envs.protocol import tree_where as _where
 
 Mode = Literal["per_message", "per_episode"]
@@ -491,7 +491,7 @@ class DelayedEnv:
             valid=start | ~env_over,
             reward=jnp.where(start, 0.0, env_state.reward).astype(jnp.float32),
             last=next_env.done,
-            terminal=next_env.done & ~truncated(next_env),
+            terminal=terminated(next_env),
             executed_age=jnp.where(start, 0, executed_age),
         )
         inbox = core.inbox.replace(valid=core.inbox.valid & ~start)

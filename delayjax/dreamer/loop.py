@@ -29,7 +29,7 @@ from flax import struct
 from delayjax import replay as rb
 from delayjax.dreamer.agent import ActState, Dreamer, TrainState
 from delayjax.dreamer.diagnostics import diagnostics
-from delayjax.envs.protocol import truncated as _truncated
+from delayjax.envs.protocol import terminated
 
 
 @dataclass(frozen=True)
@@ -221,13 +221,18 @@ class Loop:
 
     def _interact(self, state: LoopState, key: jax.Array) -> LoopState:
         """Act on the current observation, store the replay record, step the environments."""
+        action, act, record = self._act(state, key)
+        next_env = self.env.step(state.env, jnp.clip(action, -1.0, 1.0))
+        return state.replace(env=next_env, act=act, replay=rb.add(state.replay, record))
+
+    def _act(self, state: LoopState, key: jax.Array) -> tuple[jax.Array, Any, dict]:
+        """``(action [N, A], act state, replay record)`` of the agent on the current
+        observation."""
         agent, env_state = self.agent, state.env
-        first, last = env_state.first, env_state.done
-        terminal = last & ~_truncated(env_state)
+        first, last, terminal = env_state.first, env_state.done, terminated(env_state)
         action, act = agent.act(state.train.params, state.act, env_state.obs, first, key)
         record = agent.record(act, env_state.obs, action, env_state.reward, first, last, terminal)
-        next_env = self.env.step(env_state, jnp.clip(action, -1.0, 1.0))
-        return state.replace(env=next_env, act=act, replay=rb.add(state.replay, record))
+        return action, act, record
 
     def _env_step(self, state: LoopState, key: jax.Array):
         env_state = state.env

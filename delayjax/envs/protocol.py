@@ -50,3 +50,9 @@ def truncated(state: Any) -> jax.Array:
     """The state's ``truncated`` flag, ``False`` for environments that do not report one."""
     flag = getattr(state, "truncated", None)
     return jax.numpy.asarray(False) if flag is None else flag
+
+
+def terminated(state: Any) -> jax.Array:
+    """``done & ~truncated``: the episode ended in a terminal state (no bootstrapping past it),
+    not at a time limit."""
+    return state.done & ~truncated(state)
