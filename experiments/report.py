@@ -7,7 +7,10 @@ Every run directory under ROOT (one with ``config.json``, ``metrics.jsonl`` or `
 mean ± std over seeds (ddof=1; runs of one cell are pooled by concatenating their seeds), the best
 mean of a column in bold (the oracle, undelayed, is shown in every column of its task but
 never bold). A second table gives the dynamics loss and the gradient variance, each
-seed's mean over the last fifth of its rows, lowest in bold. With ``--out``, the markdown goes to
+seed's mean over the last fifth of its rows, lowest in bold. A third gives each cell's gradient
+updates at the end and its train ratio (replayed steps per env step), since the model-free
+baselines update at their own rates (one SAC update per policy step; D-TRPO one per rollout) and
+the rows need not compare at equal replay. With ``--out``, the markdown goes to
 FILE.md and, per (task, action delay) column, the curves of Fig. 5 (dynamics loss), Fig. 6
 (gradient variance) and the returns go beside it as PNGs (needs matplotlib).
 """
@@ -190,6 +193,43 @@ def loss_table(runs: Sequence[Run], keys: Sequence[str] = LOSS_KEYS) -> str:
     return markdown_table(cells, rows, columns, higher=False, kind="loss")
 
 
+def ratio_text(run: Run) -> str:
+    """``"ratio 64"`` (the run's ``train_ratio`` flag), ``"on-policy"`` for dtrpo, ``"ratio ?"``
+    if the flag is missing."""
+    if run.config.get("method") == "dtrpo":
+        return "on-policy"
+    ratio = run.config.get("train_ratio")
+    return "ratio ?" if ratio is None else f"ratio {float(ratio):g}"
+
+
+def budget_table(runs: Sequence[Run]) -> str:
+    """Per (label, column) cell: the ``updates`` of its runs' last rows (their mean; a cell's
+    runs are seeds of one setting) and their ``ratio_text`` values, e.g.
+    ``"3,125 updates, ratio 64"``; ``-`` where a cell has no run."""
+    rows, groups = _layout(runs)
+    parts: dict[tuple[str, str], list[Run]] = {}
+    for run in runs:
+        if run.rows:
+            parts.setdefault((label(run), column_name(group_of(run))), []).append(run)
+    lines = [
+        "| method | " + " | ".join(column_name(g) for g in groups) + " |",
+        "| --- |" + " ---: |" * len(groups),
+    ]
+    for row in rows:
+        out = []
+        for group in groups:
+            members = parts.get((row, column_name(group)), [])
+            if not members:
+                out.append("-")
+                continue
+            updates = [u for run in members if (u := run.rows[-1].get("updates")) is not None]
+            count = f"{round(float(np.mean(updates))):,}" if updates else "?"
+            ratios = ", ".join(sorted({ratio_text(run) for run in members}))
+            out.append(f"{count} updates, {ratios}")
+        lines.append(f"| {row} | " + " | ".join(out) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def frames_budget(run: Run) -> int | None:
     """The run's ``frames`` flag, or else the frames of its last row."""
     frames = run.config.get("frames")
@@ -235,6 +275,13 @@ def render(
         "over seeds (ddof=1); lowest in bold.",
         "",
         loss_table(runs),
+        "## Training budget",
+        "",
+        "Gradient updates at the end of each cell and its train ratio (replayed steps per env "
+        "step). The model-free baselines update at their own rates, so rows of different ratios "
+        "did not replay their data equally often.",
+        "",
+        budget_table(runs),
     ]
     if figures:
         lines += ["## Curves"]

@@ -16,20 +16,22 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def _make_run(root, name, rng, *, method, task="finger_spin", action_delay="uniform:4", seeds=3,
-              n=11, K=4, model="exact", done=True):  # fmt: skip
+              n=11, K=4, model="exact", done=True, train_ratio=64.0, per_row=10):  # fmt: skip
     """A run directory with random metrics; returns its rows. ``grad_var`` is absent on row 0,
-    ``train_return`` null there, ``eval_return`` on every third row and the last."""
+    ``train_return`` null there, ``eval_return`` on every third row and the last; ``updates`` grows
+    by ``per_row`` a row from 0."""
     path = root / name
     path.mkdir(parents=True)
     config = dict(task=task, method=method, K=K, execution_model=model, obs="pixels")
     config.update(obs_delay="uniform:8", action_delay=action_delay, frames=1000 * n, seeds=seeds)
+    config.update(train_ratio=train_ratio)
     (path / "config.json").write_text(json.dumps(config, indent=1))
     rows = []
     for i in range(n):
         row = dict(
             schema=1,
             frames=1000 * (i + 1),
-            updates=10 * i,
+            updates=per_row * i,
             elapsed_s=3.5 * (i + 1),
             loss=rng.normal(5.0, 1.0, seeds).tolist(),
             dyn_loss=rng.lognormal(0.0, 0.5, seeds).tolist(),
@@ -192,12 +194,12 @@ def _root(tmp_path, rng):
     specs = [
         ("oracle", "finger_spin", "uniform:4", "oracle", {}),
         ("dreamer-a", "finger_spin", "uniform:4", "dreamer", dict(seeds=2)),
-        ("dreamer-b", "finger_spin", "uniform:4", "dreamer", dict(seeds=3)),
+        ("dreamer-b", "finger_spin", "uniform:4", "dreamer", dict(seeds=3, per_row=12)),
         ("latent", "finger_spin", "uniform:4", "latent", {}),
         ("expected-K2", "finger_spin", "uniform:4", "expected", dict(K=2)),
         ("expected-K1", "finger_spin", "constant:4", "expected", dict(K=1, seeds=1)),
         ("dreamer-a2", "finger_spin", "pmf:0.5,0.25,0.25", "dreamer", {}),
-        ("expected-a2", "finger_spin", "uniform:2", "expected", dict(K=4)),
+        ("expected-a2", "finger_spin", "uniform:2", "expected", dict(K=4, train_ratio=512)),
         ("walker", "walker_walk", "uniform:4", "dreamer", dict(seeds=4)),
     ]
     for name, task, spec, method, extra in specs:
@@ -213,7 +215,7 @@ def test_report_tables_match_numpy_and_bold_the_best(tmp_path, capsys):
     root, w = _root(tmp_path, rng)
     assert report.main([str(root)]) == 0
     text = capsys.readouterr().out
-    returns, losses = _tables(text)
+    returns, losses, budget = _tables(text)
 
     def ret(*names):
         return np.concatenate([w[n][-1]["eval_return"] for n in names])
@@ -266,6 +268,28 @@ def test_report_tables_match_numpy_and_bold_the_best(tmp_path, capsys):
         assert losses["expected K=4", col] == "-"
         walker = _cell(_tail(w["walker"], key), ".3g")
         assert losses["dreamer", f"walker_walk a≤4 {key}"] == f"**{walker}**"
+
+    # Budget: the last row's updates (mean over a cell's runs: 100 and 120) and train ratio.
+    assert budget["dreamer", "finger_spin a≤4"] == "110 updates, ratio 64"
+    assert budget["expected K=4", "finger_spin a≤2"] == "100 updates, ratio 512"
+    assert budget["oracle", "finger_spin a≤2"] == "100 updates, ratio 64"
+    assert budget["latent", "walker_walk a≤4"] == "-"
+    assert set(budget) == set(returns)
+
+
+def test_budget_ratio_text_of_each_kind_of_run():
+    def run(**config):
+        return runs.Run(pathlib.Path("x"), config, [])
+
+    assert report.ratio_text(run(method="dreamer", train_ratio=64.0)) == "ratio 64"
+    assert report.ratio_text(run(method="dcac", train_ratio=256.0)) == "ratio 256"
+    assert report.ratio_text(run(method="dtrpo", train_ratio=1.0)) == "on-policy"
+    assert report.ratio_text(run(method="latent")) == "ratio ?"
+    table = report.budget_table(
+        [runs.Run(pathlib.Path("x"), dict(method="dcac", task="t", action_delay="uniform:2",
+                                          train_ratio=8.0), [dict(frames=10, updates=None)])]
+    )  # fmt: skip
+    assert "| dcac | ? updates, ratio 8 |" in table
 
 
 def test_report_skips_and_names_unfinished_runs(tmp_path, capsys):
