@@ -148,18 +148,28 @@ def markdown_table(
     """A markdown table of ``format_cell`` strings, the best per column in bold, ``-`` where a
     cell is missing."""
     best = {col: best_rows(cells, col, higher) for col in columns}
+
+    def text(row: str, col: str) -> str:
+        cell = format_cell(cells[row, col], kind)
+        return f"**{cell}**" if row in best[col] else cell
+
+    return text_table(cells, rows, columns, text)
+
+
+def text_table(
+    cells: Mapping[tuple[str, str], object],
+    rows: Sequence[str],
+    columns: Sequence[str],
+    text: Callable[[str, str], str],
+) -> str:
+    """A markdown table of ``text(row, column)`` for the (row, column) pairs in ``cells``, ``-``
+    for the others."""
     lines = [
         "| method | " + " | ".join(columns) + " |",
         "| --- |" + " ---: |" * len(columns),
     ]
     for row in rows:
-        out = []
-        for col in columns:
-            if (row, col) not in cells:
-                out.append("-")
-                continue
-            text = format_cell(cells[row, col], kind)
-            out.append(f"**{text}**" if row in best[col] else text)
+        out = [text(row, col) if (row, col) in cells else "-" for col in columns]
         lines.append(f"| {row} | " + " | ".join(out) + " |")
     return "\n".join(lines) + "\n"
 
@@ -202,32 +212,33 @@ def ratio_text(run: Run) -> str:
     return "ratio ?" if ratio is None else f"ratio {float(ratio):g}"
 
 
+def last_updates(run: Run) -> np.ndarray | None:
+    """``[1]`` the ``updates`` of the run's last row (NaN if null or absent), ``None`` for a run
+    without rows."""
+    if not run.rows:
+        return None
+    updates = run.rows[-1].get("updates")
+    return np.array([np.nan if updates is None else updates], np.float64)
+
+
 def budget_table(runs: Sequence[Run]) -> str:
     """Per (label, column) cell: the ``updates`` of its runs' last rows (their mean; a cell's
     runs are seeds of one setting) and their ``ratio_text`` values, e.g.
     ``"3,125 updates, ratio 64"``; ``-`` where a cell has no run."""
     rows, groups = _layout(runs)
-    parts: dict[tuple[str, str], list[Run]] = {}
-    for run in runs:
-        if run.rows:
-            parts.setdefault((label(run), column_name(group_of(run))), []).append(run)
-    lines = [
-        "| method | " + " | ".join(column_name(g) for g in groups) + " |",
-        "| --- |" + " ---: |" * len(groups),
-    ]
-    for row in rows:
-        out = []
-        for group in groups:
-            members = parts.get((row, column_name(group)), [])
-            if not members:
-                out.append("-")
-                continue
-            updates = [u for run in members if (u := run.rows[-1].get("updates")) is not None]
-            count = f"{round(float(np.mean(updates))):,}" if updates else "?"
-            ratios = ", ".join(sorted({ratio_text(run) for run in members}))
-            out.append(f"{count} updates, {ratios}")
-        lines.append(f"| {row} | " + " | ".join(out) + " |")
-    return "\n".join(lines) + "\n"
+
+    def column(run: Run) -> str:
+        return column_name(group_of(run))
+
+    updates = pool(runs, last_updates, column)
+    ratios = pool(runs, lambda run: None if not run.rows else np.array([ratio_text(run)]), column)
+
+    def text(row: str, col: str) -> str:
+        known = updates[row, col][np.isfinite(updates[row, col])]
+        count = f"{round(float(known.mean())):,}" if known.size else "?"
+        return f"{count} updates, {', '.join(sorted(set(ratios[row, col])))}"
+
+    return text_table(updates, rows, [column_name(g) for g in groups], text)
 
 
 def frames_budget(run: Run) -> int | None:
