@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -290,3 +291,50 @@ def test_critic_params_are_independent_at_init_and_under_gradients():
     for g in jax.tree.leaves(grads):
         assert np.all(np.asarray(g[1]) == 0.0)
     assert any(np.any(np.asarray(g[0]) != 0.0) for g in jax.tree.leaves(grads))
+
+
+# ---------------------------------------------------------------------------- orthogonal
+
+
+def lapack_batch_dims(lowered_text: str) -> list[str]:
+    """``num_batch_dims`` of every LAPACK custom call in a lowered program."""
+    calls = [line for line in lowered_text.splitlines() if "custom_call @lapack_" in line]
+    return [line.split('num_batch_dims = "')[1].split('"')[0] for line in calls]
+
+
+@pytest.mark.parametrize(("shape", "scale"), [((7, 5), 1.0), ((4, 9), 2.0), ((3, 3, 2, 6), 1.5)])
+def test_orthogonal_equals_flax_per_key_unbatched_and_vmapped(shape, scale):
+    keys = jax.random.split(jax.random.key(int(RNG.integers(1 << 30))), 3)
+    ours = nets.orthogonal(scale)
+    flax_init = nn.initializers.orthogonal(scale)
+    vmapped = np.asarray(jax.jit(jax.vmap(lambda k: ours(k, shape)))(keys), np.float64)
+    nested = jax.jit(jax.vmap(jax.vmap(lambda k: ours(k, shape))))(keys.reshape(1, 3))[0]
+    for i, key in enumerate(keys):
+        want = np.asarray(flax_init(key, shape), np.float64)
+        np.testing.assert_allclose(np.asarray(ours(key, shape)), want, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(vmapped[i], want, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(nested[i]), want, rtol=1e-5, atol=1e-6)
+        m = vmapped[i].reshape(-1, shape[-1])  # flax: columns of the flattened fan-in
+        gram = m.T @ m if m.shape[0] >= m.shape[1] else m @ m.T
+        np.testing.assert_allclose(gram, scale**2 * np.eye(len(gram)), atol=1e-5)
+    assert not np.allclose(vmapped[0], vmapped[1])
+
+
+def test_orthogonal_never_batches_the_lapack_qr_where_flax_does():
+    keys = jax.random.split(jax.random.key(3), 2)
+    flax_init = nn.initializers.orthogonal(1.0)
+    flax_text = jax.jit(jax.vmap(lambda k: flax_init(k, (16, 8)))).lower(keys).as_text()
+    assert set(lapack_batch_dims(flax_text)) == {"1"}  # the hazard the initializer avoids
+    ours = nets.orthogonal(1.0)
+    text = jax.jit(jax.vmap(jax.vmap(lambda k: ours(k, (16, 8))))).lower(keys[None]).as_text()
+    assert lapack_batch_dims(text) and set(lapack_batch_dims(text)) == {"0"}
+
+
+def test_vmapped_seeds_of_a_twin_critic_init_run_one_qr_at_a_time():
+    """The init that hung at idle CPU on two cores (two seeds x two critics, width 1024)."""
+    critic = nets.Critic(hidden=(1024, 1024))
+    x = jnp.ones((56,), jnp.float32)
+    keys = jax.random.split(jax.random.key(4), 2)
+    text = jax.jit(jax.vmap(lambda k: critic.init(k, x))).lower(keys).as_text()
+    dims = lapack_batch_dims(text)
+    assert len(dims) >= 6 and set(dims) == {"0"}

@@ -6,6 +6,10 @@ shift augmentation of the pixels, a tanh-squashed Gaussian actor and a twin crit
 and compute are float32. Dense kernels are orthogonal (gain 1) and convolution kernels
 orthogonal over their flattened ``kh * kw * in`` fan-in (gain ``sqrt(2)``, for the ReLU), as in
 DrQ's weight init up to its delta-orthogonal convolutions; biases are zero.
+
+The orthogonal kernels come from :func:`orthogonal`, which draws one matrix at a time even under
+``vmap`` (twin critics, vmapped seeds): jaxlib 0.10.2's batched CPU QR deadlocks on small
+machines (see its docstring).
 """
 
 from __future__ import annotations
@@ -18,8 +22,36 @@ import jax
 import jax.numpy as jnp
 
 
+def orthogonal(scale: float = 1.0) -> nn.initializers.Initializer:
+    """``flax.linen.initializers.orthogonal(scale)``, drawn one matrix at a time under ``vmap``.
+
+    Same values as flax's initializer for the same key (a QR of a normal draw, columns signed by
+    ``diag(R)``, times ``scale``), but a batched key is mapped over with ``lax.map`` instead of
+    batching the QR. The batched QR is one LAPACK call that splits its batch over XLA:CPU's
+    intra-op thread pool and waits for it from a worker of that same pool: on a machine with
+    two cores, two such calls running at once wait for each other forever, at idle CPU (a
+    vmapped ``Critic`` of width 512 or more hung ``experiments.train`` at its first step).
+    """
+    base = nn.initializers.orthogonal(scale)
+
+    def init(key: jax.Array, shape, dtype=jnp.float32) -> jax.Array:
+        @jax.custom_batching.custom_vmap
+        def draw(k: jax.Array) -> jax.Array:
+            return base(k, shape, dtype)
+
+        @draw.def_vmap
+        def _draw_each(axis_size: int, in_batched: list[bool], k: jax.Array):
+            if not in_batched[0]:
+                return draw(k), False
+            return jax.lax.map(draw, k), True
+
+        return draw(key)
+
+    return init
+
+
 def _dense(units: int) -> nn.Dense:
-    return nn.Dense(units, kernel_init=nn.initializers.orthogonal(1.0))
+    return nn.Dense(units, kernel_init=orthogonal(1.0))
 
 
 def random_shift(images: jax.Array, key: jax.Array, pad: int = 4) -> jax.Array:
@@ -54,7 +86,7 @@ class ConvEncoder(nn.Module):
     def __call__(self, images: jax.Array) -> jax.Array:
         batch = images.shape[:-3]
         x = images.reshape((-1, *images.shape[-3:])).astype(jnp.float32) / 255.0 - 0.5
-        conv_init = nn.initializers.orthogonal(math.sqrt(2.0))
+        conv_init = orthogonal(math.sqrt(2.0))
         for stride in (2, 1, 1, 1):
             x = nn.Conv(self.depth, (3, 3), (stride, stride), "VALID", kernel_init=conv_init)(x)
             x = nn.relu(x)
