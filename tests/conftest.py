@@ -8,6 +8,10 @@
   (``tests/test_dreamer_loop.py`` alone: 181 s -> 135 s from a cold cache). It starts empty, so
   no result depends on an earlier session, and is removed at the end. A cache set by the caller
   (``JAX_COMPILATION_CACHE_DIR``) is used as it is and kept.
+* XLA:CPU compiles at backend optimisation level 0 unless the caller's ``XLA_FLAGS`` names a
+  level: the suite is mostly compilation of programs it then runs a few times (a debug
+  ``experiments.train`` run: 93 s -> 68 s, the same losses), and what it checks is the math,
+  not the code LLVM makes of it. The benchmarks compile at XLA's default.
 """
 
 import os
@@ -15,6 +19,10 @@ import shutil
 import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = " ".join(
+        filter(None, [os.environ.get("XLA_FLAGS"), "--xla_backend_optimization_level=0"])
+    )
 
 #: The cache this process made, or None: in the xdist workers (they inherit the controller's
 #: environment) and when the caller set one.
