@@ -41,9 +41,7 @@ def orthogonal(scale: float = 1.0) -> nn.initializers.Initializer:
 
         @draw.def_vmap
         def _draw_each(axis_size: int, in_batched: list[bool], k: jax.Array):
-            if not in_batched[0]:
-                return draw(k), False
-            return jax.lax.map(draw, k), True
+            return jax.lax.map(draw, k), True  # called only with its one input batched
 
         return draw(key)
 
