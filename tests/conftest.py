@@ -12,6 +12,9 @@
   level: the suite is mostly compilation of programs it then runs a few times (a debug
   ``experiments.train`` run: 93 s -> 68 s, the same losses), and what it checks is the math,
   not the code LLVM makes of it. The benchmarks compile at XLA's default.
+* The slowest modules are collected first: xdist's ``loadscope`` hands modules out in collection
+  order, so a long module drawn last keeps one worker busy while the other idles (the workers
+  ended about 80 s apart in alphabetical order).
 """
 
 import os
@@ -32,6 +35,22 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the controller (or a plain 
         prefix="delayjax-test-xla-"
     )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+
+
+#: Modules over about 100 s on CI's two cores (``pytest --durations=0``, summed per module),
+#: slowest first; the rest keep their alphabetical order after them.
+SLOW_FIRST = (
+    "test_baselines_e2e.py",
+    "test_train_e2e.py",
+    "test_delayed_agent.py",
+    "test_dreamer_loop.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    """Put the slow modules first (a stable sort: order within a module is kept)."""
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))
 
 
 def pytest_sessionfinish(session):
