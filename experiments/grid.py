@@ -5,7 +5,8 @@ cell one ``experiments.train`` process with its seeds vmapped, logging to ``ROOT
 run one after the other, or ``--jobs N`` at once (sharing the accelerator; each cell's output
 then goes to ``ROOT/<cell>.log``). A finished cell (its ``done`` marker) is skipped and an
 interrupted one (checkpoints, no marker) resumed, so the same command continues a grid. Flags
-after ``--`` go to every cell (e.g. ``-- --preset debug --train-ratio 64``).
+after ``--`` go to every cell. Every cell gets the grid's ``--frames``, which overrides an agent
+preset's, so a quick CPU check names both: ``--frames 2000 -- --preset debug``.
 ``python -m experiments.report ROOT`` then writes the tables and figures.
 
 Presets (``--preset``; the other flags override them):
@@ -306,7 +307,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--methods", nargs="+", default=None, choices=METHODS)
     parser.add_argument("-K", "--K", nargs="+", type=int, default=None)
     parser.add_argument("--seeds", type=int, default=None, help="vmapped seeds per cell.")
-    parser.add_argument("--frames", type=int, default=None)
+    parser.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="environment frames per cell (default the preset's); given to every cell, so it "
+        "overrides the frames of an agent preset after --, e.g. --preset debug.",
+    )
     parser.add_argument("--obs-dmax", type=int, default=None)
     parser.add_argument(
         "--jobs",
