@@ -37,8 +37,8 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the controller (or a plain 
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
 
 
-#: Modules over about 100 s on CI's two cores (``pytest --durations=0``, summed per module),
-#: slowest first; the rest keep their alphabetical order after them.
+#: Modules of 150 s or more on two CPU cores (``pytest --durations=0``, summed per module:
+#: 157-215 s; the next is 99 s), slowest first; the rest keep their alphabetical order.
 SLOW_FIRST = (
     "test_baselines_e2e.py",
     "test_train_e2e.py",
