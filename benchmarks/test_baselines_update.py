@@ -24,7 +24,7 @@ import pytest
 
 from delayjax import replay as rb
 from delayjax.delays import DelayConfig
-from experiments import train
+from experiments import build
 
 OBS_KIND = os.environ.get("DELAYJAX_BENCH_OBS", "proprio")
 PRESET = os.environ.get("DELAYJAX_BENCH_PRESET", "default")
@@ -42,7 +42,7 @@ def _agent(method: str):
         method=method, obs=OBS_KIND, preset="debug" if PRESET == "debug" else None
     )
     delay = DelayConfig(obs_delay=[1 / (DMAX_O + 1)] * (DMAX_O + 1), action_delay=DMAX_A)
-    return train._agent(args, delay, _Env())[0]
+    return build.make_agent(args, delay, _Env())[0]
 
 
 def _random(spec: dict, shape: tuple[int, ...], key: jax.Array) -> dict:

@@ -7,26 +7,55 @@ stores the state and a JSON description of the run's configuration; ``restore(li
 returns the latest state shaped like ``like`` (a state or ``jax.eval_shape`` of one).
 
 PRNG key arrays (``jax.random.key``) are stored as their raw ``uint32`` data and re-wrapped on
-restore. Errors are explicit: a missing directory or one without checkpoints, a checkpoint whose
-tree does not match ``like``, and a configuration that differs from the saved one (naming the
-fields that differ) each raise ``CheckpointError``.
+restore. Each array's CRC-32 is stored beside it and checked on restore, so damage that the
+storage layer does not notice (a flipped byte in an uncompressed chunk) cannot come back as a
+silently different state. Errors are explicit: a missing directory or one without checkpoints,
+a checkpoint whose tree does not match ``like``, and a configuration that differs from the saved
+one (naming the fields that differ) each raise ``CheckpointError``; a checkpoint that cannot be
+read (a file missing, truncated or corrupted) raises its subclass ``DamagedCheckpointError``,
+naming the checkpoint, the part that failed and the other checkpoints there.
 """
 
 from __future__ import annotations
 
 import json
 import pathlib
+import zlib
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
-__all__ = ["CheckpointError", "Checkpoints", "config_diff"]
+__all__ = ["CheckpointError", "Checkpoints", "DamagedCheckpointError", "config_diff"]
 
 
 class CheckpointError(ValueError):
-    """A checkpoint cannot be used: missing, corrupt, or from another configuration."""
+    """A checkpoint cannot be used: missing, damaged, or from another configuration."""
+
+
+class DamagedCheckpointError(CheckpointError):
+    """A checkpoint's files cannot be read back: one is missing, truncated or corrupted.
+
+    ``step`` is the checkpoint, ``others`` the other steps in its directory."""
+
+    def __init__(self, message: str, step: int, others: list[int]) -> None:
+        super().__init__(message)
+        self.step = step
+        self.others = others
+
+
+def _reason(err: BaseException) -> str:
+    """One line of an exception from the storage layer (orbax, TensorStore, zstd)."""
+    lines = [x.strip() for x in str(err).splitlines() if x.strip()]
+    text = lines[0] if lines else ""
+    text = text if len(text) <= 160 else text[:157] + "..."
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+def _crc(x: Any) -> int:
+    return zlib.crc32(np.ascontiguousarray(np.asarray(x)).view(np.uint8).reshape(-1).data)
 
 
 def _is_key(x: Any) -> bool:
@@ -112,12 +141,13 @@ class Checkpoints:
         """Saves ``state`` and ``config`` (JSON-serialisable) as checkpoint ``step``, with
         ``meta`` (JSON, not compared on restore: what the caller needs to know to restore);
         blocks until written, so the caller may donate ``state`` afterwards."""
-        flat = _flat(_unkey(state))
+        flat = jax.device_get(_flat(_unkey(state)))
         args = ocp.args.Composite(
             state=ocp.args.StandardSave(flat),
             config=ocp.args.JsonSave(config),
             layout=ocp.args.JsonSave(_layout(flat)),
             meta=ocp.args.JsonSave(meta or {}),
+            checksums=ocp.args.JsonSave({k: _crc(x) for k, x in flat.items()}),
         )
         self._manager.save(step, args=args, force=True)
         self._manager.wait_until_finished()
@@ -125,41 +155,60 @@ class Checkpoints:
     def config(self, step: int | None = None) -> dict:
         return self._metadata(self._step(step))[0]
 
+    @property
+    def steps(self) -> list[int]:
+        """The steps of the checkpoints in the directory, oldest first."""
+        return sorted(self._manager.all_steps())
+
+    def path(self, step: int) -> pathlib.Path:
+        return self.directory / str(step)
+
+    def reload(self) -> None:
+        """Reads the directory's steps again (after a checkpoint was moved away)."""
+        self._manager.reload()
+
+    def _read(self, step: int, what: str, **items: Any) -> dict:
+        """Orbax's restore of ``items`` of checkpoint ``step``; any failure to read them is a
+        :class:`DamagedCheckpointError` naming ``what`` was being read."""
+        others = [s for s in self.steps if s != step]
+        missing = [k for k in items if not (self.path(step) / k).is_dir()]
+        try:
+            if missing:
+                raise FileNotFoundError(f"its folder {missing[0]}/ is missing")
+            return self._manager.restore(step, args=ocp.args.Composite(**items))
+        except Exception as err:  # orbax, TensorStore and zstd raise many types; all are damage
+            raise DamagedCheckpointError(
+                f"checkpoint {self.path(step)} is damaged: its {what} cannot be read "
+                f"({_reason(err)}); other checkpoints there: {others or 'none'}",
+                step,
+                others,
+            ) from err
+
     def meta(self, step: int | None = None) -> dict:
         """The ``meta`` saved with checkpoint ``step`` (default: the latest; ``{}`` if none)."""
         step = self._step(step)
-        if not (self.directory / str(step) / "meta").exists():
+        if not (self.path(step) / "meta").exists():
             return {}
-        args = ocp.args.Composite(meta=ocp.args.JsonRestore())
-        try:
-            return dict(self._manager.restore(step, args=args)["meta"])
-        except (ValueError, KeyError, TypeError, FileNotFoundError) as err:
-            raise CheckpointError(f"checkpoint {self.directory}/{step}: bad meta ({err})") from err
+        return dict(self._read(step, "meta", meta=ocp.args.JsonRestore())["meta"])
 
     def _metadata(self, step: int) -> tuple[dict, dict]:
         """The saved configuration and array layout of checkpoint ``step`` (one read)."""
-        args = ocp.args.Composite(config=ocp.args.JsonRestore(), layout=ocp.args.JsonRestore())
-        try:
-            restored = self._manager.restore(step, args=args)
-            return dict(restored["config"]), dict(restored["layout"])
-        except (ValueError, KeyError, TypeError, FileNotFoundError) as err:
-            raise CheckpointError(
-                f"checkpoint {self.directory}/{step} is incomplete or corrupt ({err}); "
-                f"the checkpoints there: {sorted(self._manager.all_steps())} (remove this one to "
-                "resume from an earlier one)"
-            ) from err
+        args = dict(config=ocp.args.JsonRestore(), layout=ocp.args.JsonRestore())
+        restored = self._read(step, "configuration and layout", **args)
+        return dict(restored["config"]), dict(restored["layout"])
 
     def restore(self, like: Any, config: dict | None = None, step: int | None = None) -> Any:
         """The state of checkpoint ``step`` (default: the latest), shaped like ``like``.
 
-        If ``config`` is given it must equal the saved configuration."""
+        If ``config`` is given it must equal the saved configuration. Raises
+        :class:`DamagedCheckpointError` if the checkpoint cannot be read back intact."""
         step = self._step(step)
         saved_config, saved = self._metadata(step)
         if config is not None:
             diff = config_diff(saved_config, json.loads(json.dumps(config)))
             if diff:
                 raise CheckpointError(
-                    f"checkpoint {self.directory}/{step} was written with another configuration; "
+                    f"checkpoint {self.path(step)} was written with another configuration; "
                     "differing fields (saved -> now): " + "; ".join(diff)
                 )
         abstract = _abstract(like)
@@ -167,19 +216,27 @@ class Checkpoints:
         if saved != want:
             differ = sorted(k for k in set(saved) | set(want) if saved.get(k) != want.get(k))
             raise CheckpointError(
-                f"checkpoint {self.directory}/{step} cannot be restored into this state: "
+                f"checkpoint {self.path(step)} cannot be restored into this state: "
                 f"{len(saved)} stored arrays against {len(want)} expected, {len(differ)} differ "
                 f"in shape or dtype (first: {differ[0]} stored {saved.get(differ[0])}, "
                 f"expected {want.get(differ[0])})"
             )
-        args = ocp.args.Composite(state=ocp.args.StandardRestore(_flat(abstract)))
-        try:
-            restored = self._manager.restore(step, args=args)
-        except (ValueError, KeyError, FileNotFoundError) as err:
-            raise CheckpointError(
-                f"checkpoint {self.directory}/{step} cannot be restored into this state: {err}"
-            ) from err
-        return _rekey(like, _unflat(abstract, restored["state"]))
+        items = dict(state=ocp.args.StandardRestore(_flat(abstract)))
+        if (self.path(step) / "checksums").exists():  # absent in checkpoints saved before checksums
+            items["checksums"] = ocp.args.JsonRestore()
+        restored = self._read(step, "arrays", **items)
+        flat = restored["state"]
+        bad = [k for k, c in (restored.get("checksums") or {}).items() if _crc(flat[k]) != c]
+        if bad:
+            others = [s for s in self.steps if s != step]
+            raise DamagedCheckpointError(
+                f"checkpoint {self.path(step)} is damaged: {len(bad)} of its {len(flat)} arrays "
+                f"read back with other contents than were saved (first: {bad[0]}, CRC-32 "
+                f"mismatch); other checkpoints there: {others or 'none'}",
+                step,
+                others,
+            )
+        return _rekey(like, _unflat(abstract, flat))
 
     def _step(self, step: int | None) -> int:
         if step is None:
@@ -187,8 +244,7 @@ class Checkpoints:
             if step is None:
                 raise CheckpointError(f"no checkpoint in {self.directory}")
         elif step not in self._manager.all_steps():
-            have = sorted(self._manager.all_steps())
-            raise CheckpointError(f"no checkpoint {step} in {self.directory} (has {have})")
+            raise CheckpointError(f"no checkpoint {step} in {self.directory} (has {self.steps})")
         return step
 
     def close(self) -> None:

@@ -39,8 +39,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from delayjax.envs import TASKS
-from experiments import train
-from experiments.train import METHODS
+from experiments.flags import METHODS, given_flags
 
 #: train flags (destinations) that the grid sets per cell.
 PER_CELL = ("task", "method", "K", "seeds", "frames", "obs_delay", "action_delay", "logdir",
@@ -79,7 +78,7 @@ class Grid:
         if min(self.K) < 1 or self.seeds < 1 or self.frames < 1:
             got = f"{self.K}, {self.seeds}, {self.frames}"
             raise ValueError(f"K, seeds and frames must be >= 1, got {got}")
-        clash = sorted(train._given_flags(list(self.flags)) & set(PER_CELL))
+        clash = sorted(given_flags(list(self.flags)) & set(PER_CELL))
         if clash:
             raise ValueError(f"Grid.flags may not set per-cell flags {clash}")
 
@@ -259,7 +258,7 @@ def run_grid(
     any cell failed (the others still run)."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
-    if jobs > 1 and "progress" not in train._given_flags(list(extra)):
+    if jobs > 1 and "progress" not in given_flags(list(extra)):
         extra = [*extra, "--progress", "off"]  # bars of several cells in one log clash
     all_cells = cells(grid)
     failed: list[str] = []
@@ -343,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     try:  # train's own parser: abbreviations and --flag=value forms count too
-        given = train._given_flags(extra)
+        given = given_flags(extra)
     except SystemExit:
         print(
             f"error: the flags after -- are not experiments.train flags: {extra}", file=sys.stderr

@@ -34,7 +34,8 @@ def render(
     fields: dict[str, float],
     width: int = 20,
 ) -> str:
-    """The bar's text: ``[#####...] frames/total  fps  upd/s  ETA  name value ...``."""
+    """The bar's text: ``[#####...] frames/total  fps  upd/s  ETA  name value ...``; before a
+    rate is known (the first chunk, which compiles), ``ETA compiling``."""
     frac = min(1.0, frames / total) if total else 1.0
     filled = int(frac * width)
     bar = "#" * filled + "." * (width - filled)
@@ -43,7 +44,7 @@ def render(
         f"[{bar}] {frames:,}/{total:,} frames",
         rate(fps, "fps", 1),
         rate(ups, "upd/s", 2),
-        f"ETA {format_duration(eta_s)}",
+        f"ETA {format_duration(eta_s) if math.isfinite(eta_s) else 'compiling'}",
     ]
     parts += [f"{k} {v:.4g}" for k, v in fields.items() if v is not None and math.isfinite(v)]
     return "  ".join(parts)

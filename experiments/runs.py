@@ -18,7 +18,7 @@ import numpy as np
 
 from delayjax import delays
 
-#: Row order of the methods in tables, ``experiments.train.METHODS`` (a test keeps them equal;
+#: Row order of the methods in tables, ``experiments.flags.METHODS`` (a test keeps them equal;
 #: unknown methods come after, alphabetically).
 METHOD_ORDER = (
     "oracle",

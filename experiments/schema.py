@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: name -> meaning, for the run-level fields (scalars, same for every seed).
 RUN_FIELDS: dict[str, str] = {
@@ -23,6 +23,7 @@ RUN_FIELDS: dict[str, str] = {
     "elapsed_s": "float: wall-clock seconds since this process started the run",
     "fps": "float: frames per second over the interval, all seeds together",
     "ups": "float: updates per second over the interval, per seed",
+    "compile_s": "float: seconds of compilation in the interval (left out of fps and ups)",
 }
 
 #: name -> meaning, for the per-seed fields (lists of ``seeds`` numbers).

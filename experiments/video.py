@@ -76,14 +76,14 @@ def record(run_dir: pathlib.Path, steps: int | None = None, seed: int = 0) -> di
 
     Raises ``ValueError`` for a run without pixels or checkpoints."""
     from delayjax.checkpoint import Checkpoints
-    from experiments import train
+    from experiments import build, flags, rundir
 
-    args = train.parse_args(["--resume", str(run_dir), "--eval-every", "1", "--eval-episodes", "1"])
+    args = flags.parse_args(["--resume", str(run_dir), "--eval-every", "1", "--eval-episodes", "1"])
     if args.obs != "pixels":
         raise ValueError(f"{run_dir} trained from {args.obs} observations: a video needs pixels")
-    loop, info = train.build(args, train.delay_config(args))
+    loop, info = build.build(args, build.delay_config(args))
     ck = Checkpoints(pathlib.Path(run_dir) / "checkpoints", create=False)
-    state = train.restore(ck, loop)[0]
+    state = rundir.restore(ck, loop)[0]
     steps = info["eval_steps"] if steps is None else steps
     out = loop.rollout(state, info["eval_env"], jax.random.key(seed), steps)
     return {k: np.asarray(v)[:, 0] for k, v in jax.device_get(out).items()}

@@ -119,3 +119,119 @@ def test_a_state_without_its_replay_round_trips(loop, tmp_path):
     ):
         np.testing.assert_array_equal(x, y)
     assert int(restored.replay.filled) == 0 and int(state.replay.filled) > 0
+
+
+# -- damage: every file of a checkpoint missing, truncated or with a flipped byte ------------
+
+#: Files whose damage must be detected (the rest are orbax's own markers, which it does not
+#: need to read a checkpoint back).
+MUST_DETECT = (
+    "config/metadata",
+    "layout/metadata",
+    "meta/metadata",
+    "checksums/metadata",
+    "state/_METADATA",
+    "state/manifest.ocdbt",
+)
+
+
+def _damage(path, kind: str, rng) -> None:
+    data = path.read_bytes()
+    if kind == "missing":
+        path.unlink()
+    elif kind == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    else:
+        flipped = bytearray(data)
+        flipped[int(rng.integers(len(data)))] ^= 0xFF
+        path.write_bytes(bytes(flipped))
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """Two checkpoints of a small state with every kind of leaf (float, int, bool, key)."""
+    rng = np.random.default_rng(11)
+    state = {
+        "w": rng.normal(size=(64, 48)).astype(np.float32),
+        "n": rng.integers(-100, 100, 700).astype(np.int32),
+        "flags": rng.random(33) < 0.5,
+        "key": jax.random.key(int(rng.integers(1 << 30))),
+    }
+    root = tmp_path_factory.mktemp("damage") / "base"
+    ck = Checkpoints(root)
+    for step in (1, 2):
+        ck.save(step, state, {"seed": 5}, meta={"frames": 16 * step})
+    ck.close()
+    return root, state
+
+
+@pytest.mark.parametrize("kind", ["missing", "truncated", "flipped"])
+def test_every_damaged_file_is_named_damage_or_harmless(small_run, tmp_path, kind):
+    """Damage to any one file of the latest checkpoint either leaves it readable with the exact
+    state, or raises DamagedCheckpointError naming it and the checkpoint before it: never a
+    different state, a raw orbax/TensorStore error or a 'cannot be restored into' mismatch."""
+    import shutil
+
+    from delayjax.checkpoint import DamagedCheckpointError
+
+    base, state = small_run
+    rng = np.random.default_rng(["missing", "truncated", "flipped"].index(kind))
+    files = sorted(p.relative_to(base / "2") for p in (base / "2").rglob("*") if p.is_file())
+    names = [str(f) for f in files]
+    assert all(m in names for m in MUST_DETECT), names
+    like = jax.eval_shape(lambda: state)
+    detected = []
+    for f in files:
+        run = tmp_path / str(f).replace("/", "_")
+        shutil.copytree(base, run)
+        if not (run / "2" / f).stat().st_size and kind != "missing":
+            continue  # nothing to cut or flip
+        _damage(run / "2" / f, kind, rng)
+        ck = Checkpoints(run, create=False)
+        try:
+            assert ck.meta(2) == {"frames": 32}
+            restored = ck.restore(like, {"seed": 5}, step=2)
+        except DamagedCheckpointError as err:
+            assert f"checkpoint {run / '2'} is damaged: " in str(err), str(err)
+            assert "other checkpoints there: [1]" in str(err) and err.others == [1]
+            assert "\n" not in str(err) and len(str(err)) < 600
+            detected.append(str(f))
+        else:
+            for x, y in zip(_leaves(state), _leaves(restored), strict=True):
+                np.testing.assert_array_equal(x, y)
+        finally:
+            ck.close()
+        # the checkpoint before it is untouched
+        again = Checkpoints(run, create=False).restore(like, {"seed": 5}, step=1)
+        assert all(
+            np.array_equal(x, y) for x, y in zip(_leaves(state), _leaves(again), strict=True)
+        )
+    if kind == "flipped":
+        # A flipped byte in a metadata file may land in JSON whitespace or a digit of a
+        # number that is read back unchecked; the array data is always caught (zstd or CRC).
+        assert any(f.startswith("state/") for f in detected), detected
+    else:
+        assert set(MUST_DETECT) <= set(detected), sorted(set(MUST_DETECT) - set(detected))
+
+
+def test_a_flipped_byte_in_array_data_is_caught_by_its_checksum(tmp_path):
+    """A state saved uncompressed-looking (random bytes do not compress) with one byte of its
+    data changed on disk is refused: the CRC-32 stored beside each array catches what the
+    storage layer reads back without complaint."""
+    from delayjax.checkpoint import DamagedCheckpointError
+
+    rng = np.random.default_rng(3)
+    state = {"a": rng.integers(0, 256, 4096).astype(np.uint8)}
+    ck = Checkpoints(tmp_path)
+    ck.save(1, state, {})
+    like = jax.eval_shape(lambda: state)
+    chunks = [p for p in (tmp_path / "1" / "state").rglob("*") if p.is_file()]
+    data_file = max(chunks, key=lambda p: p.stat().st_size)  # the array's bytes
+    raw = bytearray(data_file.read_bytes())
+    start = raw.find(state["a"][:64].tobytes())
+    if start < 0:
+        pytest.skip("the storage layer compressed or re-encoded the data")
+    raw[start + 100] ^= 0x01
+    data_file.write_bytes(bytes(raw))
+    with pytest.raises(DamagedCheckpointError, match=r"CRC-32 mismatch"):
+        Checkpoints(tmp_path, create=False).restore(like)

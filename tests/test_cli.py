@@ -3,18 +3,24 @@
 from __future__ import annotations
 
 import argparse
+import datetime
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import time
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from experiments import schema, train
+from delayjax.checkpoint import CheckpointError
+from experiments import build, flags, job, rows, rundir, schema, train
 from experiments.progress import Progress, format_duration, render
 
 
@@ -61,7 +67,7 @@ def test_plan_cuts_frames_into_whole_chunks_and_reports(frames, envs, repeat, bl
     args = argparse.Namespace(
         frames=frames, num_envs=envs, action_repeat=repeat, report_every=report
     )
-    plan = train.make_plan(args, block)
+    plan = build.make_plan(args, block)
     assert (
         plan.chunks,
         plan.chunks_per_report,
@@ -139,14 +145,14 @@ def test_resume_of_a_missing_or_foreign_directory_is_a_clear_error(tmp_path, cap
 
 
 def test_resume_takes_the_saved_flags_and_names_a_changed_one(tmp_path, capsys):
-    saved = train.parse_args(["--task", "cartpole_balance", "--obs", "proprio", "--K", "2"])
+    saved = flags.parse_args(["--task", "cartpole_balance", "--obs", "proprio", "--K", "2"])
     (tmp_path / "config.json").write_text(json.dumps({"flags": vars(saved)}))
-    args = train.parse_args(["--resume", str(tmp_path), "--keep-checkpoints", "5"])
+    args = flags.parse_args(["--resume", str(tmp_path), "--keep-checkpoints", "5"])
     assert (args.task, args.obs, args.K, args.frames) == ("cartpole_balance", "proprio", 2, 10**6)
     assert args.logdir == str(tmp_path) and args.keep_checkpoints == 5
-    assert train.parse_args(["--resume", str(tmp_path), "--K", "2"]).K == 2  # same value: fine
+    assert flags.parse_args(["--resume", str(tmp_path), "--K", "2"]).K == 2  # same value: fine
     with pytest.raises(ValueError, match=r"flags differ .*K: 2 -> 4; task: 'cartpole_balance'"):
-        train.parse_args(["--resume", str(tmp_path), "--K", "4", "--task", "walker_walk"])
+        flags.parse_args(["--resume", str(tmp_path), "--K", "4", "--task", "walker_walk"])
     assert train.main(["--resume", str(tmp_path), "--method", "oracle"]) == 2
     assert "method: 'expected' -> 'oracle'" in capsys.readouterr().err
 
@@ -162,7 +168,7 @@ def _chunk_metrics(seeds, loss, updates=3.0):
 
 def test_interval_weights_means_by_updates_and_sums_episodes():
     rng = np.random.default_rng(0)
-    interval, parts = train.Interval(), []
+    interval, parts = rows.Interval(), []
     for _ in range(4):
         m = dict(
             loss=rng.normal(size=2), updates_done=rng.integers(0, 5, 2).astype(float),
@@ -180,28 +186,28 @@ def test_interval_weights_means_by_updates_and_sums_episodes():
 @pytest.mark.parametrize("seeds", [1, 3])
 def test_report_rows_follow_the_schema(seeds):
     rng = np.random.default_rng(seeds)
-    interval = train.Interval()
+    interval = rows.Interval()
     m = {k: rng.random(seeds) for k in ("loss", "dyn_loss", "rec_loss", "kl", "grad_norm")}
     counts = dict(updates_done=np.full(seeds, 4.0), episodes=np.full(seeds, 2.0))
     sums = dict(return_sum=rng.random(seeds), length_sum=np.full(seeds, 9.0))
     interval.add({**m, **counts, **sums}, 80, 2.0)
     diag = {k: rng.random(seeds) for k in ("pred_kl_1", "pred_kl_d", "grad_var")}
     evaluation = rng.random((seeds, 3)) if seeds > 1 else rng.random(3)
-    row = train.report_row(interval, 800, 40, 12.5, seeds, diag, evaluation)
+    row = rows.report_row(interval, 800, 40, 12.5, seeds, diag, evaluation)
     schema.validate(json.loads(json.dumps(row)), seeds)
     np.testing.assert_allclose(row["eval_return"], np.atleast_2d(evaluation).mean(-1))
     assert row["fps"] == pytest.approx(80 * seeds / 2.0) and row["ups"] == pytest.approx(2.0)
     np.testing.assert_allclose(row["loss"], m["loss"])
-    tb = train.tensorboard_scalars(row)
+    tb = rows.tensorboard_scalars(row)
     assert tb["dynamics/pred_kl_d"] == pytest.approx(np.mean(diag["pred_kl_d"]))
     assert tb["return/eval_return"] == pytest.approx(np.mean(row["eval_return"]))
     assert tb["train/loss"] == pytest.approx(np.mean(m["loss"])) and "speed/fps" in tb
-    line = train.summary_line(row, 8)
+    line = rows.summary_line(row, 8)
     assert "frames       800" in line and "kl8" in line and "eval" in line
 
 
 def test_schema_rejects_rows_that_break_it():
-    row = dict(schema=1, frames=10, updates=2, elapsed_s=1.0, fps=1.0, ups=1.0,
+    row = dict(schema=2, frames=10, updates=2, elapsed_s=1.0, fps=1.0, ups=1.0, compile_s=0.5,
                train_return=None, episodes=[0.0], updates_done=[2.0], loss=[1.0])  # fmt: skip
     schema.validate(row, 1)
     for bad, message in [
@@ -218,7 +224,7 @@ def test_schema_rejects_rows_that_break_it():
 
 
 class _FakeLoop:
-    """Stands in for ``Loop`` in ``train._run``: chunk metrics from a list, no JAX programs."""
+    """Stands in for ``Loop`` in ``job.run``: chunk metrics from a list, no JAX programs."""
 
     class _State:
         def __init__(self, n):
@@ -242,76 +248,79 @@ class _FakeLoop:
 
 def test_a_nan_loss_stops_the_run_naming_step_loss_and_checkpoint(tmp_path, capsys, monkeypatch):
     saved = []
-    monkeypatch.setattr(train, "_save", lambda run, done, *a: saved.append(done))
+    monkeypatch.setattr(rundir.RunDir, "save", lambda self, done, *a: saved.append(done))
     # the stand-in save "writes" chunk 2 (a fresh run checks the directory holds none first)
     monkeypatch.setattr(
-        train.Checkpoints, "latest_step", property(lambda self: 2 if saved else None)
+        rundir.Checkpoints, "latest_step", property(lambda self: 2 if saved else None)
     )
-    args = train.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
+    args = flags.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
     args.checkpoint_every = 1
-    plan = train.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
+    plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
     info = dict(plan=plan, eval_env=None)
     loop = _FakeLoop([1.0, 2.0, 3.0, float("nan"), 5.0, 6.0])
-    monkeypatch.setattr(train, "full_config", lambda *a: {"flags": {}})
-    assert train._run(loop, args, info, []) == 1
+    monkeypatch.setattr(job, "full_config", lambda *a: {"flags": {}})
+    assert job.run(loop, args, info, []) == 1
     err = capsys.readouterr().err
     assert "non-finite loss (seeds [0]) in the chunk ending at frame 224 (update 12)" in err
     assert f"last good checkpoint: {tmp_path / 'checkpoints' / '2'} (frame 112)" in err
     assert loop.calls == 4 and saved == [2]  # stopped at once; the NaN state was not saved
-    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    assert [r["frames"] for r in rows] == [112] and not (tmp_path / "done").exists()
+    logged = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["frames"] for r in logged] == [112] and not (tmp_path / "done").exists()
 
 
 class _InterruptedLoop(_FakeLoop):
-    """Ctrl-C arrives while the third chunk runs (after XLA took its input state)."""
+    """Ctrl-C arrives while the third chunk runs (after XLA took its input state); the chunk
+    takes long enough for the main thread's handler to run before it returns."""
 
     def chunk(self, state):
         if self.calls == 2:
             os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.5)
         return super().chunk(state)
 
 
 def test_ctrl_c_saves_the_last_finished_chunk_and_says_how_to_resume(tmp_path, capsys, monkeypatch):
     saved = []
-    monkeypatch.setattr(train, "_save", lambda run, done, *a: saved.append((done, a[-1])))
-    monkeypatch.setattr(train, "full_config", lambda *a: {"flags": {}})
-    args = train.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
-    plan = train.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
+    monkeypatch.setattr(rundir.RunDir, "save", lambda self, done, *a: saved.append((done, a[-1])))
+    monkeypatch.setattr(job, "full_config", lambda *a: {"flags": {}})
+    args = flags.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
+    plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
     loop = _InterruptedLoop([1.0] * 6)
-    assert train._run(loop, args, dict(plan=plan, eval_env=None), []) == 130
+    assert job.run(loop, args, dict(plan=plan, eval_env=None), []) == 130
     err = capsys.readouterr().err
+    assert "stopping after the current chunk (" in err and "press Ctrl-C again" in err
     assert f"interrupted: saved frame 168 to {tmp_path / 'checkpoints'}" in err
     assert f"continue with --resume {tmp_path}" in err
     assert loop.calls == 3 and [d for d, _ in saved] == [3] and not (tmp_path / "done").exists()
     # the half-finished report's totals go with the checkpoint, so the resumed row is whole
-    interval = train.Interval.from_json(saved[0][1].to_json())
+    interval = rows.Interval.from_json(saved[0][1].to_json())
     assert interval.frames == 56 and interval.updates.tolist() == [3.0]
     np.testing.assert_allclose(interval.means()["loss"], [1.0])
 
 
 def test_a_fresh_run_refuses_a_directory_that_holds_a_run(tmp_path):
-    args = train.parse_args(["--preset", "debug", "--logdir", str(tmp_path)])
-    plan = train.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
+    args = flags.parse_args(["--preset", "debug", "--logdir", str(tmp_path)])
+    plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
     (tmp_path / "metrics.jsonl").write_text('{"frames": 1}\n')
     (tmp_path / "done").write_text("")
-    run = train._Run(args, plan)  # no checkpoint: the old logs are cleared
+    run = rundir.RunDir(args, plan.frames_per_chunk)  # no checkpoint: the old logs are cleared
     assert not (tmp_path / "metrics.jsonl").exists() and not (tmp_path / "done").exists()
     run.checkpoints.save(4, {"x": np.ones(3)}, {})
     run.close()
-    with pytest.raises(train.CheckpointError, match=r"already holds a run .* frame 224.*--resume"):
-        train._Run(args, plan)
+    with pytest.raises(CheckpointError, match=r"already holds a run .* frame 224.*--resume"):
+        rundir.RunDir(args, plan.frames_per_chunk)
 
 
 def test_rewind_keeps_rows_up_to_the_checkpoint_and_drops_a_torn_line(tmp_path):
-    args = train.parse_args(["--preset", "debug", "--logdir", str(tmp_path)])
-    plan = train.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
-    run = train._Run(args, plan)
-    rows = [dict(frames=f, fps=1.0, ups=1.0, loss=[float(f)]) for f in (112, 224, 336)]
-    text = "".join(json.dumps(r) + "\n" for r in rows) + '{"frames": 44'
+    args = flags.parse_args(["--preset", "debug", "--logdir", str(tmp_path)])
+    plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
+    run = rundir.RunDir(args, plan.frames_per_chunk)
+    written = [dict(frames=f, fps=1.0, ups=1.0, loss=[float(f)]) for f in (112, 224, 336)]
+    text = "".join(json.dumps(r) + "\n" for r in written) + '{"frames": 44'
     (tmp_path / "metrics.jsonl").write_text(text)
     run.rewind(224)
     kept = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    assert kept == rows[:2] and len(list(tmp_path.glob("events.out.tfevents.*"))) == 1
+    assert kept == written[:2] and len(list(tmp_path.glob("events.out.tfevents.*"))) == 1
     run.close()
 
 
@@ -345,3 +354,168 @@ def test_module_entry_point_runs():
     )
     assert done.returncode == 0, done.stderr
     assert "plan:" in done.stdout
+
+
+# -- the front door: flags before JAX, the run directory by default, finished runs -----------
+
+
+def test_flag_choices_are_the_librarys_own():
+    from delayjax import envs
+    from delayjax.delays import distributions
+    from delayjax.dreamer import PRESETS
+    from delayjax.dreamer.beliefs import BELIEFS
+    from delayjax.dreamer.delayed import METHODS
+    from delayjax.expected import EXPECTED_MODELS
+
+    assert flags.TASKS == envs.TASKS and flags.OBS == envs.dmc.OBS
+    assert flags.PHYSICS == envs.physics.PHYSICS and tuple(sorted(PRESETS)) == flags.PRESETS
+    assert flags.BELIEFS == BELIEFS and flags.EXPECTED_MODELS == EXPECTED_MODELS
+    assert flags.DELAYED_METHODS == METHODS and flags.SPEC_FORMS == distributions.SPEC_FORMS
+    assert flags.MAX_ACTION_REPEAT == envs.dmc.MAX_ACTION_REPEAT
+
+
+_SPEC_PARTS = ["uniform", "constant", "geometric", "pmf", "poisson", "", "3", "-1", "0", "x"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.one_of(
+        st.builds(
+            lambda kind, args: ":".join([kind, *args]),
+            st.sampled_from(_SPEC_PARTS[:5]),
+            st.lists(
+                st.one_of(
+                    st.integers(-3, 12).map(str),
+                    st.floats(-0.5, 1.5).map(lambda x: f"{x:.3g}"),
+                    st.sampled_from(["nan", "inf", "", "a", "0.5,0.5", "0.2,0.3,0.5", "1,0"]),
+                ),
+                max_size=3,
+            ),
+        ),
+        st.text(max_size=12),
+    )
+)
+def test_delay_specs_are_checked_as_the_library_parses_them(spec):
+    """``flags.check_delay_spec`` (no JAX) accepts exactly what ``delays.parse`` accepts, with
+    the same message, and returns the pmf's largest delay."""
+    from delayjax import delays
+
+    try:
+        pmf = delays.parse(spec)
+    except ValueError as err:
+        with pytest.raises(ValueError) as mine:
+            flags.check_delay_spec(spec)
+        assert str(mine.value) == str(err)
+    else:
+        assert flags.check_delay_spec(spec) == pmf.shape[0] - 1
+
+
+def test_a_bad_flag_is_refused_before_jax_is_imported():
+    code = (
+        "import sys; from experiments import train; "
+        "codes = [train.main(a) for a in (['--frames', '0'], ['--action-delay', 'uniform:x'], "
+        "['--action-repeat', '0'], ['--no-logdir', '--logdir', 'x'], ['--from-step', '3'])]; "
+        "assert codes == [2] * 5, codes; "
+        "heavy = [m for m in ('jax', 'mujoco', 'flax', 'delayjax') if m in sys.modules]; "
+        "assert not heavy, heavy"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert done.returncode == 0, done.stderr
+    err = done.stderr.splitlines()
+    assert err[0] == "error: --frames must be >= 1, got 0"
+    assert err[1].startswith("error: bad delay spec 'uniform:x'")
+    assert err[2] == "error: --action-repeat: action_repeat must be in 1..1000, got 0"
+    assert err[3] == "error: --no-logdir saves nothing, so it cannot go with --logdir"
+    assert err[4].startswith("error: --from-step N needs --resume DIR")
+
+
+def test_a_run_directory_is_made_by_default(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    seen = []
+    monkeypatch.setattr(job, "main", lambda args, argv: seen.append(args.logdir) or 0)
+    argv = ["--task", "walker_walk", "--method", "dreamer"]
+    assert train.main(argv) == 0
+    assert train.main([*argv, "--no-logdir"]) == 0
+    assert train.main([*argv, "--dry-run"]) == 0
+    assert train.main([*argv, "--logdir", "mine"]) == 0
+    first, none, dry, mine = seen
+    assert none is None and dry is None and mine == "mine"
+    assert re.fullmatch(r"runs/walker_walk-dreamer-\d{8}-\d{6}", first), first
+    when = datetime.datetime(2026, 12, 18, 7, 5, 9)
+    args = flags.parse_args(argv)
+    name = flags.default_logdir(args, when)
+    assert name == "runs/walker_walk-dreamer-20261218-070509"
+    (tmp_path / name).mkdir(parents=True)
+    assert flags.default_logdir(args, when) == name + "-2"  # never an existing directory
+
+
+def test_resume_of_a_finished_run_says_so_and_touches_nothing(tmp_path, capsys, monkeypatch):
+    args = flags.parse_args(["--task", "cartpole_balance", "--obs", "proprio", "--frames", "900"])
+    (tmp_path / "config.json").write_text(json.dumps({"flags": vars(args)}))
+    (tmp_path / "metrics.jsonl").write_text('{"frames": 900}\n')
+    (tmp_path / "done").write_text("")
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in tmp_path.iterdir()}
+    monkeypatch.setattr(job, "main", lambda *a: pytest.fail("a finished run was resumed"))
+    assert train.main(["--resume", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"{tmp_path} is a finished run (900 frames" in out and "nothing to do" in out
+    after = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in tmp_path.iterdir()}
+    assert after == before
+
+
+def test_compilation_cache_directory_follows_flag_environment_and_home(tmp_path):
+    from experiments import runtime
+
+    env = {"XDG_CACHE_HOME": str(tmp_path / "xdg")}
+    assert runtime.cache_dir(None, env) == tmp_path / "xdg" / "delayjax" / "xla"
+    env["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path / "jax")
+    assert runtime.cache_dir(None, env) == tmp_path / "jax"
+    assert runtime.cache_dir(str(tmp_path / "flag"), env) == tmp_path / "flag"
+    assert runtime.cache_dir("off", env) is None
+    home = runtime.cache_dir(None, {})
+    assert home.parts[-3:] == (".cache", "delayjax", "xla")
+
+
+def test_compile_clock_counts_compilation_not_execution():
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.runtime import CompileClock
+
+    clock = CompileClock().install()
+    try:
+        f = jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T + x.sum())
+        x = jnp.asarray(np.random.default_rng(0).normal(size=(64, 64)), jnp.float32)
+        f(x).block_until_ready()
+        compiled = clock.total
+        for _ in range(20):
+            f(x).block_until_ready()
+        assert compiled > 0 and clock.total == compiled  # cached executable: nothing more
+        jax.jit(lambda x: x * 3.0)(x).block_until_ready()
+        assert clock.total > compiled
+    finally:
+        clock.remove()
+
+
+def test_the_interval_leaves_compilation_out_of_its_rates():
+    interval = rows.Interval()
+    m = dict(loss=np.ones(1), updates_done=np.full(1, 10.0), episodes=np.zeros(1))
+    interval.add(m, frames=100, seconds=60.0, compile_s=50.0)
+    interval.add(m, frames=100, seconds=10.0)
+    assert interval.seconds == pytest.approx(20.0) and interval.compile_s == pytest.approx(50.0)
+    row = rows.report_row(interval, 200, 20, 70.0, 1, {}, None)
+    assert row["fps"] == pytest.approx(10.0) and row["ups"] == pytest.approx(1.0)
+    assert row["compile_s"] == pytest.approx(50.0)
+    assert "(compile 50.0s)" in rows.summary_line(row, 8)
+    again = rows.Interval.from_json(json.loads(json.dumps(interval.to_json())))
+    assert again.compile_s == pytest.approx(50.0) and again.seconds == pytest.approx(20.0)
+
+
+def test_the_bar_says_compiling_until_a_rate_is_known():
+    now = [0.0]
+    bar = Progress(1000, stream=io.StringIO(), enabled=True, clock=lambda: now[0])
+    assert "ETA compiling" in bar.update(0, 0, {})
+    now[0] = 4.0
+    assert "ETA 0:36" in bar.update(100, 10, {})

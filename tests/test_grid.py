@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from experiments import grid, train
+from experiments import flags, grid
 
 _REAL_POPEN = subprocess.Popen
 
@@ -110,7 +110,7 @@ def test_every_cell_parses_with_the_intended_flags(preset, cell):
     g = grid.PRESETS[preset]
     m = CELL_NAME.fullmatch(cell.name)
     assert m is not None, cell.name
-    args = train.parse_args([*cell.flags, "--dry-run"])
+    args = flags.parse_args([*cell.flags, "--dry-run"])
     assert args.dry_run and args.task == m["task"]
     assert (args.seeds, args.frames) == (g.seeds, g.frames)
     if m["d"] is None:
@@ -129,7 +129,7 @@ def test_the_command_line_parses_with_its_logdir(tmp_path):
     cell = grid.cells(grid.PRESETS["delays"])[-1]
     cmd = grid.command(cell, tmp_path, ["--preset", "debug"])
     assert cmd[:3] == [sys.executable, "-m", "experiments.train"]
-    args = train.parse_args([*cmd[3:], "--dry-run"])
+    args = flags.parse_args([*cmd[3:], "--dry-run"])
     assert args.logdir == str(tmp_path / "finger_turn_easy-a4-expected-K4")
     assert (args.method, args.K, args.preset) == ("expected", 4, "debug")
 
@@ -169,7 +169,7 @@ def test_unknown_names_list_every_valid_choice():
     assert all(t in str(err.value) for t in (*PAPER_TASKS, "cartpole_swingup"))
     with pytest.raises(ValueError, match="unknown methods") as err:
         grid.Grid(**{**BASE, "methods": ("ppo",)})
-    assert all(m in str(err.value) for m in train.METHODS)
+    assert all(m in str(err.value) for m in flags.METHODS)
 
 
 # -- run_grid ------------------------------------------------------------------------------------
@@ -294,7 +294,7 @@ def test_the_lease_preset_is_reduced_from_proprio_at_train_ratio_64():
     lease, reduced = grid.cells(grid.PRESETS["lease"]), grid.cells(REDUCED)
     assert [c.name for c in lease] == NAMES
     for a, b in zip(lease, reduced, strict=True):
-        args = train.parse_args(list(a.flags))
+        args = flags.parse_args(list(a.flags))
         assert (args.obs, args.train_ratio) == ("proprio", 64)  # proprio means size1m
         assert set(a.flags) - set(b.flags) == {"--obs", "proprio", "--train-ratio", "64"}
 
@@ -436,7 +436,7 @@ def test_flags_override_the_preset(tmp_path, capsys):
     commands = [line.split() for line in out.splitlines() if line.startswith("   ")]
     assert len(commands) == 3
     for cmd, name in zip(commands, names, strict=True):
-        args = train.parse_args([*cmd[2:], "--dry-run"])
+        args = flags.parse_args([*cmd[2:], "--dry-run"])
         assert (args.task, args.seeds, args.frames) == ("finger_spin", 2, 500)
         assert args.action_delay == "uniform:3" and args.logdir == str(tmp_path / name)
     assert list(tmp_path.iterdir()) == []

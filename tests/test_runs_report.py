@@ -178,9 +178,9 @@ def test_labels_and_their_order():
 
 
 def test_tables_order_every_method_of_the_trainer():
-    from experiments import train
+    from experiments import flags
 
-    assert runs.METHOD_ORDER == train.METHODS
+    assert runs.METHOD_ORDER == flags.METHODS
 
 
 # -- report ----------------------------------------------------------------------------------

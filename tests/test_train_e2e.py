@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from delayjax.checkpoint import Checkpoints
-from experiments import schema, train
+from experiments import build, flags, schema, train
 
 #: Cheap but complete: a delayed method, 2 vmapped seeds, 2 reports, evaluation, diagnostics.
 FLAGS = [
@@ -83,10 +83,10 @@ def test_resume_after_a_kill_is_bit_identical_to_the_straight_run(straight, tmp_
     shutil.rmtree(logdir / "checkpoints" / "20")  # what a kill -9 before the end leaves
     (logdir / "done").unlink()
     assert train.main(["--resume", str(logdir), *NO_EVAL]) == 0
-    assert "resumed from frame 160." in capsys.readouterr().out
+    assert "resumed from frame 160 (checkpoint 10)." in capsys.readouterr().out
 
-    args = train.parse_args(FLAGS)
-    loop, _ = train.build(args, train.delay_config(args))
+    args = flags.parse_args(FLAGS)
+    loop, _ = build.build(args, build.delay_config(args))
     like = jax.eval_shape(loop.init, jax.random.key(0))
     a = Checkpoints(straight[0] / "checkpoints", create=False).restore(like)
     b = Checkpoints(logdir / "checkpoints", create=False).restore(like)

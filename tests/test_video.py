@@ -15,7 +15,7 @@ from delayjax.dreamer import Dreamer, Loop, LoopConfig, preset
 from delayjax.dreamer.delayed import DelayedDreamer
 from delayjax.dreamer.delayed_loop import DelayedLoop, delayed_envs
 from delayjax.envs import LinearEnv, VectorEnv
-from experiments import plot, train, video
+from experiments import flags, plot, video
 
 ENV = LinearEnv(action_size=2, episode_length=10)
 OBS = (2 * ENV.action_size + 1,)  # [x, u, t]
@@ -91,8 +91,8 @@ def test_frames_draw_both_panels_and_both_action_bars(tmp_path):
 
 
 def test_video_of_a_proprio_run_or_a_bad_flag_is_a_clear_error(tmp_path, capsys):
-    flags = vars(train.parse_args(["--task", "cartpole_balance", "--obs", "proprio"]))
-    (tmp_path / "config.json").write_text(json.dumps({"flags": flags}))
+    saved = vars(flags.parse_args(["--task", "cartpole_balance", "--obs", "proprio"]))
+    (tmp_path / "config.json").write_text(json.dumps({"flags": saved}))
     row = dict(schema=1, frames=8, updates=0, elapsed_s=1.0, fps=1.0, ups=0.0,
                train_return=None, episodes=[0.0], updates_done=[0.0], dyn_loss=[1.0])  # fmt: skip
     (tmp_path / "metrics.jsonl").write_text(json.dumps(row) + "\n")

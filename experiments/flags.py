@@ -1,0 +1,424 @@
+"""The flags of ``experiments.train``: parser, checks and resume, without importing JAX.
+
+Everything a bad command line can be refused for (an unknown choice, a number out of range, a
+malformed delay law, a run directory that cannot be resumed) is checked here, in well under a
+second, before JAX, MuJoCo and flax are imported (about 3 s on two CPU cores; the library's own
+checks, such as whether a train ratio can be realised by whole blocks, still run after that).
+The choices are the library's own lists, copied as literals so that this module imports nothing
+heavy; ``tests/test_cli.py`` keeps each equal to its source.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import os
+import pathlib
+
+#: ``delayjax.envs.TASKS``.
+TASKS = (
+    "finger_spin",
+    "finger_turn_easy",
+    "finger_turn_hard",
+    "walker_stand",
+    "walker_walk",
+    "walker_run",
+    "cartpole_balance",
+    "cartpole_swingup",
+)
+#: ``delayjax.envs.dmc.OBS``, ``delayjax.envs.physics.PHYSICS``, ``delayjax.dreamer.PRESETS``.
+OBS = ("pixels", "proprio")
+PHYSICS = ("dm_control", "fast")
+PRESETS = ("debug", "size12m", "size1m")
+#: ``delayjax.dreamer.beliefs.BELIEFS``, ``delayjax.expected.EXPECTED_MODELS``.
+BELIEFS = ("issued", "mode", "expected", "executed")
+EXPECTED_MODELS = ("paper", "exact", "collapsed")
+#: ``delayjax.dreamer.delayed.METHODS``: the model-based methods on the delayed task.
+DELAYED_METHODS = ("dreamer", "extended", "latent", "expected")
+#: The paper's model-free baselines (``delayjax.baselines``).
+MODEL_FREE = ("memoryless", "dcac", "dtrpo")
+METHODS = ("oracle", *MODEL_FREE, *DELAYED_METHODS)  # the order of Table 1's rows
+#: ``delayjax.delays.distributions.SPEC_FORMS``.
+SPEC_FORMS = "uniform:DMAX, constant:D, geometric:DMAX:P, or pmf:P0,P1,...,PDMAX"
+#: ``delayjax.envs.dmc.MAX_ACTION_REPEAT``.
+MAX_ACTION_REPEAT = 1000
+
+#: Flags that do not change the training computation, so they may differ on --resume
+#: (evaluation draws its own keys).
+RUN_ONLY_FLAGS = (
+    "eval_every",
+    "eval_episodes",
+    "logdir",
+    "no_logdir",
+    "resume",
+    "from_step",
+    "dry_run",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "checkpoint_replay",
+    "progress",
+    "compilation_cache",
+    "verbose",
+)
+
+#: Defaults of --frames, --num-envs, --train-ratio: the recipe's, and a few CPU minutes for debug.
+RUN_DEFAULTS = {"recipe": (1_000_000, 16, 512.0), "debug": (2000, 4, 32.0)}
+
+#: Where run directories go by default (``runs/<task>-<method>-<date>-<time>``).
+RUNS_ROOT = "runs"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.train",
+        description="Train a world-model agent on a DeepMind Control task with random delays.",
+    )
+    parser.add_argument("--task", default="finger_spin", choices=TASKS, help="DMC task to solve.")
+    parser.add_argument(
+        "--obs-delay",
+        default="uniform:8",
+        help=f"observation delay law, in agent steps ({SPEC_FORMS}).",
+    )
+    parser.add_argument(
+        "--action-delay",
+        default="uniform:4",
+        help="action (execution) delay law, same forms as --obs-delay.",
+    )
+    parser.add_argument(
+        "--delay-mode",
+        default="per_message",
+        choices=("per_message", "per_episode"),
+        help="draw a delay for every message (default) or once per episode.",
+    )
+    parser.add_argument("--obs", default="pixels", choices=OBS, help="64x64 RGB pixels or proprio.")
+    parser.add_argument(
+        "--physics",
+        default=None,
+        choices=PHYSICS,
+        help="MJX solver settings (default: per domain, see docs/decisions).",
+    )
+    parser.add_argument(
+        "--action-repeat", type=int, default=2, help="control steps per agent step."
+    )
+    parser.add_argument(
+        "--method",
+        default="expected",
+        choices=METHODS,
+        help="expected (default): the paper's expected latents; oracle: DreamerV3 without "
+        "delays; dreamer: DreamerV3 on the delayed task; extended: plus the last dmax_o + dmax_a "
+        "actions; latent: imagines the current state along the most likely execution path; "
+        "model-free baselines: memoryless (SAC on the latest observation), dcac (delay-"
+        "correcting actor-critic), dtrpo (TRPO on a learned belief, on-policy).",
+    )
+    parser.add_argument(
+        "-K", "--K", type=int, default=4, help="merge period of the expected latent (expected)."
+    )
+    parser.add_argument(
+        "--execution-model",
+        default="exact",
+        choices=EXPECTED_MODELS,
+        help="execution model of expected: exact (default: the age chain, the true law under "
+        "per-message delays), paper (Eq. 4, 7-8 as published) or collapsed (one branch per age).",
+    )
+    parser.add_argument(
+        "--train-actions",
+        default=None,
+        choices=BELIEFS,
+        help="execution belief of the world model in training (default: the method's; "
+        "executed: the reported ages, the ablation with expectation only at inference).",
+    )
+    parser.add_argument(
+        "--true-pmf",
+        action="store_true",
+        help="give the agent the true action-delay pmf instead of its online estimate (Eq. 9).",
+    )
+    parser.add_argument(
+        "--eval-every",
+        type=int,
+        default=10,
+        help="reports between evaluations (0: never, and no random-policy baseline; also after "
+        "the last report).",
+    )
+    parser.add_argument(
+        "--eval-episodes", type=int, default=4, help="evaluation episodes per seed."
+    )
+    parser.add_argument(
+        "--preset",
+        default=None,
+        choices=PRESETS,
+        help="model size: size12m (default for pixels), size1m (default for proprio), debug "
+        "(tiny, for a CPU).",
+    )
+    parser.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="environment frames to train for (policy steps x action repeat); default 1M, "
+        "2000 with --preset debug.",
+    )
+    parser.add_argument(
+        "--num-envs",
+        type=int,
+        default=None,
+        help="environments stepped together; default 16, 4 with --preset debug.",
+    )
+    parser.add_argument(
+        "--train-ratio",
+        type=float,
+        default=None,
+        help="replayed steps per policy step; default 512 (DreamerV3's for DMC), 32 with "
+        "--preset debug.",
+    )
+    parser.add_argument(
+        "--seeds", type=int, default=1, help="independent agents trained in one program (vmap)."
+    )
+    parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the whole run.")
+    parser.add_argument(
+        "--precision",
+        default=None,
+        choices=("float32", "bfloat16"),
+        help="compute dtype (parameters stay float32; default: the preset's).",
+    )
+    parser.add_argument(
+        "--report-every",
+        type=int,
+        default=None,
+        help="frames per summary line, metrics row and diagnostics (default frames/100, >= 500; "
+        "the progress bar moves about ten times per report).",
+    )
+    parser.add_argument(
+        "--logdir",
+        default=None,
+        help="run directory: config.json, metrics.jsonl, TensorBoard events and checkpoints/ "
+        f"(default: a new {RUNS_ROOT}/<task>-<method>-<date>-<time>).",
+    )
+    parser.add_argument(
+        "--no-logdir",
+        action="store_true",
+        help="save nothing: no run directory, no checkpoints (nothing to plot or resume).",
+    )
+    parser.add_argument(
+        "--resume",
+        metavar="DIR",
+        default=None,
+        help="continue the run in DIR from its latest readable checkpoint, with its saved flags "
+        "(flags given here must match them, except the run-only ones: evaluation, checkpoint, "
+        "progress and cache settings).",
+    )
+    parser.add_argument(
+        "--from-step",
+        type=int,
+        metavar="N",
+        default=None,
+        help="with --resume: continue from checkpoint N (a chunk number, the checkpoint's "
+        "folder name) instead of the latest readable one.",
+    )
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=10,
+        help="reports between checkpoints (also saved at the end and on Ctrl-C / SIGTERM).",
+    )
+    parser.add_argument(
+        "--keep-checkpoints", type=int, default=3, help="checkpoints kept (the latest ones)."
+    )
+    parser.add_argument(
+        "--checkpoint-replay",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="store the replay buffer in checkpoints (large; without it a resumed run refills "
+        "an empty replay and is no longer bit-identical to a straight one).",
+    )
+    parser.add_argument(
+        "--progress",
+        default="auto",
+        choices=("auto", "on", "off"),
+        help="progress bar on stderr (auto: when stderr is a terminal).",
+    )
+    parser.add_argument(
+        "--compilation-cache",
+        metavar="DIR|off",
+        default=None,
+        help="JAX's persistent compilation cache, so a rerun or resume loads its programs "
+        "instead of compiling them (default: $JAX_COMPILATION_CACHE_DIR, else "
+        "$XDG_CACHE_HOME/delayjax/xla or ~/.cache/delayjax/xla; off: no cache).",
+    )
+    parser.add_argument(
+        "--verbose",
+        action="store_true",
+        help="keep XLA's, JAX's and orbax's own log messages (hidden by default).",
+    )
+    parser.add_argument(
+        "--dry-run", action="store_true", help="build and describe everything, then exit."
+    )
+    return parser
+
+
+def check_delay_spec(spec: str) -> int:
+    """The largest delay of a ``--obs-delay`` / ``--action-delay`` spec (``SPEC_FORMS``), checked
+    as ``delayjax.delays.parse`` checks it (the same errors; a test keeps the two equal).
+    Raises ``ValueError`` naming the valid forms."""
+    kind, _, rest = str(spec).strip().partition(":")
+    args = rest.split(":") if rest else []
+    try:
+        if kind in ("uniform", "constant") and len(args) == 1:
+            name = "dmax" if kind == "uniform" else "delay"
+            return _steps(args[0], name)
+        if kind == "geometric" and len(args) == 2:
+            dmax, p = _steps(args[0], "dmax"), float(args[1])
+            if not 0.0 < p <= 1.0:
+                raise ValueError(
+                    f"geometric delay needs an arrival probability p in (0, 1], got {p!r}"
+                )
+            return dmax
+        if kind == "pmf" and len(args) == 1:
+            return _check_pmf([float(x) for x in args[0].split(",")])
+    except ValueError as err:
+        raise ValueError(f"bad delay spec {spec!r}: {err}") from None
+    raise ValueError(f"bad delay spec {spec!r}; valid forms: {SPEC_FORMS}")
+
+
+def _steps(text: str, name: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise ValueError(f"{name} must be a non-negative integer number of steps, got {value}")
+    return value
+
+
+def _check_pmf(p: list[float]) -> int:
+    bad = [d for d, x in enumerate(p) if not math.isfinite(x)]
+    if bad:
+        raise ValueError(f"delay pmf has non-finite entries at delays {bad}")
+    bad = [d for d, x in enumerate(p) if x < 0]
+    if bad:
+        raise ValueError(f"delay pmf has negative entries at delays {bad}")
+    total = math.fsum(p)
+    if abs(total - 1.0) > 1e-6:
+        raise ValueError(f"delay pmf sums to {total!r}, not 1 (tolerance 1e-06)")
+    return len(p) - 1
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Fills the preset-dependent defaults into ``args`` and checks every flag that needs no
+    library code. Raises ``ValueError`` naming the flag."""
+    frames, num_envs, ratio = RUN_DEFAULTS["debug" if args.preset == "debug" else "recipe"]
+    if args.method in MODEL_FREE:
+        if args.precision == "bfloat16":
+            raise ValueError("the model-free baselines compute in float32; drop --precision")
+        if args.method == "dtrpo" and args.train_ratio is not None:
+            raise ValueError("dtrpo is on-policy (one update per rollout); drop --train-ratio")
+        ratio = 1.0  # dtrpo: unused
+        if args.method != "dtrpo":  # SAC: an update per policy step
+            ratio = float(sac_batch_size(args))
+    args.frames = frames if args.frames is None else args.frames
+    args.num_envs = num_envs if args.num_envs is None else args.num_envs
+    args.train_ratio = ratio if args.train_ratio is None else args.train_ratio
+    for name in ("frames", "num_envs", "seeds", "eval_episodes", "K", "keep_checkpoints"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.report_every is not None and args.report_every < 1:
+        raise ValueError(f"--report-every must be >= 1, got {args.report_every}")
+    if args.eval_every < 0:
+        raise ValueError(f"--eval-every must be >= 0, got {args.eval_every}")
+    if args.checkpoint_every < 1:
+        raise ValueError(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
+    if not 1 <= args.action_repeat <= MAX_ACTION_REPEAT:
+        raise ValueError(
+            f"--action-repeat: action_repeat must be in 1..{MAX_ACTION_REPEAT}, "
+            f"got {args.action_repeat}"
+        )
+    if not args.train_ratio > 0:
+        raise ValueError(f"--train-ratio must be > 0, got {args.train_ratio}")
+    for flag in ("obs_delay", "action_delay"):
+        check_delay_spec(getattr(args, flag))
+    if args.no_logdir and (args.logdir is not None or args.resume is not None):
+        given = "--logdir" if args.logdir is not None else "--resume"
+        raise ValueError(f"--no-logdir saves nothing, so it cannot go with {given}")
+    if args.from_step is not None and args.resume is None:
+        raise ValueError("--from-step N needs --resume DIR (the run whose checkpoint N to use)")
+
+
+def sac_batch_size(args: argparse.Namespace) -> int:
+    """The SAC agents' batch (and default train ratio: an update per policy step)."""
+    if args.preset == "debug":
+        return 16
+    return 128 if args.method == "dcac" else 256  # rlrd's DCAC batch; SAC's
+
+
+def given_flags(argv: list[str] | None) -> set[str]:
+    """Destinations of the flags that ``argv`` sets explicitly."""
+    unset = object()  # not a string: argparse leaves it alone
+    parser = build_parser()
+    parser.set_defaults(**dict.fromkeys(vars(parser.parse_args([])), unset))
+    return {k for k, v in vars(parser.parse_args(argv)).items() if v is not unset}
+
+
+def run_config(args: argparse.Namespace) -> dict:
+    """The flags that define the computation (saved with checkpoints, compared on resume)."""
+    return {k: v for k, v in sorted(vars(args).items()) if k not in RUN_ONLY_FLAGS}
+
+
+class ResumeError(ValueError):
+    """``--resume DIR`` names no run directory, or one whose config cannot be read."""
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The checked flags. With ``--resume DIR``: the run's saved flags (``DIR/config.json``),
+    run-only flags as given; a computational flag given with another value is an error naming
+    it. Raises ``ValueError``; argparse exits on unknown flags or choices."""
+    args = build_parser().parse_args(argv)
+    if args.resume is None:
+        check_args(args)
+        return args
+    run = pathlib.Path(args.resume)
+    if args.logdir is not None and pathlib.Path(args.logdir).resolve() != run.resolve():
+        raise ValueError(
+            f"--logdir {args.logdir} and --resume {args.resume} name different runs; "
+            "give only --resume DIR"
+        )
+    path = run / "config.json"
+    if not path.is_file():
+        raise ResumeError(f"cannot resume: {path} does not exist (is {run} a run directory?)")
+    try:
+        flags = json.loads(path.read_text())["flags"]
+        saved_args = argparse.Namespace(**{**vars(build_parser().parse_args([])), **flags})
+        saved = run_config(saved_args)
+    except (ValueError, KeyError, TypeError) as err:
+        raise ResumeError(f"cannot resume: {path} is not a run config ({err})") from err
+    given = given_flags(argv)
+    merged = {**vars(args), **saved}
+    merged.update({k: getattr(args, k) for k in given if k not in RUN_ONLY_FLAGS})
+    resumed = argparse.Namespace(**merged)
+    resumed.logdir = args.resume
+    check_args(resumed)
+    now, absent = run_config(resumed), "<absent>"
+    diff = [
+        f"{k}: {saved.get(k, absent)!r} -> {now.get(k, absent)!r}"
+        for k in sorted(set(saved) | set(now))
+        if saved.get(k, absent) != now.get(k, absent)
+    ]
+    if diff:
+        raise ValueError(
+            f"--resume {args.resume}: flags differ from the run's (saved -> given): "
+            + "; ".join(diff)
+        )
+    return resumed
+
+
+def default_logdir(args: argparse.Namespace, now: datetime.datetime | None = None) -> str:
+    """``runs/<task>-<method>-<YYYYmmdd>-<HHMMSS>`` (local time), with ``-2``, ``-3``... if
+    that directory exists already."""
+    now = now or datetime.datetime.now()
+    base = pathlib.Path(RUNS_ROOT) / f"{args.task}-{args.method}-{now:%Y%m%d-%H%M%S}"
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    return str(path)
+
+
+def finished(run_dir: str | os.PathLike) -> bool:
+    """Whether the run in ``run_dir`` trained to its last frame (its ``done`` marker)."""
+    return (pathlib.Path(run_dir) / "done").exists()

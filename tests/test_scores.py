@@ -1,0 +1,63 @@
+"""``experiments.scores``: the random policy's return against a float64 simulation of the
+same episodes, and the closing score line."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from delayjax.envs import LinearEnv, VectorEnv
+from experiments import scores
+
+
+def _reference(env: LinearEnv, x0: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Returns of the first episode per environment, in float64: ``x' = decay x + u``,
+    ``r = x'[0] - 0.1 mean(x'^2)``, the episode ends after ``episode_length`` steps (or at the
+    terminal bound), and the steps after it do not count. ``actions``: ``[T, N, A]``."""
+    x, ret = x0.astype(np.float64), np.zeros(x0.shape[0])
+    alive = np.ones(x0.shape[0], bool)
+    for t, u in enumerate(actions):
+        x = env.decay * x + u
+        ret += np.where(alive, x[:, 0] - 0.1 * np.mean(x**2, axis=1), 0.0)
+        ended = np.full(x.shape[0], t + 1 >= env.episode_length)
+        if env.terminal_bound is not None:
+            ended = ended | (np.abs(x[:, 0]) > env.terminal_bound)
+        alive &= ~ended
+    return ret
+
+
+@pytest.mark.parametrize(
+    ("episode", "bound", "steps"), [(7, None, 20), (30, None, 12), (40, 1.5, 40)]
+)
+def test_random_returns_sum_one_episode_of_uniform_actions(episode, bound, steps):
+    rng = np.random.default_rng(episode)
+    key = jax.random.key(int(rng.integers(1 << 30)))
+    inner = LinearEnv(action_size=3, episode_length=episode, terminal_bound=bound)
+    env = VectorEnv(inner, num_envs=5)
+    got = np.asarray(jax.jit(lambda k: scores.random_returns(env, k, steps))(key), np.float64)
+    # the same draws, by the function's key schedule: env reset, then one key per step
+    k_env, k_run = jax.random.split(key)
+    x0 = np.asarray(env.reset(k_env).inner.x, np.float64)
+    actions = np.stack(
+        [
+            np.asarray(jax.random.uniform(k, (5, 3), minval=-1.0, maxval=1.0))
+            for k in jax.random.split(k_run, steps)
+        ]
+    )
+    assert np.all(np.abs(actions) <= 1.0) and actions.std() > 0.4  # uniform on [-1, 1]
+    # the first step only shows the reset observation; an action acts from then on
+    want = _reference(inner, x0, actions[:-1])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    assert np.all(got != 0.0)
+
+
+def test_score_line_places_the_agent_between_random_and_perfect():
+    random = np.array([350.0, 360.0, 340.0, 370.0])
+    line = scores.score_line("cartpole_balance", np.array([[800.0, 820.0], [700.0, 720.0]]),
+                             random, 20_000)  # fmt: skip
+    assert line.startswith("score after 20,000 frames: evaluation return 760.0 ± 70.7 over 2 ")
+    assert "against 355.0 for a random policy on cartpole_balance (max 1000)" in line
+    assert "+63% of the way from random to perfect; learning." in line
+    same = scores.score_line("walker_walk", random[None] + 1.0, random, 100)
+    assert "not yet above random" in same and "over" not in same.split("against")[0]
