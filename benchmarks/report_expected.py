@@ -31,13 +31,18 @@ def main(paths: list[str]) -> None:
             f"| {model} | {dmax} | {K} | {info['nodes']} | {info['predicted']:.0f} | "
             f"{info['widest']} | {t * 1e3:.2f} | {per_node:.4f} |"
         )
-    print()
-    print("Ratio exact / paper (time per call) at equal K:")
-    print()
-    print("| dmax_a | K | exact / paper time | exact / paper nodes |")
-    print("|---|---|---|---|")
-    for (model, dmax, K), (info, t) in sorted(rows.items()):
-        if model == "exact" and ("paper", dmax, K) in rows:
+    pairs = sorted(
+        (dmax, K, info, t)
+        for (model, dmax, K), (info, t) in rows.items()
+        if model == "exact" and ("paper", dmax, K) in rows
+    )
+    if pairs:  # only where both models ran at the same dmax_a and K
+        print()
+        print("Ratio exact / paper (time per call) at equal K:")
+        print()
+        print("| dmax_a | K | exact / paper time | exact / paper nodes |")
+        print("|---|---|---|---|")
+        for dmax, K, info, t in pairs:
             pinfo, pt = rows[("paper", dmax, K)]
             print(f"| {dmax} | {K} | {t / pt:.2f} | {info['nodes'] / pinfo['nodes']:.2f} |")
     tree = [(info["nodes"], t) for (m, _, _), (info, t) in rows.items() if m != "collapsed"]

@@ -355,7 +355,7 @@ def expected_latent(
     *,
     horizon: int,
     K: int,
-    model: ExpectedModel = "paper",
+    model: ExpectedModel = "exact",
     merge: Merge | None = None,
     init_age: jax.Array | int | None = None,
     memory_limit: int = DEFAULT_MEMORY_LIMIT,
@@ -372,7 +372,9 @@ def expected_latent(
       pmf: ``[dmax_a + 1]`` action-delay pmf (e.g. ``delays.stats.pmf`` of the online estimate).
       horizon: ``T >= 1`` steps.
       K: merge period (``paper``/``exact``); ``K >= T`` expands the full tree.
-      model: ``"paper"``, ``"exact"`` or ``"collapsed"`` (see the module docstring).
+      model: ``"exact"`` (default: the true law of the executed age under per-message delays,
+        as ``DelayedDreamer`` and ``experiments.train`` use), ``"paper"`` (Eq. 7-8 as published)
+        or ``"collapsed"`` (see the module docstring).
       merge: ``merge(states, weights) -> state`` rebuilding a state from branches ``[n, ...]``
         and their probabilities ``[n]`` (summing to one); default ``weighted_mean``.
       init_age: executed age at the step before step 0, in ``0..dmax_a`` (int, or ``[B]`` when

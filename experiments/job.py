@@ -293,6 +293,8 @@ class _Job:
             status.chunk_start = t0
             new, m = self.loop.chunk(state)
             m = jax.device_get(m)
+            if stop.quit.is_set():  # the main thread has left without saving
+                return 130
             frames = (i + 1) * plan.frames_per_chunk
             updates = int(np.max(jax.device_get(new.train.updates)))
             bad = non_finite(m)

@@ -41,11 +41,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.logdir is None and not (args.no_logdir or args.dry_run):
         args.logdir = flags.default_logdir(args)
-    runtime.quiet_logs(args.verbose)
-    runtime.compilation_cache(runtime.cache_dir(args.compilation_cache))
-    from experiments import job  # JAX, MuJoCo and flax load here, after the checks
+    try:
+        runtime.quiet_logs(args.verbose)
+        runtime.compilation_cache(runtime.cache_dir(args.compilation_cache))
+        from experiments import job  # JAX, MuJoCo and flax load here, after the checks
 
-    return job.main(args, argv)
+        return job.main(args, argv)
+    except KeyboardInterrupt:  # before the job's own signal handlers were installed
+        print("\ninterrupted before training started: nothing saved.", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

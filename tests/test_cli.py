@@ -519,3 +519,72 @@ def test_the_bar_says_compiling_until_a_rate_is_known():
     assert "ETA compiling" in bar.update(0, 0, {})
     now[0] = 4.0
     assert "ETA 0:36" in bar.update(100, 10, {})
+
+
+class _StuckLoop(_FakeLoop):
+    """The third chunk gets ``signals`` Ctrl-Cs and runs on until ``release`` is set."""
+
+    def __init__(self, losses, signals=2):
+        super().__init__(losses)
+        self.signals = signals
+        self.release = __import__("threading").Event()
+
+    def chunk(self, state):
+        if self.calls == 2:
+            for _ in range(self.signals):
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.3)
+            self.release.wait(30)
+        return super().chunk(state)
+
+
+def test_a_second_ctrl_c_quits_at_once_without_saving(tmp_path, capsys, monkeypatch):
+    saved = []
+    monkeypatch.setattr(rundir.RunDir, "save", lambda self, done, *a: saved.append(done))
+    monkeypatch.setattr(job, "full_config", lambda *a: {"flags": {}})
+    args = flags.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
+    plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
+    loop = _StuckLoop([1.0] * 6)
+    t0 = time.perf_counter()
+    assert job.run(loop, args, dict(plan=plan, eval_env=None), []) == 130
+    assert time.perf_counter() - t0 < 10  # the stuck chunk was not waited for
+    loop.release.set()
+    err = capsys.readouterr().err
+    assert "stopping after the current chunk (" in err
+    assert "interrupted again: quitting without saving; no checkpoint saved yet" in err
+    time.sleep(0.5)  # the worker wakes, sees that the main thread left, and saves nothing
+    assert saved == [] and loop.calls == 3
+
+
+def test_ctrl_c_with_nothing_to_save_quits_at_once(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(job, "full_config", lambda *a: {"flags": {}})
+    plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
+    for argv, message in [
+        (["--no-logdir"], "quitting now (--no-logdir: nothing is saved)"),
+        (["--logdir", str(tmp_path)], "nothing has been trained since the start, so there is"),
+    ]:
+        args = flags.parse_args(["--preset", "debug", "--eval-every", "0", *argv])
+        loop = _StuckLoop([1.0] * 6, signals=1)
+        loop.calls = 2  # the first chunk is the stuck one: Ctrl-C while it compiles
+        assert job.run(loop, args, dict(plan=plan, eval_env=None), []) == 130
+        loop.release.set()
+        assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_xla_logs_are_quiet_unless_verbose(verbose):
+    """XLA's C++ log (here made to talk at verbosity 1) is silenced before JAX loads."""
+    code = (
+        f"from experiments import runtime; runtime.quiet_logs({verbose}); "
+        "import jax.numpy as jnp; print(float((jnp.ones(3) + 1).sum()))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "TF_CPP_MIN_LOG_LEVEL"}
+    env.update(TF_CPP_MAX_VLOG_LEVEL="1", TF_CPP_MIN_LOG_LEVEL="0" if verbose else "")
+    if not verbose:
+        env.pop("TF_CPP_MIN_LOG_LEVEL")
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert done.returncode == 0 and done.stdout.strip() == "6.0", done.stderr[-2000:]
+    lines = done.stderr.splitlines()
+    assert (len(lines) > 100) if verbose else (lines == []), lines[:5]

@@ -444,3 +444,25 @@ def test_gradient_with_respect_to_the_pmf_matches_finite_differences(model):
         eps = 1e-6
         fd = (loss(pmf + eps * direction) - loss(pmf - eps * direction)) / (2 * eps)
         np.testing.assert_allclose(jnp.dot(grad, direction), fd, rtol=1e-6, atol=1e-9)
+
+
+def test_the_default_execution_model_is_exact_as_in_the_agent_and_the_cli():
+    from experiments import flags
+
+    rng = np.random.default_rng(21)
+    w = jnp.asarray(rng.normal(size=(3, 3)) * 0.6, jnp.float32)
+    issued = jnp.asarray(rng.normal(size=(4 + 5, 3)), jnp.float32)
+    s0 = jnp.asarray(rng.normal(size=3), jnp.float32)
+    pmf = delays.uniform(4)
+    run = lambda **kw: dj.expected_latent(  # noqa: E731
+        lambda x, a: jnp.tanh(w @ x + a), s0, issued, pmf, horizon=5, K=2, init_age=1, **kw
+    )[0]
+    np.testing.assert_array_equal(run(), run(model="exact"))
+    assert np.abs(np.asarray(run()) - np.asarray(run(model="paper"))).max() > 1e-4
+    assert flags.build_parser().get_default("execution_model") == "exact"
+    import dataclasses
+
+    from delayjax.dreamer.delayed import DelayedDreamer
+
+    fields = {f.name: f.default for f in dataclasses.fields(DelayedDreamer)}
+    assert fields["model"] == "exact"

@@ -109,3 +109,122 @@ def _raw(state):
         return np.asarray(x)
 
     return jax.tree.map(one, state)
+
+
+# -- damaged checkpoints: the run falls back to the newest readable one ----------------------
+
+
+def _damaged_copy(straight, tmp_path, step=20):
+    logdir = tmp_path / "damaged"
+    shutil.copytree(straight[0], logdir)
+    (logdir / "done").unlink()
+    manifest = logdir / "checkpoints" / str(step) / "state" / "manifest.ocdbt"
+    manifest.write_bytes(manifest.read_bytes()[:20])  # a disk that filled up, say
+    return logdir
+
+
+def test_a_damaged_latest_checkpoint_falls_back_to_the_one_before(straight, tmp_path):
+    """In its own process, as a user meets it: one clear warning naming the damaged checkpoint,
+    which is moved aside (kept), and a resume from the one before it that ends in the same
+    state as the straight run; no traceback."""
+    logdir = _damaged_copy(straight, tmp_path)
+    done = subprocess.run(
+        [sys.executable, "-m", "experiments.train", "--resume", str(logdir), *NO_EVAL],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    ck = logdir / "checkpoints"
+    assert f"warning: checkpoint {ck / '20'} is damaged: its arrays cannot be read" in done.stderr
+    assert f"Moved it to {ck / 'damaged-20'}; resuming from checkpoint 10." in done.stderr
+    assert "Traceback" not in done.stderr, done.stderr[-3000:]
+    assert "resumed from frame 160 (checkpoint 10)." in done.stdout
+    assert (ck / "damaged-20" / "state").is_dir()  # nothing is lost
+    args = flags.parse_args(FLAGS)
+    loop, _ = build.build(args, build.delay_config(args))
+    like = jax.eval_shape(loop.init, jax.random.key(0))
+    a = Checkpoints(straight[0] / "checkpoints", create=False).restore(like)
+    b = Checkpoints(ck, create=False).restore(like)
+    for x, y in zip(jax.tree.leaves(_raw(a)), jax.tree.leaves(_raw(b)), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_a_named_damaged_checkpoint_is_one_error_offering_the_previous(straight, tmp_path, capsys):
+    logdir = _damaged_copy(straight, tmp_path)
+    assert train.main(["--resume", str(logdir), "--from-step", "20", *NO_EVAL]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: cannot resume: checkpoint {logdir / 'checkpoints' / '20'} ")
+    assert "is damaged: its arrays cannot be read (ValueError: DATA_LOSS" in err
+    assert err.endswith(f"Continue from another: --resume {logdir} --from-step 10")
+    assert "\n" not in err
+    manifest = logdir / "checkpoints" / "10" / "state" / "manifest.ocdbt"
+    manifest.unlink()
+    assert train.main(["--resume", str(logdir), *NO_EVAL]) == 2
+    err = capsys.readouterr().err
+    assert "cannot resume: every checkpoint of the run is damaged: checkpoint" in err
+    assert (logdir / "checkpoints" / "20").is_dir()  # nothing moved when nothing is readable
+
+
+# -- signals: a word at once, a prompt exit ---------------------------------------------------
+
+
+def _start(logdir, *extra):
+    return subprocess.Popen(
+        [sys.executable, "-m", "experiments.train", *FLAGS, *NO_EVAL, "--logdir", str(logdir),
+         *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+
+
+def _wait_for(proc, text, timeout=600):
+    """Reads ``proc``'s stdout up to the first line containing ``text``."""
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        line = proc.stdout.readline()
+        if text in line:
+            return line
+        if not line and proc.poll() is not None:
+            break
+    proc.kill()
+    raise AssertionError(f"{text!r} never came; stderr: {proc.stderr.read()[-2000:]}")
+
+
+def test_ctrl_c_while_compiling_quits_at_once_saying_nothing_is_saved(tmp_path):
+    import signal
+    import time
+
+    # A plan not compiled before (another replay size) and no cache: the first chunk compiles.
+    proc = _start(tmp_path / "run", "--frames", "4800", "--compilation-cache", "off")
+    _wait_for(proc, "compiling and running the first chunk")
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    assert time.monotonic() - t0 < 15
+    assert "nothing has been trained since the start, so there is nothing to save" in err
+    assert not list((tmp_path / "run" / "checkpoints").glob("[0-9]*"))
+
+
+def test_ctrl_c_after_a_report_saves_the_chunk_and_exits_promptly(tmp_path):
+    import signal
+    import time
+
+    logdir = tmp_path / "run"
+    proc = _start(logdir, "--frames", "4800", "--checkpoint-every", "1000")
+    _wait_for(proc, "frames       160")
+    proc.send_signal(signal.SIGINT)
+    t0 = time.monotonic()
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert time.monotonic() - t0 < 30
+    assert "interrupted: stopping after the current chunk (about " in err
+    assert "press Ctrl-C again to quit without saving" in err
+    assert f"continue with --resume {logdir}." in err
+    ck = Checkpoints(logdir / "checkpoints", create=False)
+    assert ck.latest_step >= 10 and ck.meta()["frames"] == 16 * ck.latest_step

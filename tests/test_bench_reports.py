@@ -1,0 +1,46 @@
+"""``benchmarks/report_expected.py``: the tables it prints from benchmark streams."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+BENCH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+@pytest.fixture
+def report(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))
+    return importlib.import_module("report_expected")
+
+
+def _stream(path, cases, rng):
+    lines = []
+    for model, dmax, K in cases:
+        nodes = int(rng.integers(10, 500))
+        info = dict(model=model, dmax=dmax, K=K, nodes=nodes, predicted=nodes * 1.1,
+                    widest=int(rng.integers(2, 50)), batch=16)  # fmt: skip
+        name = f"test_expected_latent_cost[{model}-{dmax}-{K}]"
+        lines.append(dict(name=name, fullname=name,
+                          extra_info=info, stats={"median": float(rng.uniform(1e-4, 1e-2))},
+                          device="cpu", datetime="2026-12-18"))  # fmt: skip
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    return str(path)
+
+
+def test_the_ratio_table_appears_only_where_both_models_ran(report, tmp_path, capsys):
+    rng = np.random.default_rng(8)
+    report.main([_stream(tmp_path / "a.jsonl", [("exact", 4, 2), ("exact", 4, 4)], rng)])
+    out = capsys.readouterr().out
+    assert out.count("| exact | 4 |") == 2 and "Ratio exact / paper" not in out
+    cases = [("exact", 4, 2), ("paper", 4, 2), ("exact", 2, 4), ("collapsed", 4, 4)]
+    report.main([_stream(tmp_path / "b.jsonl", cases, rng)])
+    out = capsys.readouterr().out
+    ratio = out[out.index("Ratio exact / paper") :]
+    assert ratio.count("\n| 4 | 2 |") == 1 and "\n| 2 | 4 |" not in ratio
+    sys.modules.pop("report_expected", None)
