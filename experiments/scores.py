@@ -48,7 +48,9 @@ def score_line(task: str, agent: np.ndarray, random: np.ndarray, frames: int) ->
     spread = agent.reshape(-1, agent.shape[-1]).mean(-1)  # one mean per seed
     over = f" ± {spread.std(ddof=1):.1f} over {spread.size} seeds" if spread.size > 1 else ""
     share = (a - r) / max(TASK_MAX - r, 1e-9)
-    verdict = "learning" if a > r + 2 * _sem(random) + 1.0 else "not yet above random"
+    # Above random by more than two standard errors of the difference of the two means.
+    margin = 2.0 * float(np.hypot(_sem(agent.reshape(-1)), _sem(random.reshape(-1))))
+    verdict = "learning" if a > r + margin + 1.0 else "not yet above random"
     return (
         f"score after {frames:,} frames: evaluation return {a:.1f}{over} against {r:.1f} for a "
         f"random policy on {task} (max {TASK_MAX:.0f}): {share:+.0%} of the way from random to "
@@ -57,5 +59,5 @@ def score_line(task: str, agent: np.ndarray, random: np.ndarray, frames: int) ->
 
 
 def _sem(x: np.ndarray) -> float:
-    """Standard error of the mean of the random policy's returns (0 for one episode)."""
+    """Standard error of the mean of episode returns ``[n]`` (0 for one episode)."""
     return float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else 0.0

@@ -101,8 +101,9 @@ def test_corrupt_checkpoint_is_an_error_not_a_fresh_start(loop, tmp_path):
     assert victims
     for p in victims:  # every data file of the state cut short
         p.write_bytes(p.read_bytes()[: p.stat().st_size // 3])
-    with pytest.raises(CheckpointError, match="cannot be restored"):
+    with pytest.raises(CheckpointError, match="is damaged: its arrays cannot be read") as err:
         Checkpoints(tmp_path, create=False).restore(jax.eval_shape(loop.init, jax.random.key(1)))
+    assert "cannot be restored into" not in str(err.value)  # damage, not a mismatch
 
 
 def test_a_state_without_its_replay_round_trips(loop, tmp_path):

@@ -19,3 +19,14 @@ def test_readme_documents_the_metrics_schema():
     from experiments import schema
 
     assert schema.markdown() in README.read_text(), "README's metrics table is out of date"
+
+
+def test_ci_runs_the_readme_quick_start_as_written():
+    text = README.read_text()
+    block = text[text.index("## Quick start") :].split("```bash\n", 1)[1].split("```", 1)[0]
+    install, tests = block.strip().splitlines()
+    main_job = install.split(" && ", 1)[1]
+    assert main_job.startswith("python -m experiments.train ")
+    ci = (README.parent / ".ci" / "run").read_text()
+    assert main_job + " | tee" in ci and tests == "pytest"
+    assert "--frames 16000" in main_job and "^score after 16,0" in ci

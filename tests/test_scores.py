@@ -61,3 +61,8 @@ def test_score_line_places_the_agent_between_random_and_perfect():
     assert "+63% of the way from random to perfect; learning." in line
     same = scores.score_line("walker_walk", random[None] + 1.0, random, 100)
     assert "not yet above random" in same and "over" not in same.split("against")[0]
+    # 30 above random, but the agent's episodes spread widely: not distinguishable yet
+    wide = scores.score_line("walker_walk", np.array([300.0, 470.0, 320.0, 450.0]), random, 9)
+    assert "+5% of the way" in wide and "not yet above random" in wide
+    tight = scores.score_line("walker_walk", np.array([384.0, 386.0, 385.0, 385.0]), random, 9)
+    assert "learning" in tight
