@@ -50,6 +50,7 @@ MAX_ACTION_REPEAT = 1000
 RUN_ONLY_FLAGS = (
     "eval_every",
     "eval_episodes",
+    "random_baseline",
     "logdir",
     "no_logdir",
     "resume",
@@ -143,6 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--eval-episodes", type=int, default=4, help="evaluation episodes per seed."
+    )
+    parser.add_argument(
+        "--random-baseline",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="measure a uniformly random policy's return at the start (--eval-episodes "
+        "episodes, one more compiled program) for the closing score line.",
     )
     parser.add_argument(
         "--preset",

@@ -283,7 +283,7 @@ class _Job:
 
     def train(self, state, first: int, interval: Interval, stop: Stop) -> int:
         args, plan, run_dir, status, bar = self.args, self.plan, self.run_dir, self.status, self.bar
-        if self.info["eval_env"] is not None:
+        if self.info["eval_env"] is not None and args.random_baseline:
             self.random = self._random_policy()
         bar.print(f"compiling and running the first chunk ({plan.frames_per_chunk:,} frames)...")
         bar.update(first * plan.frames_per_chunk, 0, {})
@@ -351,10 +351,15 @@ class _Job:
             run_dir.close()
             text += f"; saved in {run_dir.dir} (curves: python -m experiments.plot {run_dir.dir})"
         print(text + ".")
-        if self.last_eval is not None and self.random is not None:
-            print(scores.score_line(self.args.task, self.last_eval, self.random, plan.frames))
-        else:
+        if self.last_eval is None:
             print("score: not measured (--eval-every 0: no evaluation).")
+        elif self.random is None:
+            print(
+                f"score after {plan.frames:,} frames: evaluation return "
+                f"{self.last_eval.mean():.1f} (no random policy measured: --no-random-baseline)."
+            )
+        else:
+            print(scores.score_line(self.args.task, self.last_eval, self.random, plan.frames))
         return 0
 
     def _save(self, done: int, state, interval: Interval | None) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import pathlib
+import sys
 import threading
 
 #: JAX's monitoring events of one compilation: tracing, lowering, backend compile (or load).
@@ -25,12 +26,31 @@ COMPILE_EVENTS = (
 def quiet_logs(verbose: bool) -> None:
     """Unless ``verbose``: XLA's C++ log at FATAL only (its "slow compile" alarms and their
     advice to file a bug are part of normal CPU runs here), and JAX's, orbax's and absl's
-    Python loggers at ERROR. A level the user set (``TF_CPP_MIN_LOG_LEVEL``) is kept."""
+    Python loggers at ERROR, and asyncio's leftovers of a failed checkpoint read dropped. A
+    level the user set (``TF_CPP_MIN_LOG_LEVEL``) is kept."""
     if verbose:
         return
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     for name in ("jax", "absl", "orbax", "orbax.checkpoint"):
         logging.getLogger(name).setLevel(logging.ERROR)
+    # A checkpoint that fails to read leaves orbax's other pending reads behind: asyncio then
+    # logs "Task exception was never retrieved" with their tracebacks, and TensorStore's
+    # callbacks, finishing after orbax closed its event loop, raise "Event loop is closed" into
+    # sys.unraisablehook. The one-line DamagedCheckpointError already says what failed.
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+    sys.unraisablehook = _drop_closed_loop(sys.unraisablehook)
+
+
+def _drop_closed_loop(hook):
+    def unraisable(info) -> None:
+        if isinstance(info.exc_value, RuntimeError) and "Event loop is closed" in str(
+            info.exc_value
+        ):
+            return
+        hook(info)
+
+    unraisable.drops_closed_loop = True
+    return hook if getattr(hook, "drops_closed_loop", False) else unraisable
 
 
 def cache_dir(flag: str | None, environ: dict | None = None) -> pathlib.Path | None:

@@ -50,7 +50,7 @@ def _rows(logdir) -> list[dict]:
 @pytest.mark.parametrize(
     ("method", "flags", "seeds", "reports"),
     [
-        ("memoryless", PROPRIO, 2, 2),
+        ("memoryless", [*PROPRIO, "--no-random-baseline"], 2, 2),  # the score line: train_e2e
         ("dcac", [*PROPRIO, "--eval-every", "0"], 2, 2),  # evaluation: as memoryless's
         ("dtrpo", PIXELS, 1, 1),
     ],

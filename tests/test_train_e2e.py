@@ -50,6 +50,9 @@ def test_a_debug_run_writes_everything_it_promises(straight):
     logdir, out = straight
     assert "method dreamer (estimated online delay pmf), preset debug" in out
     assert f"run directory: {logdir}" in out and "done: 320 frames" in out
+    assert "random policy: evaluation return " in out and "over 1 episodes of cartpole" in out
+    assert out.splitlines()[-1].startswith("score after 320 frames: evaluation return ")
+    assert " for a random policy on cartpole_balance (max 1000): " in out.splitlines()[-1]
     rows = _rows(logdir)
     assert [r["frames"] for r in rows] == [160, 320]
     for row in rows:
@@ -211,12 +214,14 @@ def test_ctrl_c_while_compiling_quits_at_once_saying_nothing_is_saved(tmp_path):
     assert not list((tmp_path / "run" / "checkpoints").glob("[0-9]*"))
 
 
-def test_ctrl_c_after_a_report_saves_the_chunk_and_exits_promptly(tmp_path):
+def test_ctrl_c_after_a_report_saves_the_chunk_and_exits_promptly(straight, tmp_path):
+    """The straight run's programs (cached by its fixture), so the first report comes soon;
+    the signal lands in the ten chunks after it (seconds of work), long before the end."""
     import signal
     import time
 
     logdir = tmp_path / "run"
-    proc = _start(logdir, "--frames", "4800", "--checkpoint-every", "1000")
+    proc = _start(logdir, "--checkpoint-every", "1000")
     _wait_for(proc, "frames       160")
     proc.send_signal(signal.SIGINT)
     t0 = time.monotonic()
@@ -227,4 +232,6 @@ def test_ctrl_c_after_a_report_saves_the_chunk_and_exits_promptly(tmp_path):
     assert "press Ctrl-C again to quit without saving" in err
     assert f"continue with --resume {logdir}." in err
     ck = Checkpoints(logdir / "checkpoints", create=False)
-    assert ck.latest_step >= 10 and ck.meta()["frames"] == 16 * ck.latest_step
+    # the chunk after the report (or the report's own, if the signal came before its end)
+    assert 10 <= ck.latest_step < 20 and ck.meta()["frames"] == 16 * ck.latest_step
+    assert not (logdir / "done").exists()
