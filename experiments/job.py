@@ -133,8 +133,7 @@ class Status:
     since: str  # "the start" or "the checkpoint at frame N"
     fresh_chunks: int = 0  # chunks finished since then (0: nothing to save)
     chunk_start: float = math.nan  # perf_counter() when the current chunk began
-    chunk_seconds: float = math.nan  # how long the last whole chunk took
-    frame: int = 0  # frames trained so far
+    chunk_seconds: float = math.nan  # how long the last whole chunk took, less compilation
     last_good: Callable[[], str] = lambda: "nothing saved"
 
 
@@ -171,9 +170,9 @@ class Stop:
         else:
             self.requested = True
             left = s.chunk_seconds - (self._clock() - s.chunk_start)
-            when = f"about {format_duration(max(left, 1.0))}" if math.isfinite(left) else "?"
+            when = format_duration(max(left, 1.0)) if math.isfinite(left) else "?"
             self._say(
-                f"interrupted: stopping after the current chunk ({when} left) and saving it; "
+                f"interrupted: stopping after the current chunk (about {when} left) and saving it; "
                 "press Ctrl-C again to quit without saving."
             )
 
@@ -225,13 +224,13 @@ def run(loop, args: argparse.Namespace, info: dict, argv: list[str] | None) -> i
         note = "" if exact else " with an empty replay (saved without it; not bit-identical)"
         print(f"resumed from frame {run_dir.frame(first):,} (checkpoint {first}){note}.")
         status.since = f"the checkpoint at frame {run_dir.frame(first):,}"
-        status.frame = run_dir.frame(first)
     else:
         state = loop.init(jax.random.key(args.seed))
         if run_dir is not None:
             config = full_config(args, loop, argv)
             (run_dir.dir / "config.json").write_text(json.dumps(config, indent=1) + "\n")
-    job = _Job(loop, args, info, run_dir, status, start)
+    stop, clock = Stop(status), CompileClock().install()
+    job = _Job(loop, args, info, run_dir, status, start, clock)
     outcome: dict = {}
 
     def work() -> None:
@@ -240,9 +239,6 @@ def run(loop, args: argparse.Namespace, info: dict, argv: list[str] | None) -> i
         except BaseException as err:  # re-raised in the main thread
             outcome["error"] = err
 
-    stop = Stop(status)
-    clock = CompileClock().install()
-    job.compile = clock
     worker = threading.Thread(target=work, name="delayjax-train", daemon=True)
     try:
         with stop:
@@ -268,11 +264,12 @@ def _other_steps(err: CheckpointError, args: argparse.Namespace) -> str:
 class _Job:
     """The training thread's side of :func:`run`."""
 
-    def __init__(self, loop, args, info, run_dir, status: Status, start: float) -> None:
+    def __init__(
+        self, loop, args, info, run_dir, status: Status, start: float, clock: CompileClock
+    ) -> None:
         self.loop, self.args, self.info, self.run_dir = loop, args, info, run_dir
-        self.status, self.start = status, start
+        self.status, self.start, self.compile = status, start, clock
         self.plan: Plan = info["plan"]
-        self.compile = CompileClock()
         on = {"on": True, "off": False}.get(args.progress)
         # The bar's clock leaves compilation out, so its rates and ETA are the programs'.
         self.bar = Progress(
@@ -313,7 +310,6 @@ class _Job:
             interval.add(m, plan.frames_per_chunk, seconds, compiled)
             status.chunk_seconds = seconds - compiled
             status.fresh_chunks += 1
-            status.frame = frames
             if np.min(m["updates_done"]) > 0:
                 latest["loss"] = float(np.mean(m["loss"]))
                 name = next(k for k in SHOWN_LOSSES if f"{k}_loss" in m)

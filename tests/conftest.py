@@ -12,9 +12,10 @@
   level: the suite is mostly compilation of programs it then runs a few times (a debug
   ``experiments.train`` run: 93 s -> 68 s, the same losses), and what it checks is the math,
   not the code LLVM makes of it. The benchmarks compile at XLA's default.
-* The slowest modules are collected first: xdist's ``loadscope`` hands modules out in collection
-  order, so a long module drawn last keeps one worker busy while the other idles (the workers
-  ended about 80 s apart in alphabetical order).
+* The slowest modules are collected first, and ``--no-loadscope-reorder`` (pyproject.toml) keeps
+  that order: by default xdist's ``loadscope`` hands out modules with the most tests first,
+  which put the end-to-end modules (few tests, minutes each) last, one worker running them alone
+  at the end of the suite (seen in a 19.5-minute local run).
 """
 
 import os
