@@ -12,10 +12,10 @@
   level: the suite is mostly compilation of programs it then runs a few times (a debug
   ``experiments.train`` run: 93 s -> 68 s, the same losses), and what it checks is the math,
   not the code LLVM makes of it. The benchmarks compile at XLA's default.
-* The slowest modules are collected first, and ``--no-loadscope-reorder`` (pyproject.toml) keeps
-  that order: by default xdist's ``loadscope`` hands out modules with the most tests first,
-  which put the end-to-end modules (few tests, minutes each) last, one worker running them alone
-  at the end of the suite (seen in a 19.5-minute local run).
+* Modules are handed to the workers as pytest-xdist 3.9's ``loadscope`` orders them by default
+  (most tests first). Collecting the slowest modules first has no effect under that reorder,
+  and turning the reorder off (``--no-loadscope-reorder``) measured slower in a fresh-clone
+  ``.ci/run``: 18 min 5 s against 17 min 12 s for the 1,261 tests.
 """
 
 import os
@@ -36,22 +36,6 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the controller (or a plain 
         prefix="delayjax-test-xla-"
     )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
-
-
-#: Modules of 150 s or more on two CPU cores (``pytest --durations=0``, summed per module:
-#: 157-215 s; the next is 99 s), slowest first; the rest keep their alphabetical order.
-SLOW_FIRST = (
-    "test_baselines_e2e.py",
-    "test_train_e2e.py",
-    "test_delayed_agent.py",
-    "test_dreamer_loop.py",
-)
-
-
-def pytest_collection_modifyitems(items):
-    """Put the slow modules first (a stable sort: order within a module is kept)."""
-    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))
 
 
 def pytest_sessionfinish(session):
