@@ -167,22 +167,26 @@ class Checkpoints:
         """Reads the directory's steps again (after a checkpoint was moved away)."""
         self._manager.reload()
 
+    def _damaged(self, step: int, what: str) -> DamagedCheckpointError:
+        """The error for checkpoint ``step``, ``what`` saying how it is damaged."""
+        others = [s for s in self.steps if s != step]
+        return DamagedCheckpointError(
+            f"checkpoint {self.path(step)} is damaged: {what}; other checkpoints there: "
+            f"{others or 'none'}",
+            step,
+            others,
+        )
+
     def _read(self, step: int, what: str, **items: Any) -> dict:
         """Orbax's restore of ``items`` of checkpoint ``step``; any failure to read them is a
         :class:`DamagedCheckpointError` naming ``what`` was being read."""
-        others = [s for s in self.steps if s != step]
         missing = [k for k in items if not (self.path(step) / k).is_dir()]
         try:
             if missing:
                 raise FileNotFoundError(f"its folder {missing[0]}/ is missing")
             return self._manager.restore(step, args=ocp.args.Composite(**items))
         except Exception as err:  # orbax, TensorStore and zstd raise many types; all are damage
-            raise DamagedCheckpointError(
-                f"checkpoint {self.path(step)} is damaged: its {what} cannot be read "
-                f"({_reason(err)}); other checkpoints there: {others or 'none'}",
-                step,
-                others,
-            ) from err
+            raise self._damaged(step, f"its {what} cannot be read ({_reason(err)})") from err
 
     def meta(self, step: int | None = None) -> dict:
         """The ``meta`` saved with checkpoint ``step`` (default: the latest; ``{}`` if none)."""
@@ -228,13 +232,10 @@ class Checkpoints:
         flat = restored["state"]
         bad = [k for k, c in (restored.get("checksums") or {}).items() if _crc(flat[k]) != c]
         if bad:
-            others = [s for s in self.steps if s != step]
-            raise DamagedCheckpointError(
-                f"checkpoint {self.path(step)} is damaged: {len(bad)} of its {len(flat)} arrays "
-                f"read back with other contents than were saved (first: {bad[0]}, CRC-32 "
-                f"mismatch); other checkpoints there: {others or 'none'}",
+            raise self._damaged(
                 step,
-                others,
+                f"{len(bad)} of its {len(flat)} arrays read back with other contents than were "
+                f"saved (first: {bad[0]}, CRC-32 mismatch)",
             )
         return _rekey(like, _unflat(abstract, flat))
 
