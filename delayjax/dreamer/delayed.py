@@ -75,6 +75,13 @@ METHODS = ("dreamer", "extended", "latent", "expected")
 TRAIN_BELIEF = dict(dreamer="issued", extended="issued", latent="mode", expected="expected")
 INFER_BELIEF = dict(dreamer="posterior", extended="posterior", latent="mode", expected="expected")
 DELAY_RECORD_KEYS = ("valid", "executed_age", "prev_age", "action_buffer")
+#: KL prior of ``expected`` (Sec. 4.4): ``closed_loop`` (every branch also observes each step),
+#: ``open_loop`` (branches imagine from the block-start posterior; ``z̄`` the prior mixture) and
+#: ``open_loop_eq3`` (the same with ``z̄ = p(z | h̄)``, Eq. 3).
+PRIORS = ("closed_loop", "open_loop", "open_loop_eq3")
+#: ``z`` of the expected latent the actor sees at inference: the merged law (``mean``) or a
+#: one-hot sample of it with straight-through gradients (``sample``).
+EXPECTED_STATES = ("mean", "sample")
 
 
 @struct.dataclass
@@ -111,6 +118,8 @@ class DelayedDreamer(Dreamer):
       true_pmf: the action-delay pmf to use instead of the online estimate (Eq. 9), or ``None``.
       stats_prior: Dirichlet concentration of the online estimate (per executed age).
       pred_steps: horizon of the d-step prediction-error diagnostic.
+      prior: KL prior of ``expected`` in training, one of ``PRIORS``.
+      expected_state: ``z`` of the expected latent at inference, one of ``EXPECTED_STATES``.
     """
 
     method: str = "expected"
@@ -122,6 +131,8 @@ class DelayedDreamer(Dreamer):
     true_pmf: tuple[float, ...] | None = None
     stats_prior: float = 1.0
     pred_steps: int = 8
+    prior: str = "closed_loop"
+    expected_state: str = "mean"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -150,6 +161,11 @@ class DelayedDreamer(Dreamer):
         if self.true_pmf is not None:
             pmf = tuple(float(p) for p in validate_pmf(self.true_pmf, self.dmax_action))
             object.__setattr__(self, "true_pmf", pmf)
+        for name, valid in (("prior", PRIORS), ("expected_state", EXPECTED_STATES)):
+            if getattr(self, name) not in valid:
+                raise ValueError(
+                    f"unknown {name} {getattr(self, name)!r}; valid choices: {', '.join(valid)}"
+                )
         if self.stats_prior < 0:
             raise ValueError(f"stats_prior must be >= 0, got {self.stats_prior}")
         # Fail now, not deep inside jit, on a tree that cannot be planned.
@@ -594,8 +610,10 @@ def _where(cond: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
 
 __all__ = [
     "DELAY_RECORD_KEYS",
+    "EXPECTED_STATES",
     "INFER_BELIEF",
     "METHODS",
+    "PRIORS",
     "TRAIN_BELIEF",
     "DelayedActState",
     "DelayedDreamer",
