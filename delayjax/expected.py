@@ -36,7 +36,7 @@ import functools
 import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -219,6 +219,29 @@ def _check_memory(plan: BranchPlan, bytes_per_state: int, limit: int, for_gradie
 
 # -- the computation (one batch element) --------------------------------------------------------
 
+NO_RESET = -(2**30)  # "last reset" before any reset: masks no action
+
+
+class Merged(NamedTuple):
+    """What a ``merge`` may return instead of a bare state: the merged ``state`` (the next block
+    starts from it) and ``extra`` outputs of the step, which ``expected_latent`` stacks."""
+
+    state: Any
+    extra: Any
+
+
+class _Steps(NamedTuple):
+    """Per-step inputs of one element on the (shifted) step grid ``[S]``."""
+
+    t: jax.Array  # int32 step index; outside 0..T-1 a padding step whose output is dropped
+    x: Any  # the caller's inputs of step t (or None)
+    reset: jax.Array  # bool: step t starts an episode
+    report: jax.Array  # int32: e_{t-1} if known, else -1
+
+
+def _split(out: Any) -> tuple[Any, Any]:
+    return (out.state, out.extra) if isinstance(out, Merged) else (out, None)
+
 
 def _age_law_before_start(pmf: jax.Array, init_age: jax.Array | None) -> jax.Array:
     """Law of ``e_{-1}``: a point mass at the reported age, else the stationary marginal."""
@@ -235,7 +258,7 @@ def branch_probabilities(
     Entry ``k`` is ``[branch_counts[k]]``. Within a block
     ``p(e_0..e_k) = p(e_0..e_{k-1}) · p(e_k | e_{k-1})``, with the Eq. 7-8 marginal for ``paper``
     and the chain for ``exact`` (started at each block from the age marginal carried across
-    merges). Every entry sums to one.
+    merges). Every entry sums to one. (No resets or reports: see ``expected_latent``.)
     """
     dmax = plan.dmax
     if plan.model == "paper":
@@ -259,58 +282,171 @@ def branch_probabilities(
     return out
 
 
-def _expand_tree(step, merge, state, issued, pmf, plan: BranchPlan, init_age):
-    """Tree models: returns the expected state after every step, stacked ``[T, ...]``."""
-    probs = branch_probabilities(pmf, plan, init_age)
-    outputs = []
-    for start, length in plan.blocks:
-        frontier = state  # one merged state at the block start
-        for j, level in enumerate(_block_levels(plan.model, plan.dmax, length)):
-            actions = issued[start + j + plan.dmax - level.ages]  # static: each node's action
-            if j == 0:
-                frontier = jax.vmap(step, in_axes=(None, 0))(frontier, actions)
+@functools.lru_cache(maxsize=256)
+def _depth_tables(model: str, dmax: int, length: int) -> tuple[tuple[np.ndarray, ...], ...]:
+    """For each level ``m`` of a block, ``(ages, parent, valid)`` ``[m + 1, W_m]``: row ``δ`` lays
+    out level ``δ`` of a tree restarted ``δ`` steps ago in the ``W_m`` slots of the full level
+    ``m`` (its first slots; parents index the first slots of level ``m - 1``)."""
+    levels = _block_levels(model, dmax, length)
+    out = []
+    for m in range(length):
+        width = levels[m].ages.size
+        ages = np.zeros((m + 1, width), np.int32)
+        parent = np.zeros((m + 1, width), np.int32)
+        valid = np.zeros((m + 1, width), bool)
+        for depth in range(m + 1):
+            n = levels[depth].ages.size
+            ages[depth, :n] = levels[depth].ages
+            parent[depth, :n] = np.maximum(levels[depth].parent, 0)
+            valid[depth, :n] = True
+        out.append((ages, parent, valid))
+    return tuple(out)
+
+
+def _actions(issued: jax.Array, t: jax.Array, ages: Any, last_reset: Any, dmax: int) -> jax.Array:
+    """Each branch's executed action ``issued[t + dmax - age]``; those issued before the
+    episode's start (at or before step ``last_reset``) are the default action, zeros."""
+    idx = t + dmax - jnp.asarray(ages)
+    acts = issued[jnp.clip(idx, 0, issued.shape[0] - 1)]
+    return jnp.where((idx <= last_reset + dmax)[:, None], jnp.zeros_like(acts), acts)
+
+
+def _call(fn: Callable, x: Any, *args: Any) -> Any:
+    return fn(*args) if x is None else fn(*args, x)
+
+
+def _take(tree: Any, idx: Any) -> Any:
+    return jax.tree.map(lambda v: v[idx], tree)
+
+
+def _broadcast(tree: Any, n: int) -> Any:
+    return jax.tree.map(lambda v: jnp.broadcast_to(v, (n, *v.shape)), tree)
+
+
+def _where(cond: jax.Array, a: Any, b: Any) -> Any:
+    return jax.tree.map(lambda u, v: jnp.where(cond, u, v), a, b)
+
+
+def _tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: _Steps, reset_state,
+          static: bool) -> Any:  # fmt: skip
+    """``paper``/``exact`` over the step grid ``steps`` ``[S]`` in blocks of ``min(K, T)``
+    levels. ``static``: no resets (every block's depth is its level). Returns the per-step
+    outputs ``[S, ...]`` of ``merge``."""
+    d, T = plan.dmax, plan.horizon
+    length = min(plan.K, T)
+    tables = _depth_tables(plan.model, d, length)
+    if plan.model == "paper":
+        marginal = execution.executed_age_marginal(pmf, "paper")
+    else:
+        trans = execution.executed_age_transition(pmf)
+
+    def first_weights(inp: _Steps, law: jax.Array) -> jax.Array:
+        """``[d + 1]`` probabilities of the ages of a restarted tree's first step."""
+        if plan.model == "paper":
+            w = marginal
+        else:
+            known = jax.nn.one_hot(jnp.maximum(inp.report, 0), d + 1, dtype=law.dtype)
+            w = jnp.where(inp.report >= 0, known, law) @ trans
+        return jnp.where(inp.reset, jax.nn.one_hot(0, d + 1, dtype=w.dtype), w)
+
+    def block(carry, inputs: _Steps):
+        start, law, last_reset = carry
+        src = start if static else _where(inputs.reset[0], reset_state, start)
+        outs, frontier = [], None
+        for m in range(inputs.t.shape[0]):
+            inp = _take(inputs, m)
+            ages_tab, parent_tab, valid_tab = tables[m]
+            last_reset = jnp.where(inp.reset, inp.t, last_reset)
+            if static:
+                ages, parent, valid = ages_tab[m], parent_tab[m], valid_tab[m]
+                restart = m == 0
             else:
-                parents = jax.tree.map(lambda x, idx=level.parent: x[idx], frontier)
-                frontier = jax.vmap(step)(parents, actions)
-            outputs.append(merge(frontier, probs[start + j]))
-        state = outputs[-1]
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *outputs)
+                restart = (m == 0) | inp.reset | (inp.t <= 0)
+                depth = jnp.where(restart, 0, frontier[3] + 1) if m else jnp.zeros((), jnp.int32)
+                ages, parent, valid = ages_tab[depth], parent_tab[depth], valid_tab[depth]
+                if m:
+                    src = _where(inp.reset, reset_state, start)
+            acts = _actions(issued, inp.t, ages, last_reset, d)
+            w_first = first_weights(inp, law)
+            if static and m == 0:
+                children = jax.vmap(lambda a, s=src, x=inp.x: _call(step, x, s, a))(acts)
+                probs = w_first[ages]
+            else:
+                src_n = _broadcast(src, ages.shape[0])
+                if m:
+                    states, p_prev, ages_prev = frontier[:3]
+                    gathered = _take(states, parent)
+                    parents = gathered if static else _where(depth == 0, src_n, gathered)
+                    if plan.model == "paper":
+                        p_age = marginal[ages]
+                    else:
+                        p_age = trans[ages_prev[parent], ages]
+                    p_cont = p_prev[parent] * p_age
+                    probs = p_cont if static else jnp.where(depth == 0, w_first[ages], p_cont)
+                else:
+                    parents, probs = src_n, w_first[ages]
+                children = jax.vmap(lambda s, a, x=inp.x: _call(step, x, s, a))(parents, acts)
+            probs = probs * jnp.asarray(valid, probs.dtype)
+            outs.append(_call(merge, inp.x, children, probs))
+            frontier = (children, probs, ages, None if static else depth)
+        last_state = _split(outs[-1])[0]
+        law = jnp.zeros(d + 1, frontier[1].dtype).at[frontier[2]].add(frontier[1])
+        return (last_state, law, last_reset), jax.tree.map(lambda *v: jnp.stack(v), *outs)
+
+    S = steps.t.shape[0]
+    n_full, tail = divmod(S, length)
+    carry = (state, law0, jnp.asarray(NO_RESET, jnp.int32))
+    full = jax.tree.map(lambda v: v[: n_full * length].reshape(n_full, length, *v.shape[1:]), steps)
+    carry, outs = jax.lax.scan(block, carry, full)
+    outs = jax.tree.map(lambda v: v.reshape(n_full * length, *v.shape[2:]), outs)
+    if tail:
+        _, rest = block(carry, jax.tree.map(lambda v: v[n_full * length :], steps))
+        outs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs, rest)
+    return outs
 
 
-def _collapse(step, merge, state, issued, pmf, plan: BranchPlan, init_age):
-    """``collapsed``: one branch per current age, rebuilt every step. Returns ``[T, ...]``."""
-    dmax = plan.dmax
-    ages = np.arange(dmax + 1)
+def _collapse(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: _Steps, reset_state):
+    """``collapsed``: one branch per current age, rebuilt every step from the reachable
+    transitions ``a -> b`` (``b <= a + 1``). A restart (step 0, a reset, or every ``K`` steps at
+    a known report) starts every branch from one state. Returns the outputs ``[T, ...]``."""
+    d, K = plan.dmax, plan.K
     trans = execution.executed_age_transition(pmf)
-    before = _age_law_before_start(pmf, init_age)
-    # Step 0: every branch starts from the one state; branch b executes the action of age b.
-    q = before @ trans
-    branches = jax.vmap(step, in_axes=(None, 0))(state, issued[dmax - ages])
-    first = merge(branches, q)
-    # Later steps: reachable transitions a -> b (b <= a + 1), merged by their new age b.
-    src, dst = _collapsed_pairs(dmax)
-    onto = jnp.asarray(dst[None, :] == ages[:, None])  # [dmax + 1, pairs]
+    src, dst = _collapsed_pairs(d)
+    onto = jnp.asarray(dst[None, :] == np.arange(d + 1)[:, None])  # [d + 1, pairs]
+    uniform = onto / onto.sum(1, keepdims=True)
+    point = jax.nn.one_hot(0, d + 1, dtype=law0.dtype)
 
-    def one_step(carry, k):
-        branches, q = carry
-        w = q[src] * trans[src, dst]  # joint P(e_{k-1} = a, e_k = b) per pair
-        q_new = jnp.zeros_like(q).at[dst].add(w)
-        actions = jax.vmap(lambda b: jax.lax.dynamic_index_in_dim(issued, k + dmax - b, 0, False))(
-            jnp.asarray(dst)
-        )
-        candidates = jax.vmap(step)(jax.tree.map(lambda x: x[src], branches), actions)
+    def one_step(carry, inp: _Steps):
+        branches, q, merged, since, last_reset = carry
+        known = inp.report >= 0
+        restart = (inp.t == 0) | inp.reset | (known & (since >= K))
+        source = _where(inp.reset, reset_state, _where(inp.t == 0, state, merged))
+        before = jnp.where(known, jax.nn.one_hot(jnp.maximum(inp.report, 0), d + 1, dtype=q.dtype),
+                           jnp.where(inp.t == 0, law0, q))  # fmt: skip
+        branches = _where(restart, _broadcast(source, d + 1), branches)
+        q = jnp.where(restart, before, q)
+        last_reset = jnp.where(inp.reset, inp.t, last_reset)
+        w = q[src] * trans[src, dst]  # joint P(e_{t-1} = a, e_t = b) per pair
+        q_new = jnp.where(inp.reset, point, jnp.zeros_like(q).at[dst].add(w))
+        acts = _actions(issued, inp.t, dst, last_reset, d)
+        cand = jax.vmap(lambda s, a: _call(step, inp.x, s, a))(_take(branches, src), acts)
         cond = jnp.where(onto, w[None, :], 0.0)
         mass = cond.sum(axis=1, keepdims=True)
         # Ages of zero probability get uniform weights over their pairs (their states are unused).
-        uniform = (onto / onto.sum(1, keepdims=True)).astype(w.dtype)
-        cond = jnp.where(mass > 0, cond / jnp.where(mass > 0, mass, 1.0), uniform)
-        new_branches = jax.vmap(merge, in_axes=(None, 0))(candidates, cond)
-        return (new_branches, q_new), merge(new_branches, q_new)
+        cond = jnp.where(mass > 0, cond / jnp.where(mass > 0, mass, 1.0), uniform.astype(w.dtype))
+        new = jax.vmap(lambda c: _split(_call(merge, inp.x, cand, c))[0])(cond)
+        out = _call(merge, inp.x, new, q_new)
+        since = jnp.where(restart, 1, since + 1)
+        return (new, q_new, _split(out)[0], since, last_reset), out
 
-    if plan.horizon == 1:
-        return jax.tree.map(lambda x: x[None], first)
-    _, rest = jax.lax.scan(one_step, (branches, q), jnp.arange(1, plan.horizon))
-    return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
+    carry = (
+        _broadcast(state, d + 1),
+        law0,
+        state,
+        jnp.zeros((), jnp.int32),
+        jnp.asarray(NO_RESET, jnp.int32),
+    )
+    return jax.lax.scan(one_step, carry, steps)[1]
 
 
 # -- the public entry point --------------------------------------------------------------------
@@ -347,6 +483,18 @@ def _concrete(x: Any) -> np.ndarray | None:
         return None
 
 
+def _check_steps(name: str, value: Any, batch: int | None, horizon: int, kind: str) -> jax.Array:
+    arr = jnp.asarray(value)
+    want = (horizon,) if batch is None else (batch, horizon)
+    if arr.shape != want:
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+    if kind == "bool" and arr.dtype != jnp.bool_:
+        raise ValueError(f"{name} must be boolean, got dtype {arr.dtype}")
+    if kind == "int" and not jnp.issubdtype(arr.dtype, jnp.integer):
+        raise ValueError(f"{name} must be integer ages (-1: unknown), got dtype {arr.dtype}")
+    return arr
+
+
 def expected_latent(
     step: Step,
     state: Any,
@@ -358,27 +506,47 @@ def expected_latent(
     model: ExpectedModel = "exact",
     merge: Merge | None = None,
     init_age: jax.Array | int | None = None,
+    inputs: Any = None,
+    resets: jax.Array | None = None,
+    reports: jax.Array | None = None,
+    reset_state: Any = None,
     memory_limit: int = DEFAULT_MEMORY_LIMIT,
     for_gradients: bool = True,
 ) -> tuple[Any, Any, jax.Array]:
     """The expected state after each of ``horizon`` imagination steps under random execution.
 
     Args:
-      step: transition ``step(state, action) -> state`` on one (unbatched) state pytree; it may
-        close over parameters (``jax.grad`` flows through it).
+      step: transition ``step(state, action) -> state`` on one (unbatched) state pytree, or
+        ``step(state, action, x)`` when ``inputs`` are given; it may close over parameters
+        (``jax.grad`` flows through it).
       state: start state pytree; leaves ``[...]``, or ``[B, ...]`` when ``issued`` is batched.
       issued: ``[dmax_a + horizon, A]`` or ``[B, dmax_a + horizon, A]`` issued actions, oldest
         first: step ``k`` executes ``issued[k + dmax_a - e]`` when the executed age is ``e``.
       pmf: ``[dmax_a + 1]`` action-delay pmf (e.g. ``delays.stats.pmf`` of the online estimate).
       horizon: ``T >= 1`` steps.
-      K: merge period (``paper``/``exact``); ``K >= T`` expands the full tree.
-      model: ``"exact"`` (default: the true law of the executed age under per-message delays,
-        as ``DelayedDreamer`` and ``experiments.train`` use), ``"paper"`` (Eq. 7-8 as published)
-        or ``"collapsed"`` (see the module docstring).
-      merge: ``merge(states, weights) -> state`` rebuilding a state from branches ``[n, ...]``
-        and their probabilities ``[n]`` (summing to one); default ``weighted_mean``.
+      K: merge period; ``K >= T`` expands the full tree. ``collapsed`` uses it only with
+        ``reports`` (the period at which a known report restarts it).
+      model: ``"exact"`` (default: this project's extension, the exact law of the executed age
+        under per-message delays, as ``DelayedDreamer`` and ``experiments.train`` use),
+        ``"paper"`` (Eq. 4, 7-8 as published) or ``"collapsed"`` (see the module docstring).
+      merge: ``merge(states, weights) -> state`` (``merge(states, weights, x)`` with ``inputs``)
+        rebuilding a state from branches ``[n, ...]`` and their probabilities ``[n]`` (summing
+        to one; padding branches get weight 0); default ``weighted_mean``. It may return
+        ``Merged(state, extra)``: ``extra`` is stacked per step beside the states.
       init_age: executed age at the step before step 0, in ``0..dmax_a`` (int, or ``[B]`` when
         batched); ``None``: stationary. Checked when concrete; a traced value must be in range.
+      inputs: optional per-step inputs (observation tokens, keys...), a pytree of ``[T, ...]``
+        (``[B, T, ...]`` batched) leaves; step ``k``'s slice goes to ``step`` and ``merge``.
+      resets: optional bool ``[T]`` (``[B, T]``): step ``k`` starts an episode. The tree restarts
+        there: every branch steps from ``reset_state`` (default: zeros), the actions issued
+        before (``issued[<= k + dmax_a]``) are the default zeros, and the age law restarts as a
+        point mass at 0 for the step itself (``delays.executed_age_from_start``). The blocks are
+        aligned so that one starts at the first reset (the block before it is shortened); a
+        later reset in the same horizon starts a new block early.
+      reports: optional int ``[T]`` (``[B, T]``): ``e_{k-1}`` when known (the executor's report,
+        e.g. a replay record's ``prev_age``), ``-1`` if not; a block that starts at a known
+        report starts its age law there instead of from the carried marginal.
+      reset_state: the state an episode starts from (one unbatched state), with ``resets``.
       memory_limit: bytes of branch states allowed; checked before tracing. The estimate counts
         the states reverse-mode differentiation keeps (``for_gradients=True``, the training use)
         or those alive at once in a forward pass (``False``). A ``jax.vmap`` applied on top hides
@@ -387,8 +555,9 @@ def expected_latent(
 
     Returns:
       ``(per_step, last, branch_counts)``: the expected states stacked ``[T, ...]`` (``[B, T, ...]``
-      if batched), the last of them (``[...]`` / ``[B, ...]``), and int32 ``[T]`` branches alive
-      after each step.
+      if batched; ``Merged(states, extras)`` when ``merge`` returns ``Merged``), the last state
+      (``[...]`` / ``[B, ...]``), and int32 ``[T]`` branches alive after each step without
+      resets.
 
     Raises:
       ValueError: for a bad configuration, mismatched shapes, or a tree over ``memory_limit``.
@@ -407,6 +576,7 @@ def expected_latent(
             f"[B, {dmax + horizon}, A]) for dmax_a={dmax}, horizon={horizon}; got {issued.shape}"
         )
     batched = issued.ndim == 3
+    batch = issued.shape[0] if batched else None
     if batched:
         bad = [
             x.shape for x in jax.tree.leaves(state) if x.ndim == 0 or x.shape[0] != issued.shape[0]
@@ -415,23 +585,63 @@ def expected_latent(
             raise ValueError(
                 f"batched issued [B={issued.shape[0]}, ...] needs state leaves [B, ...]; got {bad}"
             )
-    batch = issued.shape[0] if batched else 1
-    _check_memory(plan, _state_bytes(state, batched) * batch, memory_limit, for_gradients)
+    lead = (horizon,) if batch is None else (batch, horizon)
+    bad = [x.shape for x in jax.tree.leaves(inputs) if tuple(x.shape[: len(lead)]) != lead]
+    if bad:
+        raise ValueError(f"inputs leaves must lead with {lead} ([B, T] or [T]); got {bad}")
+    if resets is not None:
+        resets = _check_steps("resets", resets, batch, horizon, "bool")
+    if reports is not None:
+        reports = _check_steps("reports", reports, batch, horizon, "int").astype(jnp.int32)
+    length = min(K, horizon)
+    shifted = resets is not None and model != "collapsed" and length > 1
+    check = plan
+    if shifted:  # one more (partly padding) block for the alignment to the first reset
+        check = expected_latent_plan(dmax, horizon=horizon + length - 1, K=length, model=model)
+    _check_memory(check, _state_bytes(state, batched) * (batch or 1), memory_limit, for_gradients)
     if init_age is not None:
-        init_age = _check_init_age(init_age, dmax, issued.shape[0] if batched else None)
+        init_age = _check_init_age(init_age, dmax, batch)
     merge = weighted_mean if merge is None else merge
-    body = _collapse if model == "collapsed" else _expand_tree
+    if reset_state is None:
+        one = jax.tree.map(lambda x: x[0], state) if batched else state
+        reset_state = jax.tree.map(jnp.zeros_like, one)
 
-    def one(s, acts, age):
-        return body(step, merge, s, acts, pmf, plan, age)
+    def one(s, acts, age, x, rst, rep):
+        law0 = _age_law_before_start(pmf, age)
+        t = jnp.arange(horizon, dtype=jnp.int32)
+        rst = jnp.zeros(horizon, bool) if rst is None else rst
+        rep = jnp.full(horizon, -1, jnp.int32) if rep is None else rep
+        if model == "collapsed":
+            steps = _Steps(t, x, rst, rep)
+            return _collapse(step, merge, s, acts, pmf, plan, law0, steps, reset_state)
+        if not shifted:
+            steps = _Steps(t, x, rst, rep)
+            return _tree(step, merge, s, acts, pmf, plan, law0, steps, reset_state, resets is None)
+        # Shift so that a block starts at the first reset; padding steps in front (t < 0) and
+        # behind (t >= T) are dropped.
+        first = jnp.where(rst.any(), jnp.argmax(rst), 0).astype(jnp.int32)
+        pad = (-first) % length
+        grid = jnp.arange(horizon + length - 1, dtype=jnp.int32) - pad
+        idx = jnp.clip(grid, 0, horizon - 1)
+        real = (grid >= 0) & (grid < horizon)
+        steps = _Steps(
+            grid,
+            jax.tree.map(lambda v: v[idx], x),
+            rst[idx] & real,
+            jnp.where(real, rep[idx], -1),
+        )
+        outs = _tree(step, merge, s, acts, pmf, plan, law0, steps, reset_state, False)
+        return jax.tree.map(lambda v: jax.lax.dynamic_slice_in_dim(v, pad, horizon), outs)
 
     if batched:
-        age_axis = None if init_age is None or init_age.ndim == 0 else 0
-        per_step = jax.vmap(one, in_axes=(0, 0, age_axis))(state, issued, init_age)
-        last = jax.tree.map(lambda x: x[:, -1], per_step)
+        axis = lambda v: None if v is None or jnp.ndim(v) == 0 else 0  # noqa: E731
+        in_axes = (0, 0, axis(init_age), None if inputs is None else 0, axis(resets), axis(reports))
+        per_step = jax.vmap(one, in_axes=in_axes)(state, issued, init_age, inputs, resets, reports)
+        pick = lambda v: v[:, -1]  # noqa: E731
     else:
-        per_step = one(state, issued, init_age)
-        last = jax.tree.map(lambda x: x[-1], per_step)
+        per_step = one(state, issued, init_age, inputs, resets, reports)
+        pick = lambda v: v[-1]  # noqa: E731
+    last = jax.tree.map(pick, _split(per_step)[0])
     return per_step, last, jnp.asarray(plan.branch_counts, jnp.int32)
 
 
@@ -439,6 +649,7 @@ __all__ = [
     "DEFAULT_MEMORY_LIMIT",
     "EXPECTED_MODELS",
     "BranchPlan",
+    "Merged",
     "branch_probabilities",
     "expected_latent",
     "expected_latent_plan",
