@@ -9,12 +9,20 @@ after ``--`` go to every cell. Every cell gets the grid's ``--frames``, which ov
 preset's, so a quick CPU check names both: ``--frames 2000 -- --preset debug``.
 ``python -m experiments.report ROOT`` then writes the tables and figures.
 
+The ``expected`` method comes in two variants: the paper's as written (``--execution-model
+paper --prior open_loop``: Eq. 7-8 and the open-loop K-step prior of Sec. 4.4) and this
+project's (``--execution-model exact --prior closed_loop``, ``experiments.train``'s defaults:
+the exact chain of the executed age, an extension that is not in the paper, and a prior whose
+branches also observe each step). A preset names its variant in ``Grid.expected_flags``, which
+go to the ``expected`` cells only; a preset that names none runs the project's.
+
 Presets (``--preset``; the other flags override them):
 
-* ``paper``: Table 1 — the six tasks, action delays U[0, d] for d in {2, 4, 8}, observation
-  delay U[0, 8], the model-free memoryless, dcac and dtrpo, dreamer, extended, latent and
-  expected with K in {1, 2, 4, 6}, plus the undelayed oracle once per task, five seeds, 1M
-  frames.
+* ``paper``: Table 1 as published — the six tasks, action delays U[0, d] for d in {2, 4, 8},
+  observation delay U[0, 8], the model-free memoryless, dcac and dtrpo, dreamer, extended,
+  latent and expected with K in {1, 2, 4, 6} (the paper's variant), plus the undelayed oracle
+  once per task, five seeds, 1M frames.
+* ``improved``: ``paper``'s cells with this project's variant of expected.
 * ``reduced``: one accelerator session's worth — finger_turn_easy and walker_walk, d in {2, 4},
   dreamer, latent and expected K=2, three seeds, 100k frames.
 * ``lease``: ``reduced`` from proprioception (``size1m``) at train ratio 64, which fits one
@@ -49,7 +57,8 @@ PER_CELL = ("task", "method", "K", "seeds", "frames", "obs_delay", "action_delay
 @dataclasses.dataclass(frozen=True)
 class Grid:
     """What a grid runs; ``methods`` are ``experiments.train`` methods, ``K`` applies to
-    ``expected`` only and ``oracle`` (undelayed) runs once per task."""
+    ``expected`` only and ``oracle`` (undelayed) runs once per task. ``flags`` go to every
+    cell, ``expected_flags`` to the ``expected`` cells only (after ``flags``)."""
 
     tasks: tuple[str, ...]
     action_dmax: tuple[int, ...]
@@ -59,6 +68,7 @@ class Grid:
     frames: int = 100_000
     obs_dmax: int = 8
     flags: tuple[str, ...] = ()
+    expected_flags: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         bad = [t for t in self.tasks if t not in TASKS]
@@ -78,20 +88,26 @@ class Grid:
         if min(self.K) < 1 or self.seeds < 1 or self.frames < 1:
             got = f"{self.K}, {self.seeds}, {self.frames}"
             raise ValueError(f"K, seeds and frames must be >= 1, got {got}")
-        clash = sorted(given_flags(list(self.flags)) & set(PER_CELL))
-        if clash:
-            raise ValueError(f"Grid.flags may not set per-cell flags {clash}")
+        for name in ("flags", "expected_flags"):
+            clash = sorted(given_flags(list(getattr(self, name))) & set(PER_CELL))
+            if clash:
+                raise ValueError(f"Grid.{name} may not set per-cell flags {clash}")
 
+
+#: ``expected`` as the paper writes it: Eq. 7-8 and the open-loop K-step prior (Sec. 4.4).
+PAPER_EXPECTED = ("--execution-model", "paper", "--prior", "open_loop")
+#: This project's ``expected`` (``experiments.train``'s defaults): the exact age chain, an
+#: extension that is not in the paper, and the closed-loop prior.
+IMPROVED_EXPECTED = ("--execution-model", "exact", "--prior", "closed_loop")
+#: Table 1's cells.
+TABLE1 = dict(
+    tasks=TASKS[:6], action_dmax=(2, 4, 8), methods=METHODS, K=(1, 2, 4, 6), seeds=5,
+    frames=1_000_000,
+)  # fmt: skip
 
 PRESETS = {
-    "paper": Grid(
-        tasks=TASKS[:6],
-        action_dmax=(2, 4, 8),
-        methods=METHODS,
-        K=(1, 2, 4, 6),
-        seeds=5,
-        frames=1_000_000,
-    ),
+    "paper": Grid(**TABLE1, expected_flags=PAPER_EXPECTED),
+    "improved": Grid(**TABLE1, expected_flags=IMPROVED_EXPECTED),
     "reduced": Grid(
         tasks=("finger_turn_easy", "walker_walk"),
         action_dmax=(2, 4),
@@ -144,6 +160,7 @@ def cells(grid: Grid) -> list[Cell]:
         for d, method in itertools.product(grid.action_dmax, delayed):
             flags = (*common, *delay, "--action-delay", f"uniform:{d}", "--method", method)
             if method == "expected":
+                flags += grid.expected_flags
                 out += [Cell(f"{task}-a{d}-expected-K{k}", (*flags, "--K", str(k))) for k in grid.K]
             else:
                 out.append(Cell(f"{task}-a{d}-{method}", flags))

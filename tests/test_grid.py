@@ -4,6 +4,7 @@ the command line."""
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import re
 import subprocess
@@ -56,6 +57,7 @@ def all_cells() -> list[tuple[str, grid.Cell]]:
     # paper: 6 tasks x 3 delays x (3 model-free, dreamer, extended, latent + 4 K) + 6 oracles
     [
         ("paper", 6 * 3 * (3 + 3 + 4) + 6),
+        ("improved", 6 * 3 * (3 + 3 + 4) + 6),
         ("reduced", 2 * 2 * 3),
         ("lease", 2 * 2 * 3),
         ("baselines", 2 * 2 * 3),
@@ -80,6 +82,8 @@ def test_presets_are_the_documented_grids():
     )
     assert set(grid.PRESETS["baselines"].methods) == model_free
     assert (paper.seeds, paper.frames, paper.obs_dmax) == (5, 1_000_000, 8)
+    improved = grid.PRESETS["improved"]
+    assert dataclasses.replace(improved, expected_flags=paper.expected_flags) == paper
     delays = grid.PRESETS["delays"]
     assert delays.tasks == ("finger_turn_easy",) and delays.action_dmax == (4,)
     assert delays.K == (1, 2, 4) and (delays.seeds, delays.frames) == (3, 100_000)
@@ -123,6 +127,33 @@ def test_every_cell_parses_with_the_intended_flags(preset, cell):
         assert m["K"] is not None and int(m["K"]) == args.K
     else:
         assert m["K"] is None and "--K" not in cell.flags
+
+
+@pytest.mark.parametrize(
+    ("preset", "model", "prior"),
+    [("paper", "paper", "open_loop"), ("improved", "exact", "closed_loop")],
+)
+def test_paper_runs_the_papers_expected_and_improved_the_projects(preset, model, prior):
+    """The variant's flags reach the expected cells only; the two presets share their cells."""
+    out = grid.cells(grid.PRESETS[preset])
+    assert [c.name for c in out] == [c.name for c in grid.cells(grid.PRESETS["paper"])]
+    variant = ("--execution-model", model, "--prior", prior)
+    for cell in out:
+        args = flags.parse_args(list(cell.flags))
+        if args.method == "expected":
+            assert (args.execution_model, args.prior, args.expected_state) == (model, prior, "mean")
+            assert " ".join(variant) in " ".join(cell.flags)
+        else:
+            assert "--execution-model" not in cell.flags and "--prior" not in cell.flags
+    assert sum(c.name.endswith("-K4") for c in out) == 6 * 3
+
+
+def test_presets_without_expected_flags_run_the_projects_expected():
+    for name in ("reduced", "lease", "delays"):
+        assert grid.PRESETS[name].expected_flags == ()
+        for cell in grid.cells(grid.PRESETS[name]):
+            args = flags.parse_args(list(cell.flags))
+            assert (args.execution_model, args.prior) == ("exact", "closed_loop")
 
 
 def test_the_command_line_parses_with_its_logdir(tmp_path):
@@ -300,8 +331,10 @@ def test_the_lease_preset_is_reduced_from_proprio_at_train_ratio_64():
 
 
 def test_preset_flags_may_not_set_what_the_grid_sets_per_cell():
-    with pytest.raises(ValueError, match=r"per-cell flags.*seeds"):
+    with pytest.raises(ValueError, match=r"Grid.flags may not set per-cell flags.*seeds"):
         grid.Grid(**{**BASE, "flags": ("--seeds", "2")})
+    with pytest.raises(ValueError, match=r"Grid.expected_flags may not set per-cell flags.*'K'"):
+        grid.Grid(**{**BASE, "expected_flags": ("--prior", "open_loop", "--K", "2")})
 
 
 class FakeProcess:
