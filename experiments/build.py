@@ -141,6 +141,8 @@ def make_agent(args: argparse.Namespace, delay: DelayConfig, env) -> tuple[objec
             dmax_action=delay.dmax_action,
             K=args.K,
             model=args.execution_model,
+            prior=args.prior,
+            expected_state=args.expected_state,
             train_actions=args.train_actions,
             true_pmf=delay.action_delay if args.true_pmf else None,
             pred_steps=max(1, min(delay.dmax_obs, config.batch_length)),

@@ -37,6 +37,12 @@ BELIEFS = ("issued", "mode", "expected", "executed")
 EXPECTED_MODELS = ("paper", "exact", "collapsed")
 #: ``delayjax.dreamer.delayed.METHODS``: the model-based methods on the delayed task.
 DELAYED_METHODS = ("dreamer", "extended", "latent", "expected")
+#: ``delayjax.dreamer.delayed.PRIORS``, ``delayjax.dreamer.delayed.EXPECTED_STATES``.
+PRIORS = ("closed_loop", "open_loop", "open_loop_eq3")
+EXPECTED_STATES = ("mean", "sample")
+#: The delayed methods that model the executed action's age chain (its stationary law, the
+#: Eq. 9 estimate, the most likely path), which assumes a fresh action delay per message.
+CHAIN_METHODS = ("latent", "expected")
 #: The paper's model-free baselines (``delayjax.baselines``).
 MODEL_FREE = ("memoryless", "dcac", "dtrpo")
 METHODS = ("oracle", *MODEL_FREE, *DELAYED_METHODS)  # the order of Table 1's rows
@@ -120,8 +126,28 @@ def build_parser() -> argparse.ArgumentParser:
         "--execution-model",
         default="exact",
         choices=EXPECTED_MODELS,
-        help="execution model of expected: exact (default: the age chain, the true law under "
-        "per-message delays), paper (Eq. 4, 7-8 as published) or collapsed (one branch per age).",
+        help="execution model of expected (and of latent's most likely path): exact (default; "
+        "this project's extension, not the paper's: the exact Markov chain of the executed "
+        "action's age, the true law under per-message delays), paper (the paper's Eq. 7-8 as "
+        "published) or collapsed (the exact chain, one merged state per age).",
+    )
+    parser.add_argument(
+        "--prior",
+        default="closed_loop",
+        choices=PRIORS,
+        help="KL prior of expected in training: closed_loop (default; this project's: every "
+        "branch of the delay tree also observes each step), open_loop (the paper's Sec. 4.4 as "
+        "written: from the block-start posterior the branches imagine with the prior for K "
+        "steps and the level-wise expectation is the prior; z-bar the prior mixture) or "
+        "open_loop_eq3 (the same with z-bar = p(z | h-bar), Eq. 3).",
+    )
+    parser.add_argument(
+        "--expected-state",
+        default="mean",
+        choices=EXPECTED_STATES,
+        help="z of the expected latent that the actor and GRU see at inference (expected): "
+        "mean (default: the merged law, probability vectors) or sample (a one-hot sample of "
+        "it, straight-through, like every training input).",
     )
     parser.add_argument(
         "--train-actions",
@@ -341,11 +367,39 @@ def check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--train-ratio must be > 0, got {args.train_ratio}")
     for flag in ("obs_delay", "action_delay"):
         check_delay_spec(getattr(args, flag))
+    check_delay_mode(args)
     if args.no_logdir and (args.logdir is not None or args.resume is not None):
         given = "--logdir" if args.logdir is not None else "--resume"
         raise ValueError(f"--no-logdir saves nothing, so it cannot go with {given}")
     if args.from_step is not None and args.resume is None:
         raise ValueError("--from-step N needs --resume DIR (the run whose checkpoint N to use)")
+
+
+def check_delay_mode(args: argparse.Namespace) -> None:
+    """Refuses ``--delay-mode per_episode`` for an agent that models the executed action's age
+    chain (``latent``, ``expected``, or a delayed method trained with a belief other than
+    ``issued``): that chain, the Eq. 9 estimate and the most likely path assume a fresh action
+    delay per message, and with one delay per episode they are wrong. Raises ``ValueError``
+    naming the alternatives."""
+    if args.delay_mode != "per_episode":
+        return
+    why = (
+        "with --delay-mode per_episode the action delay is constant within an episode, so the "
+        "stationary chain of the executed action's age, its Eq. 9 estimate and the most likely "
+        "path are wrong"
+    )
+    if args.method in CHAIN_METHODS:
+        others = [m for m in METHODS if m not in CHAIN_METHODS]
+        raise ValueError(
+            f"--method {args.method} models the execution chain, but {why}; use --delay-mode "
+            f"per_message, or a method that does not model it: {', '.join(others)}"
+        )
+    belief = args.train_actions or "issued"
+    if args.method in DELAYED_METHODS and belief != "issued":
+        raise ValueError(
+            f"--train-actions {belief} models the execution chain, but {why}; use --delay-mode "
+            "per_message, or --train-actions issued"
+        )
 
 
 def sac_batch_size(args: argparse.Namespace) -> int:

@@ -103,7 +103,10 @@ def _method_text(args: argparse.Namespace) -> str:
         pixels = ", DrQ encoder from pixels" if args.obs == "pixels" else ""
         return f" ({family}{pixels})"
     pmf = "true" if args.true_pmf else "estimated online"
-    extra = f"K={args.K}, {args.execution_model} model, " if args.method == "expected" else ""
+    extra = ""
+    if args.method == "expected":
+        extra = f"K={args.K}, {args.execution_model} model, {args.prior} prior, "
+        extra += f"{args.expected_state} state, "
     train = f", trained with {args.train_actions} actions" if args.train_actions else ""
     return f" ({extra}{pmf} delay pmf{train})"
 

@@ -30,7 +30,8 @@ def test_train_defaults_are_the_papers_protocol(capsys):
     assert "task finger_spin, observation delay 0..8, action delay 0..4 (per_message)" in out
     assert "environment: MJX finger_spin, fast physics, obs pixels (64, 64, 3), 2 actions" in out
     assert "500 agent steps per episode, 16 envs" in out
-    assert "method expected (K=4, exact model, estimated online delay pmf)" in out
+    want = "method expected (K=4, exact model, closed_loop prior, mean state, estimated online"
+    assert want in out
     # 10,494,158 (the official count) + the actor's and critic's inputs of 12 actions x 2
     assert "preset size12m, 10,503,366 parameters, bfloat16 compute, batch 16x64" in out
     assert "train ratio 512 (8 updates per 1 env steps)" in out
@@ -82,9 +83,10 @@ def test_plan_cuts_frames_into_whole_chunks_and_reports(frames, envs, repeat, bl
 
 def test_delayed_method_describes_its_agent_and_replay(capsys):
     argv = ["--task", "cartpole_balance", "--obs", "proprio", "--preset", "debug"]
-    assert train.main([*argv, "--method", "expected", "--K", "2", "--dry-run"]) == 0
+    more = ["--prior", "open_loop", "--expected-state", "sample", "--execution-model", "paper"]
+    assert train.main([*argv, "--method", "expected", "--K", "2", *more, "--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert "method expected (K=2, exact model, estimated online delay pmf)" in out
+    assert "method expected (K=2, paper model, open_loop prior, sample state, estimated" in out
     assert "action_buffer: float32[12,1]" in out and "valid: bool[]" in out
     assert train.main([*argv, "--method", "latent", "--true-pmf", "--dry-run"]) == 0
     assert "method latent (true delay pmf)" in capsys.readouterr().out
@@ -124,6 +126,8 @@ def test_bad_flags_are_clear_errors(argv, message, capsys):
         (["--method", "sac"], "invalid choice: 'sac'"),
         (["--task", "finger_spn"], "walker_run"),
         (["--execution-model", "mean"], "'paper', 'exact', 'collapsed'"),
+        (["--prior", "open"], "'closed_loop', 'open_loop', 'open_loop_eq3'"),
+        (["--expected-state", "mode"], "choose from 'mean', 'sample'"),
         (["--obs", "rgb"], "choose from 'pixels', 'proprio'"),
         (["--delay-mode", "sometimes"], "per_message"),
         (["--frames", "many"], "invalid int value: 'many'"),
@@ -364,7 +368,7 @@ def test_flag_choices_are_the_librarys_own():
     from delayjax.delays import distributions
     from delayjax.dreamer import PRESETS
     from delayjax.dreamer.beliefs import BELIEFS
-    from delayjax.dreamer.delayed import METHODS
+    from delayjax.dreamer.delayed import EXPECTED_STATES, METHODS, PRIORS
     from delayjax.expected import EXPECTED_MODELS
 
     assert flags.TASKS == envs.TASKS and flags.OBS == envs.dmc.OBS
@@ -372,6 +376,7 @@ def test_flag_choices_are_the_librarys_own():
     assert flags.BELIEFS == BELIEFS and flags.EXPECTED_MODELS == EXPECTED_MODELS
     assert flags.DELAYED_METHODS == METHODS and flags.SPEC_FORMS == distributions.SPEC_FORMS
     assert flags.MAX_ACTION_REPEAT == envs.dmc.MAX_ACTION_REPEAT
+    assert flags.PRIORS == PRIORS and flags.EXPECTED_STATES == EXPECTED_STATES
 
 
 _SPEC_PARTS = ["uniform", "constant", "geometric", "pmf", "poisson", "", "3", "-1", "0", "x"]
@@ -414,8 +419,9 @@ def test_a_bad_flag_is_refused_before_jax_is_imported():
     code = (
         "import sys; from experiments import train; "
         "codes = [train.main(a) for a in (['--frames', '0'], ['--action-delay', 'uniform:x'], "
-        "['--action-repeat', '0'], ['--no-logdir', '--logdir', 'x'], ['--from-step', '3'])]; "
-        "assert codes == [2] * 5, codes; "
+        "['--action-repeat', '0'], ['--no-logdir', '--logdir', 'x'], ['--from-step', '3'], "
+        "['--delay-mode', 'per_episode'])]; "
+        "assert codes == [2] * 6, codes; "
         "heavy = [m for m in ('jax', 'mujoco', 'flax', 'delayjax') if m in sys.modules]; "
         "assert not heavy, heavy"
     )
@@ -429,6 +435,7 @@ def test_a_bad_flag_is_refused_before_jax_is_imported():
     assert err[2] == "error: --action-repeat: action_repeat must be in 1..1000, got 0"
     assert err[3] == "error: --no-logdir saves nothing, so it cannot go with --logdir"
     assert err[4].startswith("error: --from-step N needs --resume DIR")
+    assert err[5].startswith("error: --method expected models the execution chain, but with")
 
 
 def test_a_run_directory_is_made_by_default(tmp_path, monkeypatch):
@@ -588,3 +595,65 @@ def test_xla_logs_are_quiet_unless_verbose(verbose):
     assert done.returncode == 0 and done.stdout.strip() == "6.0", done.stderr[-2000:]
     lines = done.stderr.splitlines()
     assert (len(lines) > 100) if verbose else (lines == []), lines[:5]
+
+
+# -- the expected agent's options and the delay mode ---------------------------------------------
+
+
+def test_prior_and_expected_state_reach_the_agent_and_default_to_the_projects():
+    from delayjax.dreamer.delayed import DelayedDreamer
+
+    env = argparse.Namespace(observation_shape=(5,), action_size=2)
+    base = ["--obs", "proprio", "--preset", "debug", "--obs-delay", "uniform:1"]
+    args = flags.parse_args(base)
+    assert (args.prior, args.expected_state) == ("closed_loop", "mean")
+    for prior, state in (("open_loop", "sample"), ("open_loop_eq3", "mean")):
+        args = flags.parse_args([*base, "--prior", prior, "--expected-state", state])
+        agent, _ = build.make_agent(args, build.delay_config(args), env)
+        assert isinstance(agent, DelayedDreamer)
+        assert (agent.prior, agent.expected_state) == (prior, state)
+
+
+def test_resume_compares_prior_and_expected_state_and_fills_them_in_for_older_runs(tmp_path):
+    saved = vars(flags.parse_args(["--prior", "open_loop"]))
+    (tmp_path / "config.json").write_text(json.dumps({"flags": saved}))
+    assert flags.parse_args(["--resume", str(tmp_path)]).prior == "open_loop"
+    with pytest.raises(ValueError, match=r"flags differ .*prior: 'open_loop' -> 'closed_loop'"):
+        flags.parse_args(["--resume", str(tmp_path), "--prior", "closed_loop"])
+    older = {k: v for k, v in saved.items() if k not in ("prior", "expected_state")}
+    (tmp_path / "config.json").write_text(json.dumps({"flags": older}))
+    args = flags.parse_args(["--resume", str(tmp_path)])  # a run saved before both flags
+    assert (args.prior, args.expected_state) == ("closed_loop", "mean")
+    with pytest.raises(ValueError, match=r"expected_state: 'mean' -> 'sample'"):
+        flags.parse_args(["--resume", str(tmp_path), "--expected-state", "sample"])
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["--method", "expected"], ["--method expected models the execution chain", "dtrpo"]),
+        (["--method", "latent"], ["--method latent", "dreamer, extended", "memoryless, dcac"]),
+        (["--method", "dreamer", "--train-actions", "mode"], ["--train-actions mode", "issued"]),
+        (["--method", "extended", "--train-actions", "executed"], ["--train-actions executed"]),
+    ],
+)
+def test_per_episode_delays_are_refused_for_the_execution_chain(argv, named):
+    """The refusal says why and names the alternatives; per-message delays are fine."""
+    with pytest.raises(ValueError) as err:
+        flags.parse_args([*argv, "--delay-mode", "per_episode"])
+    for text in ["constant within an episode", "--delay-mode per_message", *named]:
+        assert text in str(err.value)
+    assert flags.parse_args(argv).delay_mode == "per_message"
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--method", "dreamer"],
+        ["--method", "extended", "--train-actions", "issued"],
+        ["--method", "oracle"],
+        *(["--method", m] for m in flags.MODEL_FREE),
+    ],
+)
+def test_per_episode_delays_are_kept_for_methods_without_the_chain(argv):
+    assert flags.parse_args([*argv, "--delay-mode", "per_episode"]).delay_mode == "per_episode"

@@ -7,7 +7,8 @@ the drain after an episode and the first ``dmax_o`` steps are stored as ``valid 
 masked out of the losses), while the executed ages it reports feed the delay statistics
 (paper Eq. 9). Episode returns count the rewards the agent receives. The environments are
 ``envs.VectorEnv(DelayedEnv(...), num_envs, auto_reset=False)``: the wrapper starts episodes
-itself.
+itself. An agent that models the executed action's age chain is refused on environments
+with one action delay per episode (``action_mode="per_episode"``), where that chain is wrong.
 """
 
 from __future__ import annotations
@@ -27,6 +28,12 @@ def delayed_envs(env: DelayedEnv, num_envs: int) -> VectorEnv:
     if not isinstance(env, DelayedEnv):
         raise TypeError(f"env must be a DelayedEnv, got {type(env).__name__}")
     return VectorEnv(env, num_envs, auto_reset=False)
+
+
+def uses_age_chain(agent: DelayedDreamer) -> bool:
+    """Whether ``agent`` models the executed action's age chain (in training or acting):
+    ``latent``, ``expected``, or a training belief other than ``issued``."""
+    return agent.method in ("latent", "expected") or agent.belief != "issued"
 
 
 class DelayedLoop(Loop):
@@ -50,6 +57,15 @@ class DelayedLoop(Loop):
                 f"the agent was built for dmax_obs={agent.dmax_obs}, dmax_action="
                 f"{agent.dmax_action} but the environment has {cfg.dmax_obs}, {cfg.dmax_action}"
             )
+        if cfg.action_mode == "per_episode" and uses_age_chain(agent):
+            raise ValueError(
+                f"the agent (method {agent.method!r}, training belief {agent.belief!r}) models "
+                "the executed action's age chain, which assumes a fresh action delay per "
+                "message, but the environment draws one action delay per episode (action_mode="
+                "'per_episode'), so the chain, its Eq. 9 estimate and the most likely path "
+                "would be wrong; use action_mode='per_message', or method 'dreamer' or "
+                "'extended' with train_actions None or 'issued'"
+            )
         super().__init__(agent, env, config, seeds, fused)
 
     def _interact(self, state: LoopState, key: jax.Array) -> LoopState:
@@ -68,4 +84,4 @@ class DelayedLoop(Loop):
         )
 
 
-__all__ = ["DelayedLoop", "delayed_envs"]
+__all__ = ["DelayedLoop", "delayed_envs", "uses_age_chain"]
