@@ -2,13 +2,14 @@
 
 from delayjax import checkpoint, delays, dreamer, envs, replay
 from delayjax.delays import DelayConfig, DelayedEnv
-from delayjax.expected import expected_latent, expected_latent_plan
+from delayjax.expected import Merged, expected_latent, expected_latent_plan
 
 __version__ = "0.1.0"
 
 __all__ = [
     "DelayConfig",
     "DelayedEnv",
+    "Merged",
     "__version__",
     "checkpoint",
     "delays",

@@ -355,15 +355,14 @@ def _tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: _Steps
         outs, frontier = [], None
         for m in range(inputs.t.shape[0]):
             inp = _take(inputs, m)
-            ages_tab, parent_tab, valid_tab = tables[m]
             last_reset = jnp.where(inp.reset, inp.t, last_reset)
             if static:
-                ages, parent, valid = ages_tab[m], parent_tab[m], valid_tab[m]
+                ages, parent, valid = (v[m] for v in tables[m])
                 restart = m == 0
             else:
                 restart = (m == 0) | inp.reset | (inp.t <= 0)
                 depth = jnp.where(restart, 0, frontier[3] + 1) if m else jnp.zeros((), jnp.int32)
-                ages, parent, valid = ages_tab[depth], parent_tab[depth], valid_tab[depth]
+                ages, parent, valid = (jnp.asarray(v)[depth] for v in tables[m])
                 if m:
                     src = _where(inp.reset, reset_state, start)
             acts = _actions(issued, inp.t, ages, last_reset, d)

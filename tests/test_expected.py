@@ -466,3 +466,273 @@ def test_the_default_execution_model_is_exact_as_in_the_agent_and_the_cli():
 
     fields = {f.name: f.default for f in dataclasses.fields(DelayedDreamer)}
     assert fields["model"] == "exact"
+
+
+# -- resets, known reports and per-step inputs ---------------------------------------------------
+
+
+def block_starts(T, K, resets):
+    """The documented schedule: blocks of min(K, T) aligned to the first reset; every later
+    reset starts a block early."""
+    n = min(K, T)
+    if not resets.any():
+        return sorted(set(range(0, T, n)))
+    f = int(np.argmax(resets))
+    grid = {p for p in range(T) if (p - f) % n == 0}
+    return sorted({0} | grid | {int(r) for r in np.flatnonzero(resets)})
+
+
+def reference_events(
+    step, merge, s0, issued, pmf, T, K, model, init_age, xs, resets, reports, s_reset
+):
+    """Trees with resets and reports, every path of every block enumerated (float64)."""
+    d = pmf.size - 1
+    P, marg = np_transition(pmf), np_paper_marginal(pmf)
+    law = np_stationary(pmf) if init_age is None else np.eye(d + 1)[init_age]
+    starts = [*block_starts(T, K, resets), T]
+    outs, state, last_reset = [], s0, None
+    for s, e in itertools.pairwise(starts):
+        if resets[s]:
+            first, state = np.eye(d + 1)[0], s_reset
+        elif model == "paper":
+            first = marg
+        else:
+            first = (np.eye(d + 1)[reports[s]] if reports[s] >= 0 else law) @ P
+        if resets[s]:
+            last_reset = s
+        for j in range(e - s):
+            states, probs, ends = [], [], []
+            for path in itertools.product(range(d + 1), repeat=j + 1):
+                p = first[path[0]]
+                for a, b in itertools.pairwise(path):
+                    p *= marg[b] if model == "paper" else P[a, b]
+                x = state
+                for i, age in enumerate(path):
+                    k = s + i
+                    act = issued[k + d - age]
+                    if last_reset is not None and k - age <= last_reset:
+                        act = np.zeros_like(act)
+                    x = step(x, act, xs[k])
+                states.append(x)
+                probs.append(p)
+                ends.append(path[-1])
+            probs = np.array(probs)
+            outs.append(merge(states, probs, xs[s + j]))
+        law = np.zeros(d + 1)
+        np.add.at(law, np.array(ends), probs)
+        state = outs[-1]
+    return outs
+
+
+def event_transition(params):
+    """``step(s, a, x)`` and ``merge(states, w, x)`` that use their per-step input ``x``."""
+
+    def step(s, a, x, xp=jnp):
+        h = xp.tanh(
+            params["W2"] @ xp.tanh(params["W1"] @ xp.concatenate([s["h"], a]) + params["b1"]) + x
+        )
+        return {"h": h}
+
+    def merge(states, w, x, xp=jnp):
+        if xp is np:
+            h = np.tensordot(w, np.stack([s["h"] for s in states]), axes=1)
+        else:
+            h = jnp.tensordot(w, states["h"], axes=1)
+        return {"h": h}
+
+    return step, merge
+
+
+def event_case(seed, d, T, n_resets):
+    rng = np.random.default_rng(seed)
+    pmf, params, s0, issued = setup(seed, d, T, "tanh_mlp")
+    xs = rng.normal(size=(T, S)) * 0.3
+    resets = np.zeros(T, bool)
+    resets[rng.choice(T, size=n_resets, replace=False)] = True
+    reports = np.where(rng.random(T) < 0.5, rng.integers(0, d + 1, T), -1)
+    s_reset = {"h": rng.normal(size=S)}
+    return pmf, params, {"h": s0["h"]}, issued, xs, resets, reports, s_reset
+
+
+EVENT_CASES = [(1, 5, 2, 1), (2, 6, 3, 1), (2, 7, 2, 2), (3, 5, 4, 2), (2, 4, 4, 1), (2, 6, 1, 2)]
+
+
+@pytest.mark.parametrize("model", ["paper", "exact"])
+@pytest.mark.parametrize("d, T, K, n_resets", EVENT_CASES)
+def test_resets_reports_and_inputs_equal_enumeration(model, d, T, K, n_resets):
+    with jax.enable_x64(True):
+        pmf, params, s0, issued, xs, resets, reports, s_reset = event_case(
+            d * 10 + T + K, d, T, n_resets
+        )
+        step, merge = event_transition(jax.tree.map(jnp.asarray, params))
+        np_step = lambda s, a, x: step(s, a, x, xp=np)  # noqa: E731
+        np_merge = lambda st_, w, x: merge(st_, w, x, xp=np)  # noqa: E731
+        want = reference_events(
+            np_step, np_merge, s0, issued, pmf, T, K, model, 1, xs, resets, reports, s_reset
+        )
+        per_step, last, _ = jax.jit(
+            lambda s, i, p, x, r, rep: dj.expected_latent(
+                step,
+                s,
+                i,
+                p,
+                horizon=T,
+                K=K,
+                model=model,
+                merge=merge,
+                init_age=1,
+                inputs=x,
+                resets=r,
+                reports=rep,
+                reset_state=s_reset,
+            )
+        )(s0, issued, pmf, xs, resets, reports)
+        for k in range(T):
+            np.testing.assert_allclose(per_step["h"][k], want[k]["h"], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(last["h"], want[-1]["h"], rtol=1e-10, atol=1e-12)
+
+
+def reference_collapsed_events(
+    step, merge, s0, issued, pmf, T, K, init_age, xs, resets, reports, s_reset
+):
+    d = pmf.size - 1
+    P = np_transition(pmf)
+    q = np_stationary(pmf) if init_age is None else np.eye(d + 1)[init_age]
+    branches, merged, since, last_reset, outs = [s0] * (d + 1), s0, 0, None, []
+    for k in range(T):
+        if k == 0 or resets[k] or (reports[k] >= 0 and since >= K):
+            source = s_reset if resets[k] else (s0 if k == 0 else merged)
+            branches = [source] * (d + 1)
+            if reports[k] >= 0:
+                q = np.eye(d + 1)[reports[k]]
+            since = 0
+        if resets[k]:
+            last_reset = k
+        joint = q[:, None] * P
+        new = []
+        for b in range(d + 1):
+            act = issued[k + d - b]
+            if last_reset is not None and k - b <= last_reset:
+                act = np.zeros_like(act)
+            cands = [step(branches[a], act, xs[k]) for a in range(d + 1)]
+            w = (
+                joint[:, b] / joint[:, b].sum()
+                if joint[:, b].sum() > 0
+                else np.ones(d + 1) / (d + 1)
+            )
+            new.append(merge(cands, w, xs[k]))
+        branches = new
+        q = np.eye(d + 1)[0] if resets[k] else joint.sum(axis=0)
+        merged = merge(branches, q, xs[k])
+        outs.append(merged)
+        since += 1
+    return outs
+
+
+@pytest.mark.parametrize("d, T, K, n_resets", EVENT_CASES)
+def test_collapsed_with_resets_and_reports_equals_its_reference(d, T, K, n_resets):
+    with jax.enable_x64(True):
+        pmf, params, s0, issued, xs, resets, reports, s_reset = event_case(
+            d + T * K, d, T, n_resets
+        )
+        step, merge = event_transition(jax.tree.map(jnp.asarray, params))
+        want = reference_collapsed_events(
+            lambda s, a, x: step(s, a, x, xp=np),
+            lambda st_, w, x: merge(st_, w, x, xp=np),
+            s0,
+            issued,
+            pmf,
+            T,
+            K,
+            None,
+            xs,
+            resets,
+            reports,
+            s_reset,
+        )
+        per_step, _, _ = dj.expected_latent(
+            step,
+            s0,
+            issued,
+            pmf,
+            horizon=T,
+            K=K,
+            model="collapsed",
+            merge=merge,
+            inputs=xs,
+            resets=resets,
+            reports=reports,
+            reset_state=s_reset,
+        )
+        for k in range(T):
+            np.testing.assert_allclose(per_step["h"][k], want[k]["h"], rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("model", ["paper", "exact", "collapsed"])
+@pytest.mark.parametrize("K", [2, 4])
+def test_actions_before_a_reset_change_nothing_from_it_on(model, K):
+    """Bitwise in float32: the tree restarts at a reset, whatever was issued before it."""
+    rng = np.random.default_rng(K)
+    d, T, r = 3, 9, 5
+    params = jax.tree.map(lambda v: jnp.asarray(v, jnp.float32), make_params(rng, "tanh_mlp"))
+    step, merge = transition(params, "tanh_mlp", jnp)
+    s0 = {k: jnp.asarray(rng.normal(size=S), jnp.float32) for k in ("h", "z")}
+    issued = rng.normal(size=(d + T, A)).astype(np.float32)
+    resets = np.arange(T) == r
+    run = jax.jit(
+        lambda i: dj.expected_latent(
+            step,
+            s0,
+            i,
+            delays.uniform(d),
+            horizon=T,
+            K=K,
+            model=model,
+            merge=merge,
+            resets=jnp.asarray(resets),
+        )[0]
+    )
+    base = run(issued)
+    changed = issued.copy()
+    changed[: r + d + 1] = rng.normal(size=(r + d + 1, A))  # every action issued before step r+1
+    other = run(changed)
+    for name in ("h", "z"):
+        np.testing.assert_array_equal(np.asarray(base[name][r:]), np.asarray(other[name][r:]))
+        assert not np.allclose(base[name][:r], other[name][:r])
+
+
+def test_merge_extras_are_stacked_per_step():
+    rng = np.random.default_rng(3)
+    d, T = 2, 5
+    params = jax.tree.map(jnp.asarray, make_params(rng, "tanh_mlp"))
+    step, merge = transition(params, "tanh_mlp", jnp)
+
+    def with_extra(states, w):
+        return dj.Merged(merge(states, w), {"spread": jnp.tensordot(w, jnp.square(states["h"]), 1)})
+
+    s0 = {k: jnp.asarray(rng.normal(size=S), jnp.float32) for k in ("h", "z")}
+    issued = jnp.asarray(rng.normal(size=(d + T, A)), jnp.float32)
+    kw = dict(horizon=T, K=2, model="exact")
+    plain, _, _ = dj.expected_latent(step, s0, issued, delays.uniform(d), merge=merge, **kw)
+    out, last, _ = dj.expected_latent(step, s0, issued, delays.uniform(d), merge=with_extra, **kw)
+    assert isinstance(out, dj.Merged) and out.extra["spread"].shape == (T, S)
+    np.testing.assert_allclose(out.state["h"], plain["h"], rtol=1e-6)
+    np.testing.assert_allclose(last["h"], plain["h"][-1], rtol=1e-6)
+    assert bool(jnp.all(out.extra["spread"] >= jnp.square(out.state["h"]) - 1e-5))  # Jensen
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(resets=np.zeros(3, bool)), "resets must have shape"),
+        (dict(resets=np.zeros(4, np.int32)), "resets must be boolean"),
+        (dict(reports=np.zeros(4)), "reports must be integer"),
+        (dict(inputs=np.zeros((3, 2))), "inputs leaves must lead with"),
+    ],
+)
+def test_bad_step_arguments_are_clear_errors(kwargs, message):
+    step = lambda s, a, *x: s + a.sum()  # noqa: E731
+    with pytest.raises(ValueError, match=message):
+        dj.expected_latent(
+            step, jnp.ones(2), jnp.ones((6, 1)), delays.uniform(2), horizon=4, K=2, **kwargs
+        )
