@@ -301,6 +301,7 @@ def check_delay_spec(spec: str) -> int:
             name = "dmax" if kind == "uniform" else "delay"
             return _steps(args[0], name)
         if kind == "geometric" and len(args) == 2:
+            int(args[0]), float(args[1])  # both convert before dmax is checked, as in parse
             dmax, p = _steps(args[0], "dmax"), float(args[1])
             if not 0.0 < p <= 1.0:
                 raise ValueError(

@@ -16,7 +16,7 @@ import time
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from delayjax.checkpoint import CheckpointError
@@ -383,6 +383,7 @@ _SPEC_PARTS = ["uniform", "constant", "geometric", "pmf", "poisson", "", "3", "-
 
 
 @settings(max_examples=300, deadline=None)
+@example("geometric:-1:")  # a bad dmax and a bad p: the conversion error comes first
 @given(
     st.one_of(
         st.builds(
