@@ -3,6 +3,8 @@ by hand, end-to-end runs on a delayed task, and the replayed stream against the 
 
 from __future__ import annotations
 
+import itertools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,6 +39,11 @@ def _batch(agent: Dreamer, B: int, L: int, seed: int, dmax_a: int = 0, first: bo
             out[k] = jnp.asarray(rng.normal(size=shape), s.dtype)
     out.setdefault("valid", jnp.ones((B, L), bool))
     out["valid"] = jnp.ones((B, L), bool)
+    if "action_buffer" in out:  # one issued sequence: each buffer holds the N actions before it
+        N = out["action_buffer"].shape[2]
+        issued = jnp.asarray(rng.normal(size=(B, N + L, out["action"].shape[-1])), jnp.float32)
+        out["action"] = issued[:, N:]
+        out["action_buffer"] = jnp.stack([issued[:, k : k + N] for k in range(L)], 1)
     return out
 
 
@@ -293,3 +300,275 @@ def test_with_a_constant_action_delay_the_expected_filter_is_the_executed_path(K
     np.testing.assert_allclose(post.stoch, want.stoch, atol=1e-6)
     np.testing.assert_allclose(post_probs, unimix(logits, CFG.unimix), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(prior, want_prior, rtol=1e-5, atol=1e-7)
+
+
+# -- issue 21: episode starts, one filter for acting and training, the readings ---------------
+
+
+def _episode_batch(agent, B, L, r, seed):
+    """A window ``[B, L]`` whose episode starts at record ``r`` (``is_first``, ``prev_age = 0``,
+    the wrapper's zeroed buffer entries before the start) and no other start."""
+    batch = _batch(agent, B, L, seed=seed, dmax_a=agent.dmax_action, first=False)
+    N = agent.buffer_size
+    first = jnp.zeros((B, L), bool).at[:, r].set(True)
+    k = jnp.arange(L)[:, None] - N + jnp.arange(N)[None]  # record index of each buffer entry
+    stale = (jnp.arange(L)[:, None] >= r) & (k < r)
+    return dict(
+        batch,
+        is_first=first,
+        prev_age=batch["prev_age"].at[:, r].set(0),
+        action_buffer=jnp.where(stale[None, :, :, None], 0.0, batch["action_buffer"]),
+    )
+
+
+def _renoise(agent, B, T, seed):
+    c = agent.config
+    return jax.random.gumbel(jax.random.PRNGKey(seed), (B, T, c.stoch, c.classes))
+
+
+RESTART_CASES = [
+    (model, K, "closed_loop") for model in ("paper", "exact", "collapsed") for K in (2, 4)
+] + [("exact", 2, "open_loop"), ("exact", 4, "open_loop_eq3"), ("paper", 4, "open_loop")]
+
+
+@pytest.mark.parametrize(("model", "K", "prior"), RESTART_CASES)
+def test_an_episode_start_inside_a_block_restarts_the_filter(model, K, prior):
+    """Actions issued before an episode start change nothing at or after it (bitwise, float32),
+    and from the start on the filter is that of a window that begins at the start."""
+    agent = DelayedDreamer(
+        CFG, OBS, 2, method="expected", dmax_obs=1, dmax_action=2, K=K, model=model, prior=prior
+    )
+    state = agent.init(jax.random.PRNGKey(1))
+    B, L, r = 2, 11, 4  # record 4 starts the episode: filter step 3, inside a block for K = 2, 4
+    batch = _episode_batch(agent, B, L, r, seed=5)
+    params, pmf = state.params, jnp.asarray([0.5, 0.3, 0.2])
+    start = RSSMState(
+        jax.random.normal(jax.random.PRNGKey(4), (B, CFG.deter)),
+        jax.nn.one_hot(batch["stoch"][:, 0], CFG.classes),
+    )
+    noise = _renoise(agent, B, L - 1, 7)
+    open_noise = _renoise(agent, B, L - 1, 8)
+    run = jax.jit(
+        lambda b, s, n, o: agent.observe_noise(
+            params, s, agent._flat_apply("enc", params["enc"], b["obs"][:, 1:]), b, pmf, n, o
+        )
+    )
+    base = run(batch, start, noise, open_noise)
+    rng = np.random.default_rng(0)
+    other = dict(batch, action=batch["action"].at[:, :r].set(rng.normal(size=(B, r, 2))))
+    buf = np.asarray(batch["action_buffer"]).copy()
+    buf[:, :r] = rng.normal(size=buf[:, :r].shape)  # the old episode's records hold other actions
+    other["action_buffer"] = jnp.asarray(buf)
+    changed = run(other, start, noise, open_noise)
+    s = r - 1  # the filter step that produces record r
+    for a, b in zip(jax.tree.leaves(base), jax.tree.leaves(changed), strict=True):
+        np.testing.assert_array_equal(np.asarray(a)[:, s:], np.asarray(b)[:, s:])
+    assert not np.allclose(base[0].deter[:, s - 1], changed[0].deter[:, s - 1])
+    # The window that begins at the start (its record 1 is the first record), same noise.
+    tail = jax.tree.map(lambda x: x[:, s:], batch)
+    fresh = run(tail, jax.tree.map(lambda x: x[::-1], start), noise[:, s:], open_noise[:, s:])
+    for a, b in zip(jax.tree.leaves(base), jax.tree.leaves(fresh), strict=True):
+        np.testing.assert_allclose(np.asarray(a)[:, s:], np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+ACT_CASES = [
+    dict(method="dreamer"),
+    dict(method="extended"),
+    dict(method="latent"),
+    dict(method="expected", K=1, model="exact"),
+    dict(method="expected", K=1, model="paper"),
+    dict(method="expected", K=1, model="collapsed"),
+    dict(method="expected", K=1, model="exact", train_actions="executed"),
+]
+
+
+@pytest.mark.parametrize("kwargs", ACT_CASES, ids=lambda k: "-".join(map(str, k.values())))
+def test_the_acting_filter_is_the_training_filter(kwargs):
+    """With a constant observation delay every decision holds at most one new observation: the
+    acting carry's posterior at each held observation equals the training filter's over the
+    released stream, given the same noise (float32; K = 1)."""
+    E, steps, G = 3, 16, 3
+    env = DelayedEnv(
+        LinearEnv(action_size=2, episode_length=5),
+        DelayConfig(obs_delay=constant(2, 2), action_delay=uniform(2)),
+    )
+    agent = DelayedDreamer(CFG, (5,), 2, dmax_obs=2, dmax_action=2, **kwargs)
+    params = agent.init(jax.random.PRNGKey(2)).params
+    pmf = jnp.asarray([0.2, 0.5, 0.3])
+    env_state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), E))
+    carry = agent.act_initial(E)
+    act = jax.jit(agent.act, static_argnames=("explore",))
+    step = jax.jit(jax.vmap(env.step))
+    c = agent.config
+    held_noise, held_posts, records = {}, [], []
+    episode = np.full(E, -1)
+    for t in range(steps):
+        key = jax.random.PRNGKey(100 + t)
+        first = np.asarray(env_state.first)
+        episode = episode + first
+        action, new = act(params, carry, env_state.obs, env_state.first, key, delay=pmf)
+        fresh = first | (np.asarray(new.held_at) != np.asarray(carry.held_at))
+        k_filter = jax.random.split(key, 3)[0]
+        noise = np.asarray(
+            jax.random.gumbel(jax.random.split(k_filter, G)[0], (E, c.stoch, c.classes))
+        )
+        for e in np.flatnonzero(fresh):
+            at = (int(episode[e]), int(new.held_at[e]))
+            held_noise[e, at] = noise[e]
+            held_posts.append((e, at, np.asarray(new.post.deter[e]), np.asarray(new.post.stoch[e])))
+        carry = new
+        env_state = step(env_state, jnp.clip(action, -1, 1))
+        records.append(agent.stream_record(env_state.record))
+    batch = jax.tree.map(lambda *x: jnp.stack(x, 1), *records)  # [E, steps]
+    where, count = {}, np.full(E, -1)
+    for j in range(steps):
+        for e in range(E):
+            count[e] += bool(batch["is_first"][e, j])
+            if batch["valid"][e, j]:
+                where[e, (int(count[e]), int(records[j]["obs"][e, -1]))] = j
+    noise = np.asarray(_renoise(agent, E, steps - 1, 9)).copy()
+    for (e, at), value in held_noise.items():
+        if (e, at) in where and where[e, at] >= 1:
+            noise[e, where[e, at] - 1] = value  # filter step j - 1 produces record j
+    tokens = agent._flat_apply("enc", params["enc"], batch["obs"][:, 1:])
+    start = agent.rssm.initial(E)
+    post, _, _ = agent.observe_noise(params, start, tokens, batch, pmf, jnp.asarray(noise))
+    compared = 0
+    for e, at, deter, stoch in held_posts:
+        j = where.get((e, at))
+        if j is None or j < 1:
+            continue
+        np.testing.assert_allclose(post.deter[e, j - 1], deter, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(post.stoch[e, j - 1].argmax(-1), stoch.argmax(-1))
+        compared += 1
+    assert compared >= 2 * E  # several held observations of every environment, episode starts too
+
+
+def _open_case(dmax_a: int, K: int, prior: str, model: str = "exact", seed: int = 0):
+    agent = DelayedDreamer(
+        CFG, OBS, 2, method="expected", dmax_obs=1, dmax_action=dmax_a, K=K, model=model,
+        prior=prior,
+    )  # fmt: skip
+    params = agent.init(jax.random.PRNGKey(seed)).params
+    B, L = 2, 8
+    batch = _batch(agent, B, L, seed=20 + seed, dmax_a=dmax_a, first=False)
+    start = RSSMState(
+        jax.random.normal(jax.random.PRNGKey(4), (B, CFG.deter)),
+        jax.nn.one_hot(batch["stoch"][:, 0], CFG.classes),
+    )
+    tokens = agent._flat_apply("enc", params["enc"], batch["obs"][:, 1:])
+    noise, open_noise = _renoise(agent, B, L - 1, 1), _renoise(agent, B, L - 1, 2)
+    pmf = jnp.asarray(np.random.default_rng(seed).dirichlet(np.ones(dmax_a + 1)), jnp.float32)
+    out = agent.observe_noise(params, start, tokens, batch, pmf, noise, open_noise)
+    return agent, params, batch, start, open_noise, pmf, out
+
+
+def test_open_and_closed_loop_priors_coincide_at_K1():
+    """The mixture readings coincide at K = 1; Eq. 3's ``p(z | h̄)`` differs from the mixture
+    in its prior only."""
+    *_, closed = _open_case(2, 1, "closed_loop")
+    *_, opened = _open_case(2, 1, "open_loop")
+    *_, eq3 = _open_case(2, 1, "open_loop_eq3")
+    for a, b in zip(jax.tree.leaves(closed), jax.tree.leaves(opened), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    for a, b in zip(jax.tree.leaves(closed[:2]), jax.tree.leaves(eq3[:2]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(closed[2], eq3[2], atol=1e-4)
+
+
+OPEN_CASES = [
+    (0, 3, "open_loop", "exact"),
+    (1, 2, "open_loop", "exact"),
+    (2, 3, "open_loop", "exact"),
+    (2, 2, "open_loop_eq3", "exact"),
+    (1, 3, "open_loop", "paper"),
+    (2, 2, "open_loop_eq3", "paper"),
+]
+
+
+@pytest.mark.parametrize(("dmax_a", "K", "prior", "model"), OPEN_CASES)
+def test_open_loop_prior_equals_an_enumeration_of_imagined_paths(dmax_a, K, prior, model):
+    """From the posterior before each block, every age path imagined with the prior (``z``
+    sampled with the level's noise); the level's prior is the path-weighted mixture of the
+    priors, or ``p(z | h̄)``. With ``dmax_a = 0`` this is DreamerV3's K-step open-loop prior."""
+    agent, params, batch, start, open_noise, pmf, (post, _, got) = _open_case(
+        dmax_a, K, prior, model
+    )
+    rssm, p, d = agent.rssm, params["rssm"], dmax_a
+    trans = _chain(np.asarray(pmf, np.float64))
+    raw = np.asarray([pmf[i] * np.prod(1 - np.asarray(pmf)[:i]) for i in range(d + 1)])
+    marginal = raw / raw.sum()
+    N, T = agent.buffer_size, got.shape[1]
+    issued = np.concatenate([batch["action_buffer"][:, 0, N - d :], batch["action"][:, :-1]], 1)
+    for b in range(2):
+        for j in range(0, T, K):
+            s0 = (
+                (start.deter[b], start.stoch[b])
+                if j == 0
+                else (post.deter[b, j - 1], post.stoch[b, j - 1])
+            )
+            first = np.eye(d + 1)[int(batch["prev_age"][b, j])] @ trans
+            for lvl in range(min(K, T - j)):
+                mix, hbar = 0.0, 0.0
+                for path in itertools.product(range(d + 1), repeat=lvl + 1):
+                    if model == "paper":
+                        w = np.prod(marginal[list(path)])
+                    else:
+                        w = first[path[0]] * np.prod(
+                            [trans[x, y] for x, y in itertools.pairwise(path)]
+                        )
+                    if w == 0:
+                        continue
+                    deter, stoch = s0
+                    for i, e in enumerate(path):
+                        a = jnp.asarray(issued[b, j + i + d - e])
+                        deter = rssm.core(p, deter[None], stoch[None], a[None])[0]
+                        probs = unimix(rssm.prior(p, deter), CFG.unimix)
+                        stoch = rssm.sample_noise(probs, open_noise[b, j + i])
+                    mix = mix + w * np.asarray(probs, np.float64)
+                    hbar = hbar + w * np.asarray(deter, np.float64)
+                if prior == "open_loop_eq3":
+                    h = jnp.asarray(hbar, jnp.float32)
+                    mix = np.asarray(unimix(rssm.prior(p, h), CFG.unimix))
+                np.testing.assert_allclose(got[b, j + lvl], mix, rtol=2e-5, atol=2e-6)
+
+
+def test_expected_state_mean_is_the_mixture_and_sample_its_one_hot_draw():
+    kw = dict(method="expected", dmax_obs=2, dmax_action=2, K=1)
+    mean_agent = DelayedDreamer(CFG, OBS, 2, expected_state="mean", **kw)
+    sample_agent = DelayedDreamer(CFG, OBS, 2, expected_state="sample", **kw)
+    params = mean_agent.init(jax.random.PRNGKey(3)).params
+    p, rssm, E, H, d = params["rssm"], mean_agent.rssm, 3, 2, 2
+    post = RSSMState(
+        jax.random.normal(jax.random.PRNGKey(1), (E, CFG.deter)),
+        jax.nn.one_hot(
+            jax.random.randint(jax.random.PRNGKey(2), (E, CFG.stoch), 0, CFG.classes), CFG.classes
+        ),
+    )
+    issued = jax.random.normal(jax.random.PRNGKey(5), (E, d + H, 2))
+    report, key = jnp.array([0, 2, 1]), jax.random.PRNGKey(6)
+    pmf = jnp.asarray([0.3, 0.3, 0.4])
+    mean = mean_agent._expected_now(p, post, issued, report, key, pmf)
+    sample = sample_agent._expected_now(p, post, issued, report, key, pmf)
+    trans = _chain(np.asarray(pmf, np.float64))
+    noise = jax.random.gumbel(jax.random.split(key, H)[0], (E, CFG.stoch, CFG.classes))
+    for b in range(E):
+        w = trans[int(report[b])]
+        mix, hbar = 0.0, 0.0
+        for e in range(d + 1):
+            h = rssm.core(p, post.deter[b : b + 1], post.stoch[b : b + 1], issued[b, d - e][None])[
+                0
+            ]
+            mix = mix + w[e] * np.asarray(unimix(rssm.prior(p, h), CFG.unimix), np.float64)
+            hbar = hbar + w[e] * np.asarray(h, np.float64)
+        np.testing.assert_allclose(mean.stoch[b, 0], mix, rtol=2e-5, atol=1e-6)
+        np.testing.assert_allclose(sample.deter[b, 0], hbar, rtol=1e-4, atol=1e-5)
+        want = np.argmax(np.log(mix) + np.asarray(noise[b]), -1)
+        np.testing.assert_array_equal(np.asarray(sample.stoch[b, 0]).argmax(-1), want)
+    s = np.asarray(sample.stoch)
+    # one-hot at every level (up to the straight-through estimator's float32 rounding)
+    np.testing.assert_allclose(s, np.round(s), atol=1e-6)
+    np.testing.assert_allclose(s.sum(-1), 1.0, atol=1e-6)
+    assert np.all(np.asarray(mean.stoch).max(-1) < 1) and not np.allclose(
+        mean.deter[:, 1], sample.deter[:, 1]
+    )

@@ -20,13 +20,30 @@ reported ages, the paper-ablation "expectation only at inference"). Imagination 
 follows the same belief (``executed`` imagines with ``expected``: no hindsight there), with
 the issued actions of the imagined steps pushed through the action buffer.
 
-The ``expected`` prior (Sec. 4.4): the window is cut into blocks of ``K`` steps; from the
-posterior at a block's start the branch tree over executed ages is expanded with
-:func:`delayjax.expected_latent` (model ``paper``, ``exact`` or ``collapsed``, started from the
-executor's report), and the merged state of each level — ``h̄ = Σ p(τ) h_τ`` and
-``z̄ = Σ p(τ) p(z | h_τ)``, Eq. 2 applied to both parts — gives the prior of that step. A step
-whose block crosses an episode start uses the one-step prior instead. With ``K = 1`` the prior is
-the one-step mixture the filter computes anyway.
+The world model's filter (:meth:`DelayedDreamer.filter`) is one function for training and
+acting. Path beliefs step one branch with the chosen age's action. ``expected`` expands the
+branch tree over executed ages with :func:`delayjax.expected_latent` (model ``paper``, ``exact``
+or ``collapsed``; blocks of ``K`` steps, each block's age law started from the executor's report
+at its first step): every branch ``τ`` steps with its own action and observes ``o_k``; a step's
+output is the branch-weighted state ``h̄``, the posterior and prior mixtures, and ``z`` sampled
+from the posterior mixture with the branches' shared noise. The KL prior (``prior``):
+
+* ``closed_loop`` (this project's): the prior mixture ``Σ p(τ) p(z | h_τ)`` of that tree, whose
+  branches also observed the block's earlier steps.
+* ``open_loop`` (the paper's Sec. 4.4 as written): the posterior chain is the ``K = 1`` filter;
+  from its state before each block the branches imagine with the prior for ``K`` steps
+  (Eq. 5-6) and each level's mixture is the prior; ``open_loop_eq3`` takes ``p(z | h̄)``
+  (Eq. 3) instead. With ``K = 1`` both readings are the closed-loop one.
+
+An episode start (``is_first``) restarts the tree: the branches start from the zero state, the
+actions issued before the start are the default zeros, the age law restarts from the start
+(``e_{-1} = 0``), and the blocks are aligned so that one begins at the window's first start, so
+that from it on the filter is that of a window beginning there. Acting runs the same filter from
+the last held observation's posterior over the steps to the new one (the skipped observations
+unobserved): with one new observation per decision and ``K = 1`` it is the training filter
+step for step; with ``K > 1`` acting merges at every held observation. The actor then sees the
+expected latent from the held posterior to the present (``expected_state``: ``z`` as the merged
+law, ``mean``, or a one-hot sample of it, ``sample``).
 
 Replay records add to DreamerV3's: ``valid`` (a real record), ``executed_age`` (``e_k``, the
 executor's report for step ``k``), ``prev_age`` (``e_{k-1}``, the report that came with
@@ -35,16 +52,13 @@ executor's report for step ``k``), ``prev_age`` (``e_{k-1}``, the report that ca
 
 from __future__ import annotations
 
-import functools
-import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
-from delayjax.delays import execution
 from delayjax.delays import stats as delay_stats
 from delayjax.delays.distributions import validate_pmf
 from delayjax.delays.wrapper import AgentObservation, StepRecord
@@ -59,15 +73,8 @@ from delayjax.dreamer.beliefs import (
     take_age,
 )
 from delayjax.dreamer.categorical import unimix
-from delayjax.dreamer.rssm import RSSMState, _mask, _swap
-from delayjax.expected import (
-    EXPECTED_MODELS,
-    _block_levels,
-    _collapsed_pairs,
-    branch_probabilities,
-    expected_latent,
-    expected_latent_plan,
-)
+from delayjax.dreamer.rssm import RSSMState
+from delayjax.expected import EXPECTED_MODELS, Merged, expected_latent, expected_latent_plan
 
 sg = jax.lax.stop_gradient
 
@@ -82,6 +89,35 @@ PRIORS = ("closed_loop", "open_loop", "open_loop_eq3")
 #: ``z`` of the expected latent the actor sees at inference: the merged law (``mean``) or a
 #: one-hot sample of it with straight-through gradients (``sample``).
 EXPECTED_STATES = ("mean", "sample")
+
+
+class Branch(NamedTuple):
+    """A state of the filter: ``h`` ``[..., deter]``, the ``z`` sample ``[..., stoch, classes]``
+    and the posterior and prior probabilities of ``z`` it was drawn from (unimix applied)."""
+
+    deter: jax.Array
+    stoch: jax.Array
+    post: jax.Array
+    prior: jax.Array
+
+
+class StepInput(NamedTuple):
+    """Per-step inputs of the filter: the observation's tokens ``[..., N]``, whether the step is
+    observed (bool; else ``z`` comes from the prior) and the Gumbel noise of its ``z`` sample
+    ``[..., stoch, classes]``, shared by the step's branches (common random numbers)."""
+
+    token: jax.Array
+    observed: jax.Array
+    noise: jax.Array
+
+
+class OpenInput(NamedTuple):
+    """Per-step inputs of the open-loop prior: the posterior state (``deter``, ``stoch``) the
+    next block starts from and the noise of the branches' imagined ``z``."""
+
+    deter: jax.Array
+    stoch: jax.Array
+    noise: jax.Array
 
 
 @struct.dataclass
@@ -268,154 +304,156 @@ class DelayedDreamer(Dreamer):
     def replay_aug(self, rest: dict) -> jax.Array | None:
         return self._aug(rest["action_buffer"])
 
-    # -- the world model's filter -------------------------------------------------------------
+    # -- the world model's filter (training and acting) ----------------------------------------
 
-    def _path_ages(self, belief: str, pmf, report, executed) -> jax.Array:
-        if belief == "issued":
-            return jnp.zeros_like(report)
-        if belief == "executed":
-            return executed
-        return most_likely_paths(pmf, report.reshape(-1), 1, self.model).reshape(report.shape)
+    def _branch_step(self, p):
+        """``step(branch, action, x) -> branch``: one observed step of one branch (the filter's
+        transition, expanded by ``expected_latent``)."""
+        rssm, mix = self.rssm, self.config.unimix
+
+        def step(s: Branch, action: jax.Array, x: StepInput) -> Branch:
+            deter = rssm.core(p, s.deter[None], s.stoch[None], action[None])[0]
+            prior = unimix(rssm.prior(p, deter), mix)
+            post = jnp.where(x.observed, unimix(rssm.posterior(p, deter, x.token), mix), prior)
+            return Branch(deter, rssm.sample_noise(post, x.noise), post, prior)
+
+        return step
+
+    def _branch_merge(self, b: Branch, w: jax.Array, x: StepInput) -> Branch:
+        """The branch-weighted state of a step: ``h̄``, the posterior and prior mixtures, and
+        ``z`` sampled from the posterior mixture with the branches' noise (one branch = its z)."""
+        wt = w.astype(jnp.float32)
+        deter = jnp.tensordot(wt, b.deter.astype(jnp.float32), 1).astype(b.deter.dtype)
+        post = jnp.tensordot(wt, b.post, 1)
+        prior = jnp.tensordot(wt, b.prior, 1)
+        return Branch(deter, self.rssm.sample_noise(post, x.noise), post, prior)
+
+    def _empty_branch(self, state: RSSMState) -> Branch:
+        probs = jnp.zeros(state.stoch.shape, jnp.float32)
+        return Branch(state.deter, state.stoch, probs, probs)
+
+    def filter(
+        self,
+        p: dict,
+        start: RSSMState,
+        issued: jax.Array,
+        inputs: StepInput,
+        resets: jax.Array,
+        reports: jax.Array,
+        pmf: jax.Array,
+        ages: jax.Array | None = None,
+        K: int | None = None,
+    ) -> Branch:
+        """The world model's filter over ``T`` steps, the one function of training and acting.
+
+        Args:
+          p: RSSM parameters. start: the state before step 0 ``[B]``.
+          issued: ``[B, dmax_a + T, A]`` issued actions; step ``k`` executes
+            ``issued[k + dmax_a - e_k]`` (``expected_latent``'s convention).
+          inputs: ``StepInput`` ``[B, T]``: tokens, whether each step is observed, noise.
+          resets: bool ``[B, T]``, the step starts an episode; reports: int ``[B, T]``,
+            ``e_{k-1}`` when known, else ``-1``. pmf: the action-delay pmf.
+          ages: int ``[B, T]`` executed ages of a path belief; ``None``: the ``expected`` tree,
+            ``delayjax.expected_latent`` with merge period ``K`` (default ``self.K``).
+        Returns:
+          ``Branch`` ``[B, T]``: ``h``, the ``z`` sample, posterior and prior probabilities.
+        """
+        start = self._empty_branch(start)
+        step = self._branch_step(p)
+        if ages is None:
+            reset_state = jax.tree.map(lambda x: jnp.zeros_like(x[0]), start)
+            out, _, _ = expected_latent(
+                step, start, issued, pmf, horizon=resets.shape[1], K=K or self.K,
+                model=self.model, merge=self._branch_merge, inputs=inputs, resets=resets,
+                reports=reports, reset_state=reset_state,
+            )  # fmt: skip
+            return out
+        actions = _path_actions(issued, ages, resets, self.dmax_action)
+
+        def body(state: Branch, xs):
+            action, x, reset = xs
+            state = jax.tree.map(lambda v: jnp.where(_expand(reset, v), 0, v), state)
+            new = jax.vmap(step)(state, action, x)
+            return new, new
+
+        _, out = jax.lax.scan(body, start, _swap_tree((actions, inputs, resets)))
+        return _swap_tree(out)
+
+    def window_inputs(self, tokens: jax.Array, batch: dict, noise: jax.Array):
+        """:meth:`filter`'s inputs for steps ``1..T`` of a replay window ``batch`` ``[B, 1 + T]``
+        (``tokens`` ``[B, T, N]`` of its observations ``1..T``, ``noise`` ``[B, T, stoch,
+        classes]``): ``(issued [B, dmax_a + T, A], StepInput [B, T], resets, reports)``.
+
+        Step ``k`` goes from record ``k`` to ``k + 1`` and executes ``a_{k - e_k}``; the
+        actions before the window come from record 0's buffer, the others from the records;
+        ``resets`` are the records' ``is_first`` and ``reports`` their ``prev_age``."""
+        B, T = tokens.shape[:2]
+        d, N = self.dmax_action, self.buffer_size
+        before = batch["action_buffer"][:, 0, N - d :]
+        issued = jnp.concatenate([before, batch["action"][:, :-1]], 1)
+        inputs = StepInput(tokens, jnp.ones((B, T), bool), noise)
+        return issued, inputs, batch["is_first"][:, 1:], batch["prev_age"][:, :-1].astype(jnp.int32)
 
     def observe(self, params, start, tokens, batch, key, delay):
         """The filter over steps ``1..T`` under the training belief (see the module docstring)."""
-        c, rssm, p = self.config, self.rssm, params["rssm"]
-        belief, pmf = self.belief, delay
+        c, B, T = self.config, *tokens.shape[:2]
+        noise = _noise(key, B, T, (c.stoch, c.classes))
+        open_noise = _noise(jax.random.fold_in(key, 1), B, T, (c.stoch, c.classes))
+        return self.observe_noise(params, start, tokens, batch, delay, noise, open_noise)
+
+    def observe_noise(self, params, start, tokens, batch, pmf, noise, open_noise=None):
+        """:meth:`observe` with its Gumbel noise given ``[B, T, stoch, classes]``: the filter's,
+        and the open-loop prior's branches' (only used by that prior)."""
+        belief, (B, T) = self.belief, tokens.shape[:2]
+        issued, inputs, resets, reports = self.window_inputs(tokens, batch, noise)
+        ages = None
         if belief == "issued":
-            return super().observe(params, start, tokens, batch, key, delay)
-        if belief in ("mode", "executed"):
-            windows = age_window(
-                batch["action_buffer"][:, :-1], batch["action"][:, :-1], self.dmax_action
-            )
-            reports = batch["prev_age"][:, :-1]  # e_{k-2}: known with o_{k-1}
-            is_first = batch["is_first"][:, 1:]
-            ages = self._path_ages(belief, pmf, reports, batch["executed_age"][:, :-1])
-            actions = take_age(windows, ages)
-            _, post, logits = rssm.observe(p, start, tokens, actions, is_first, key)
-            prior = unimix(rssm.prior(p, post.deter), c.unimix)
-            return post, unimix(logits, c.unimix), prior
+            ages = jnp.zeros((B, T), jnp.int32)
+        elif belief == "executed":
+            ages = batch["executed_age"][:, :-1].astype(jnp.int32)
+        elif belief == "mode":
+            ages = most_likely_paths(pmf, reports.reshape(-1), 1, self.model).reshape(B, T)
+        p = params["rssm"]
+        open_loop = belief == "expected" and self.prior != "closed_loop"
+        K = 1 if open_loop else None
+        out = self.filter(p, start, issued, inputs, resets, reports, pmf, ages, K=K)
+        post = RSSMState(out.deter, out.stoch)
+        if not open_loop:
+            return post, out.post, out.prior
+        prior = self._open_loop_prior(p, start, post, issued, resets, reports, pmf, open_noise)
+        return post, out.post, prior
 
-        return self._tree_filter(p, start, tokens, batch, key, pmf)
-
-    def _tree_filter(self, p, start, tokens, batch, key, pmf):
-        """The ``expected`` filter: branches over executed ages, merged every ``K`` steps.
-
-        From the merged state at a block start (window index ``j``, executor report
-        ``e_{j-1}``) every branch ``τ`` of the block's tree steps with its own action and
-        observes ``o_k`` itself (``q(z | h_τ, o_k)``); each step's output is the branch-weighted
-        state: ``h̄``, the prior mixture ``Σ p(τ) p(z | h_τ)`` (the KL prior) and the posterior
-        mixture, from which ``z`` is sampled. The last step's output starts the next block.
-        ``collapsed`` merges the branches of equal age every step inside a block.
-        """
-        d, N, K = self.dmax_action, self.buffer_size, self.K
-        B, T = tokens.shape[:2]
-        nb = math.ceil(T / K)
-        extra = nb * K - T
-
-        def pad(x):  # [B, T, ...] -> [nb, B, K, ...] with zeros after step T
-            x = jnp.concatenate([x, jnp.zeros((B, extra, *x.shape[2:]), x.dtype)], 1)
-            return jnp.swapaxes(x.reshape(B, nb, K, *x.shape[2:]), 0, 1)
-
-        j = np.arange(nb) * K
-        act = batch["action"]
-        act = jnp.concatenate([act, jnp.zeros((B, extra, act.shape[-1]), act.dtype)], 1)
-        later = act[:, j[:, None] + np.arange(K)]  # [B, nb, K, A]: a_j .. a_{j+K-1}
-        before = batch["action_buffer"][:, j, N - d :]  # a_{j-d} .. a_{j-1}
-        issued = jnp.swapaxes(jnp.concatenate([before, later], 2), 0, 1)  # [nb, B, d+K, A]
-        init_age = jnp.swapaxes(batch["prev_age"][:, j], 0, 1)  # [nb, B]
-        keys = jax.random.split(key, T)  # the plain filter's keys, step by step
-        if extra:
-            keys = jnp.concatenate([keys, jax.random.split(jax.random.fold_in(key, 1), extra)])
-        keys = keys.reshape(nb, K, *keys.shape[1:])
-        xs = (pad(tokens), pad(batch["is_first"][:, 1:]), issued, init_age, keys)
-        block = self._collapsed_block if self.model == "collapsed" else self._tree_block
-        _, (post, post_probs, prior) = jax.lax.scan(functools.partial(block, p, pmf), start, xs)
-
-        def unpad(x):  # [nb, K, B, ...] -> [B, T, ...]
-            x = jnp.moveaxis(x, 2, 0).reshape(B, nb * K, *x.shape[3:])
-            return x[:, :T]
-
-        return jax.tree.map(unpad, post), unpad(post_probs), unpad(prior)
-
-    def _branch_step(self, p, parents: RSSMState, actions, token, reset, key):
-        """Branches ``[n, B]`` take one observed step; returns their states and the per-branch
-        posterior and prior probabilities ``[n, B, stoch, classes]``."""
+    def _open_loop_prior(self, p, start, post, issued, resets, reports, pmf, noise) -> jax.Array:
+        """The paper's prior (Sec. 4.4): from the posterior at each block start the branches
+        imagine with the prior for ``K`` steps (``z`` sampled, Eq. 5-6); each level's
+        expectation is the KL prior: the mixture ``Σ p(τ) p(z | h_τ)`` (``open_loop``) or
+        ``p(z | h̄)`` (``open_loop_eq3``, Eq. 3). ``[B, T, stoch, classes]``."""
         rssm, mix = self.rssm, self.config.unimix
-        parents, actions = _mask((parents, actions), ~reset[None])
-        deter = rssm.core(p, parents.deter, parents.stoch, actions)
-        prior = unimix(rssm.prior(p, deter), mix)
-        token = jnp.broadcast_to(token, (*deter.shape[:-1], token.shape[-1]))
-        post = unimix(rssm.posterior(p, deter, token), mix)
-        return RSSMState(deter, rssm.sample_probs(post, key, shared=1)), post, prior
+        T = resets.shape[1]
+        eq3 = self.prior == "open_loop_eq3"
 
-    def _merged(self, branches: RSSMState, post, prior, w, key):
-        """Branch-weighted output of a step; ``w`` ``[B, n]`` sums to one over ``n``."""
-        wt = w.T.astype(jnp.float32)  # [n, B]
-        deter = jnp.einsum("nb,nbd->bd", wt, branches.deter.astype(jnp.float32))
-        post_m = jnp.einsum("nb,nbsc->bsc", wt, post)
-        prior_m = jnp.einsum("nb,nbsc->bsc", wt, prior)
-        z = self.rssm.sample_probs(post_m, key)  # the branches' noise: one branch = its own z
-        return RSSMState(deter.astype(branches.deter.dtype), z), post_m, prior_m
+        def step(s: Branch, action: jax.Array, x: OpenInput) -> Branch:
+            deter = rssm.core(p, s.deter[None], s.stoch[None], action[None])[0]
+            prior = unimix(rssm.prior(p, deter), mix)
+            return Branch(deter, rssm.sample_noise(prior, x.noise), prior, prior)
 
-    def _tree_block(self, p, pmf, start: RSSMState, xs):
-        """One block of the ``paper``/``exact`` tree (``K`` levels, unrolled)."""
-        tokens, first, issued, init_age, keys = xs
-        d, K = self.dmax_action, self.K
-        plan = expected_latent_plan(d, horizon=K, K=K, model=self.model)
-        probs = jax.vmap(lambda r: branch_probabilities(pmf, plan, r))(init_age)  # K x [B, n]
-        frontier = jax.tree.map(lambda x: x[None], start)
-        outs = []
-        for level, info in enumerate(_block_levels(self.model, d, K)):
-            idx = np.maximum(info.parent, 0)
-            parents = jax.tree.map(lambda x, i=idx: x[i], frontier)
-            acts = jnp.moveaxis(issued[:, level + d - info.ages], 1, 0)  # [n, B, A]
-            frontier, post, prior = self._branch_step(
-                p, parents, acts, tokens[:, level], first[:, level], keys[level]
-            )
-            outs.append(self._merged(frontier, post, prior, probs[level], keys[level]))
-        stacked = jax.tree.map(lambda *x: jnp.stack(x), *outs)  # [K, B, ...]
-        return outs[-1][0], stacked
+        def merge(b: Branch, w: jax.Array, x: OpenInput) -> Merged:
+            wt = w.astype(jnp.float32)
+            if eq3:
+                deter = jnp.tensordot(wt, b.deter.astype(jnp.float32), 1).astype(b.deter.dtype)
+                prior = unimix(rssm.prior(p, deter), mix)
+            else:
+                prior = jnp.tensordot(wt, b.prior, 1)
+            return Merged(Branch(x.deter, x.stoch, prior, prior), prior)
 
-    def _collapsed_block(self, p, pmf, start: RSSMState, xs):
-        """One block of ``collapsed``: a branch per current age, merged by age every step."""
-        tokens, first, issued, init_age, keys = xs
-        d, K = self.dmax_action, self.K
-        ages = np.arange(d + 1)
-        trans = execution.executed_age_transition(pmf)
-        q = jax.nn.one_hot(init_age, d + 1) @ trans  # [B, d+1] law of the first step's age
-        acts = jnp.moveaxis(issued[:, d - ages], 1, 0)  # [d+1, B, A]
-        branches, post, prior = self._branch_step(
-            p,
-            jax.tree.map(lambda x: jnp.broadcast_to(x[None], (d + 1, *x.shape)), start),
-            acts,
-            tokens[:, 0],
-            first[:, 0],
-            keys[0],
-        )
-        outs = [self._merged(branches, post, prior, q, keys[0])]
-        src, dst = _collapsed_pairs(d)
-        onto = jnp.asarray(dst[None, :] == ages[:, None], jnp.float32)  # [d+1, pairs]
-        for level in range(1, K):
-            w = q[:, src] * trans[src, dst]  # [B, pairs] joint P(e_prev = a, e = b)
-            q = w @ onto.T  # [B, d+1]
-            parents = jax.tree.map(lambda x: x[src], branches)
-            acts = jnp.moveaxis(issued[:, level + d - dst], 1, 0)  # [pairs, B, A]
-            cand, cpost, cprior = self._branch_step(
-                p, parents, acts, tokens[:, level], first[:, level], keys[level]
-            )
-            cond = w[:, None, :] * onto[None]  # [B, d+1, pairs]
-            mass = cond.sum(-1, keepdims=True)
-            uniform = onto / onto.sum(-1, keepdims=True)
-            cond = jnp.where(mass > 0, cond / jnp.where(mass > 0, mass, 1.0), uniform[None])
-            per_age = [
-                self._merged(cand, cpost, cprior, cond[:, b], keys[level]) for b in range(d + 1)
-            ]
-            branches = jax.tree.map(lambda *x: jnp.stack(x), *[a[0] for a in per_age])
-            post = jnp.stack([a[1] for a in per_age])
-            prior = jnp.stack([a[2] for a in per_age])
-            outs.append(self._merged(branches, post, prior, q, keys[level]))
-        stacked = jax.tree.map(lambda *x: jnp.stack(x), *outs)
-        return outs[-1][0], stacked
+        inputs = OpenInput(post.deter, post.stoch, noise)
+        start = self._empty_branch(start)
+        out, _, _ = expected_latent(
+            step, start, issued, pmf, horizon=T, K=self.K, model=self.model, merge=merge,
+            inputs=inputs, resets=resets, reports=reports,
+            reset_state=jax.tree.map(lambda x: jnp.zeros_like(x[0]), start),
+        )  # fmt: skip
+        return out.extra
 
     # -- imagination for the actor-critic -----------------------------------------------------
 
@@ -457,9 +495,11 @@ class DelayedDreamer(Dreamer):
         (last, last_buf), (states, actions, bufs) = jax.lax.scan(
             step, (starts, buffer), (laws, keys)
         )
-        traj = jax.tree.map(lambda s, x: jnp.concatenate([s[:, None], x], 1), starts, _swap(states))
-        actions = jnp.concatenate([_swap(actions), act(last, last_buf, k_last)[:, None]], 1)
-        bufs = jnp.concatenate([_swap(bufs), last_buf[:, None]], 1)  # [n, H + 1, N, A]
+        traj = jax.tree.map(
+            lambda s, x: jnp.concatenate([s[:, None], x], 1), starts, _swap_tree(states)
+        )
+        actions = jnp.concatenate([_swap_tree(actions), act(last, last_buf, k_last)[:, None]], 1)
+        bufs = jnp.concatenate([_swap_tree(bufs), last_buf[:, None]], 1)  # [n, H + 1, N, A]
         return traj, actions, self._aug(bufs)
 
     # -- acting on the delayed environment ----------------------------------------------------
@@ -474,52 +514,47 @@ class DelayedDreamer(Dreamer):
             time=zero,
         )
 
-    def _history_window(self, history: jax.Array, t: jax.Array, tau: jax.Array) -> jax.Array:
-        """Age window ``[E, dmax_a + 1, A]`` of step ``tau`` from the history at decision ``t``."""
-        d, n = self.dmax_action, self.buffer_size
-        start = tau - d - t + n + 1  # index of a_{tau - dmax_a}; >= 0 for tau >= t - dmax_o - 1
-        return jax.vmap(lambda h, s: jax.lax.dynamic_slice_in_dim(h, s, d + 1, 0))(history, start)
+    def _since(self, history: jax.Array, t: jax.Array, tau: jax.Array, n: int) -> jax.Array:
+        """``[E, n, A]`` issued actions ``a_tau .. a_{tau+n-1}`` from the history at decision
+        ``t`` (zeros past the newest)."""
+        padded = jnp.concatenate([history, jnp.zeros_like(history[:, :1]).repeat(n, 1)], 1)
+        start = tau - t + self.buffer_size + 1  # index of a_tau; >= 0 for tau >= t - N - 1
+        return jax.vmap(lambda h, s: jax.lax.dynamic_slice_in_dim(h, s, n, 0))(padded, start)
 
     def _filter(self, p, carry, history, t, obs, token, first, key, pmf):
-        """Posterior at the newly held observation (prior steps across skipped ones)."""
-        rssm, mix = self.rssm, self.config.unimix
-        G = self.dmax_obs + 1
-        belief = self.belief
+        """The posterior at the newly held observation: :meth:`filter` from the last one over
+        the ``gap`` steps since (the skipped observations unobserved), merged at the start."""
+        c, d, G = self.config, self.dmax_action, self.dmax_obs + 1
+        E = first.shape[0]
         held = t - obs.age
         gap = jnp.where(first, 1, held - carry.held_at)
-        prev = _mask(carry.post, ~first)
+        i = jnp.arange(G)
+        issued = self._since(history, t, carry.held_at - d, d + G)
+        resets = first[:, None] & (i == 0)
         report = jnp.where(first, 0, carry.report)
-        if belief in ("expected", "executed"):
-            laws = law_table(pmf, report, G, self.model)  # [E, G, d+1]
-        if belief == "mode":
-            paths = most_likely_paths(pmf, report, G, self.model)
-        keys = jax.random.split(key, G)
-
-        def step(state: RSSMState, i):
-            active, final = i <= gap, i == gap
-            tau = carry.held_at + i - 1
-            window = _mask(self._history_window(history, t, tau), ~first)
-            if belief in ("expected", "executed"):
-                law = laws[:, i - 1]
-                if belief == "executed":
-                    age = jax.nn.one_hot(obs.executed_age, law.shape[-1])
-                    law = jnp.where(final[:, None], age, law)
-                deter, prior = expected_transition(rssm, p, state, window, law)
-            else:
-                ages = jnp.zeros_like(report) if belief == "issued" else paths[:, i - 1]
-                deter = rssm.core(p, state.deter, state.stoch, take_age(window, ages))
-                prior = unimix(rssm.prior(p, deter), mix)
-            k_prior, k_post = jax.random.split(keys[i - 1])
-            logits = rssm.posterior(p, deter, token)
-            z = jnp.where(
-                final[:, None, None],
-                rssm.sample(logits, k_post),
-                rssm.sample_probs(prior, k_prior),
-            )
-            new = RSSMState(deter, z)
-            return jax.tree.map(lambda a, b: _where(active, a, b), new, state), None
-
-        post, _ = jax.lax.scan(step, prev, jnp.arange(1, G + 1))
+        reports = jnp.where(i == 0, report[:, None], -1)
+        observed = i[None] == gap[:, None] - 1
+        tokens = jnp.broadcast_to(token[:, None], (E, G, token.shape[-1]))
+        inputs = StepInput(tokens, observed, _noise(key, E, G, (c.stoch, c.classes)))
+        ages = None
+        if self.belief != "expected":
+            ages = jnp.zeros((E, G), jnp.int32)
+            if self.belief != "issued":  # the most likely path over exactly the gap's steps
+                paths = jnp.stack(
+                    [
+                        jnp.pad(most_likely_paths(pmf, report, n, self.model), ((0, 0), (0, G - n)))
+                        for n in range(1, G + 1)
+                    ],
+                    1,
+                )  # [E, G (gap), G]
+                ages = jnp.take_along_axis(paths, (jnp.clip(gap, 1, G) - 1)[:, None, None], 1)[:, 0]
+            if self.belief == "executed":  # the age of the newest step came with the observation
+                ages = jnp.where(observed, obs.executed_age[:, None], ages)
+        out = self.filter(p, carry.post, issued, inputs, resets, reports, pmf, ages)
+        idx = jnp.maximum(gap - 1, 0)
+        pick = lambda v: jnp.take_along_axis(v, idx.reshape((-1,) + (1,) * (v.ndim - 1)), 1)[:, 0]  # noqa: E731
+        new = RSSMState(pick(out.deter), pick(out.stoch))
+        post = jax.tree.map(lambda a, b: _where(gap > 0, a, b), new, carry.post)
         return post, held
 
     def _current(self, p, post, history, t, held, age, report, key, pmf):
@@ -533,30 +568,15 @@ class DelayedDreamer(Dreamer):
 
             def step(state, inputs):
                 i, k = inputs
-                window = self._history_window(history, t, held + i)
+                window = self._since(history, t, held + i - d, d + 1)
                 state, _ = self.rssm.img_step(p, state, take_age(window, paths[:, i]), k)
                 return state, state
 
             _, states = jax.lax.scan(step, post, (jnp.arange(H), jax.random.split(key, H)))
-            states = _swap(states)  # [E, H]
+            states = _swap_tree(states)  # [E, H]
         else:
-            padded = jnp.concatenate([history, jnp.zeros_like(history[:, :H])], 1)
-            first = self.buffer_size + 1 - age - d  # index of a_{held - dmax_a}
-            issued = jax.vmap(lambda h, s: jax.lax.dynamic_slice_in_dim(h, s, d + H, 0))(
-                padded, first
-            )
-            start = RSSMState(post.deter, post.stoch.astype(jnp.float32))
-            states, _, _ = expected_latent(
-                mean_step(self.rssm, p),
-                start,
-                issued,
-                pmf,
-                horizon=H,
-                K=self.K,
-                model=self.model,
-                init_age=report,
-                for_gradients=False,
-            )
+            issued = self._since(history, t, held - d, d + H)
+            states = self._expected_now(p, post, issued, report, key, pmf)
         level = jnp.clip(age - 1, 0, H - 1)
         picked = jax.tree.map(
             lambda x: jnp.take_along_axis(x, level.reshape((-1,) + (1,) * (x.ndim - 1)), 1)[:, 0],
@@ -566,6 +586,34 @@ class DelayedDreamer(Dreamer):
             picked.deter.astype(post.deter.dtype), picked.stoch.astype(post.stoch.dtype)
         )
         return jax.tree.map(lambda a, b: _where(age > 0, a, b), picked, post)
+
+    def _expected_now(self, p, post, issued, report, key, pmf) -> RSSMState:
+        """The expected latent ``[E, H]`` after each of the ``H = dmax_o`` steps from the held
+        posterior (paper Sec. 4.2): ``z`` the merged law (``mean``) or its one-hot sample with
+        straight-through gradients (``sample``)."""
+        H, rssm, mix = self.dmax_obs, self.rssm, self.config.unimix
+        start = RSSMState(post.deter, post.stoch.astype(jnp.float32))
+        kw = dict(horizon=H, K=self.K, model=self.model, init_age=report, for_gradients=False)
+        if self.expected_state == "mean":
+            states, _, _ = expected_latent(mean_step(rssm, p), start, issued, pmf, **kw)
+            return states
+
+        # z carries [sample, law]: the GRU and the actor see the sample; the law is merged.
+        def step(s: RSSMState, action: jax.Array, noise: jax.Array) -> RSSMState:
+            deter = rssm.core(p, s.deter[None], s.stoch[0][None], action[None])[0]
+            probs = unimix(rssm.prior(p, deter), mix)
+            return RSSMState(deter, jnp.stack([rssm.sample_noise(probs, noise), probs]))
+
+        def merge(b: RSSMState, w: jax.Array, noise: jax.Array) -> RSSMState:
+            deter = jnp.tensordot(w, b.deter.astype(w.dtype), 1).astype(b.deter.dtype)
+            probs = jnp.tensordot(w, b.stoch[:, 1], 1)
+            return RSSMState(deter, jnp.stack([rssm.sample_noise(probs, noise), probs]))
+
+        E, c = start.deter.shape[0], self.config
+        start = RSSMState(start.deter, jnp.stack([start.stoch, start.stoch], 1))
+        noise = _noise(key, E, H, (c.stoch, c.classes))
+        states, _, _ = expected_latent(step, start, issued, pmf, merge=merge, inputs=noise, **kw)
+        return RSSMState(states.deter, states.stoch[:, :, 0])
 
     def act(
         self,
@@ -603,9 +651,36 @@ class DelayedDreamer(Dreamer):
         return action, new
 
 
+def _expand(cond: jax.Array, like: jax.Array) -> jax.Array:
+    return cond.reshape(cond.shape + (1,) * (like.ndim - cond.ndim))
+
+
 def _where(cond: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
-    c = cond.reshape(cond.shape + (1,) * (a.ndim - cond.ndim))
-    return jnp.where(c, a, b)
+    return jnp.where(_expand(cond, a), a, b)
+
+
+def _swap_tree(tree):
+    """``[B, T, ...] <-> [T, B, ...]`` on every leaf."""
+    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), tree)
+
+
+def _noise(key: jax.Array, B: int, T: int, shape: tuple[int, ...]) -> jax.Array:
+    """Gumbel noise ``[B, T, *shape]``: step ``t`` draws ``gumbel(split(key, T)[t], [B, ...])``,
+    the draws of ``RSSM.observe`` with the same key."""
+    keys = jax.random.split(key, T)
+    noise = jax.vmap(lambda k: jax.random.gumbel(k, (B, *shape), jnp.float32))(keys)
+    return jnp.swapaxes(noise, 0, 1)
+
+
+def _path_actions(issued: jax.Array, ages: jax.Array, resets: jax.Array, dmax_a: int) -> jax.Array:
+    """The executed actions ``[B, T, A]`` of a path: ``issued[k + dmax_a - e_k]``, zeros for
+    actions issued before the episode's start (the default action)."""
+    T = ages.shape[1]
+    k = jnp.arange(T)
+    idx = k + dmax_a - ages
+    last_reset = jax.lax.cummax(jnp.where(resets, k, -(2**30)), axis=1)
+    acts = jnp.take_along_axis(issued, jnp.clip(idx, 0, issued.shape[1] - 1)[..., None], 1)
+    return jnp.where((idx <= last_reset + dmax_a)[..., None], 0.0, acts)
 
 
 __all__ = [
@@ -615,6 +690,9 @@ __all__ = [
     "METHODS",
     "PRIORS",
     "TRAIN_BELIEF",
+    "Branch",
     "DelayedActState",
     "DelayedDreamer",
+    "OpenInput",
+    "StepInput",
 ]

@@ -183,7 +183,11 @@ class RSSM:
         (branches of the delay-aware filter) see the same noise, common random numbers, so a
         branch and a merge of branches with all weight on it draw the same sample.
         """
-        noise = jax.random.gumbel(key, probs.shape[shared:], jnp.float32)
+        return self.sample_noise(probs, jax.random.gumbel(key, probs.shape[shared:], jnp.float32))
+
+    def sample_noise(self, probs: jax.Array, noise: jax.Array) -> jax.Array:
+        """One-hot sample of ``probs`` ``[..., stoch, classes]`` given its Gumbel noise (of a
+        shape that broadcasts against it), straight-through: ``argmax(log probs + noise)``."""
         index = jnp.argmax(jnp.log(probs.astype(jnp.float32)) + noise, -1)
         onehot = jax.nn.one_hot(index, self.classes, dtype=probs.dtype)
         return (onehot + probs - sg(probs)).astype(self.dtype)
