@@ -65,7 +65,8 @@ MODELS = ("paper", "exact")
 Model = Literal["paper", "exact"]
 
 
-def _check_model(model: str, allowed: tuple[str, ...] = MODELS) -> None:
+def check_model(model: str, allowed: tuple[str, ...] = MODELS) -> None:
+    """Raises a ``ValueError`` naming the valid choices unless ``model`` is one of ``allowed``."""
     if model not in allowed:
         raise ValueError(f"unknown execution model {model!r}; valid choices: {', '.join(allowed)}")
 
@@ -126,7 +127,7 @@ def executed_age_marginal(pmf: jax.Array, model: Model) -> jax.Array:
     ``model="exact"``: ``P(e = i) = F(i) Π_{c<i} (1 - F(c))``, the stationary law of
     ``executed_age_transition(pmf)``. ``model="paper"``: Eq. 7-8 normalised.
     """
-    _check_model(model)
+    check_model(model)
     pmf = jnp.asarray(pmf)
     if model == "paper":
         return paper_execution(pmf).probs
@@ -173,7 +174,7 @@ def age_path_probability(
     product of the per-step normalised Eq. 7-8 probabilities; ``init_age`` does not enter it.
     Returns ``[...]``.
     """
-    _check_model(model)
+    check_model(model)
     pmf = _single_pmf(pmf)
     path = jnp.asarray(path, jnp.int32)
     if model == "paper":
@@ -279,6 +280,7 @@ __all__ = [
     "age_tree",
     "age_tree_counts",
     "all_age_paths",
+    "check_model",
     "executed_age_from_start",
     "executed_age_marginal",
     "executed_age_transition",

@@ -18,7 +18,7 @@ import numpy as np
 from delayjax.delays.distributions import validate_pmf
 from delayjax.delays.execution import (
     Model,
-    _check_model,
+    check_model,
     executed_age_marginal,
     executed_age_transition,
 )
@@ -81,7 +81,7 @@ def most_likely_ages(
     Raises:
       ValueError: for an unknown model, ``horizon < 1``, a bad pmf or ``init_age``.
     """
-    _check_model(model)
+    check_model(model)
     if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral) or horizon < 1:
         raise ValueError(f"horizon must be a positive integer number of steps, got {horizon!r}")
     pmf = jnp.asarray(pmf)
