@@ -35,18 +35,21 @@ OBS = (64, 64, 3) if PRESET == "size12m" else (24,)
 ACTIONS = 6  # walker
 
 CASES = [
-    ("dreamer", 1, "exact"),
-    ("extended", 1, "exact"),
-    ("latent", 1, "exact"),
-    ("expected", 1, "exact"),
-    ("expected", 2, "exact"),
-    ("expected", 4, "exact"),
-    ("expected", 2, "paper"),
-    ("expected", 4, "collapsed"),
+    ("dreamer", 1, "exact", "closed_loop"),
+    ("extended", 1, "exact", "closed_loop"),
+    ("latent", 1, "exact", "closed_loop"),
+    ("expected", 1, "exact", "closed_loop"),
+    ("expected", 2, "exact", "closed_loop"),
+    ("expected", 4, "exact", "closed_loop"),
+    ("expected", 2, "paper", "closed_loop"),
+    ("expected", 4, "collapsed", "closed_loop"),
+    ("expected", 2, "exact", "open_loop"),
+    ("expected", 4, "exact", "open_loop"),
+    ("expected", 2, "paper", "open_loop"),
 ]
 
 
-def _agent(method: str, K: int, model: str) -> DelayedDreamer:
+def _agent(method: str, K: int, model: str, prior: str = "closed_loop") -> DelayedDreamer:
     overrides = {} if DTYPE is None else {"compute_dtype": DTYPE}
     if _BATCH:
         b, t = (int(v) for v in _BATCH.split("x"))
@@ -60,6 +63,7 @@ def _agent(method: str, K: int, model: str) -> DelayedDreamer:
         dmax_action=DMAX_A,
         K=K,
         model=model,
+        prior=prior,
     )
 
 
@@ -85,9 +89,9 @@ def _filled_replay(agent: DelayedDreamer, cfg: rb.ReplayConfig, key: jax.Array):
     return rb.ReplayState(data=data, write=full, filled=full)
 
 
-@pytest.mark.parametrize(("method", "K", "model"), CASES)
-def test_delayed_update(benchmark, method, K, model):
-    agent = _agent(method, K, model)
+@pytest.mark.parametrize(("method", "K", "model", "prior"), CASES)
+def test_delayed_update(benchmark, method, K, model, prior):
+    agent = _agent(method, K, model, prior)
     c = agent.config
     cfg = rb.ReplayConfig(4 * c.batch_length, NUM_ENVS, c.batch_length + 1)
 
@@ -122,6 +126,7 @@ def test_delayed_update(benchmark, method, K, model):
         method=method,
         K=K,
         model=model,
+        prior=prior,
         preset=PRESET,
         delays=f"{DMAX_O},{DMAX_A}",
         batch=f"{c.batch_size}x{c.batch_length}",

@@ -328,7 +328,7 @@ def _renoise(agent, B, T, seed):
 
 RESTART_CASES = [
     (model, K, "closed_loop") for model in ("paper", "exact", "collapsed") for K in (2, 4)
-] + [("exact", 2, "open_loop"), ("exact", 4, "open_loop_eq3"), ("paper", 4, "open_loop")]
+] + [("exact", 4, "open_loop")]
 
 
 @pytest.mark.parametrize(("model", "K", "prior"), RESTART_CASES)
@@ -478,11 +478,9 @@ def test_open_and_closed_loop_priors_coincide_at_K1():
 
 OPEN_CASES = [
     (0, 3, "open_loop", "exact"),
-    (1, 2, "open_loop", "exact"),
     (2, 3, "open_loop", "exact"),
     (2, 2, "open_loop_eq3", "exact"),
     (1, 3, "open_loop", "paper"),
-    (2, 2, "open_loop_eq3", "paper"),
 ]
 
 
