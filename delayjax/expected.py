@@ -351,20 +351,18 @@ def _tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: _Steps
 
     def block(carry, inputs: _Steps):
         start, law, last_reset = carry
-        src = start if static else _where(inputs.reset[0], reset_state, start)
         outs, frontier = [], None
         for m in range(inputs.t.shape[0]):
             inp = _take(inputs, m)
             last_reset = jnp.where(inp.reset, inp.t, last_reset)
             if static:
+                src = start
                 ages, parent, valid = (v[m] for v in tables[m])
-                restart = m == 0
             else:
+                src = _where(inp.reset, reset_state, start)
                 restart = (m == 0) | inp.reset | (inp.t <= 0)
                 depth = jnp.where(restart, 0, frontier[3] + 1) if m else jnp.zeros((), jnp.int32)
                 ages, parent, valid = (jnp.asarray(v)[depth] for v in tables[m])
-                if m:
-                    src = _where(inp.reset, reset_state, start)
             acts = _actions(issued, inp.t, ages, last_reset, d)
             w_first = first_weights(inp, law)
             if static and m == 0:
@@ -602,8 +600,8 @@ def expected_latent(
         init_age = _check_init_age(init_age, dmax, batch)
     merge = weighted_mean if merge is None else merge
     if reset_state is None:
-        one = jax.tree.map(lambda x: x[0], state) if batched else state
-        reset_state = jax.tree.map(jnp.zeros_like, one)
+        single = jax.tree.map(lambda x: x[0], state) if batched else state
+        reset_state = jax.tree.map(jnp.zeros_like, single)
 
     def one(s, acts, age, x, rst, rep):
         law0 = _age_law_before_start(pmf, age)

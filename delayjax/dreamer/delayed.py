@@ -229,6 +229,11 @@ class DelayedDreamer(Dreamer):
         return "expected" if self.belief == "executed" else self.belief
 
     @property
+    def open_loop(self) -> bool:
+        """The world model's KL prior is the paper's open-loop one (``prior`` not closed-loop)."""
+        return self.belief == "expected" and self.prior != "closed_loop"
+
+    @property
     def augmented(self) -> bool:
         return self.method in ("extended", "expected")
 
@@ -319,6 +324,18 @@ class DelayedDreamer(Dreamer):
 
         return step
 
+    def _prior_step(self, p):
+        """``step(branch, action, x) -> branch``: one imagined step of one branch, ``z`` sampled
+        from the prior with ``x.noise`` (Eq. 5-6; the branch's posterior is its prior)."""
+        rssm, mix = self.rssm, self.config.unimix
+
+        def step(s: Branch, action: jax.Array, x) -> Branch:
+            deter = rssm.core(p, s.deter[None], s.stoch[None], action[None])[0]
+            prior = unimix(rssm.prior(p, deter), mix)
+            return Branch(deter, rssm.sample_noise(prior, x.noise), prior, prior)
+
+        return step
+
     def _branch_merge(self, b: Branch, w: jax.Array, x: StepInput) -> Branch:
         """The branch-weighted state of a step: ``h̄``, the posterior and prior mixtures, and
         ``z`` sampled from the posterior mixture with the branches' noise (one branch = its z)."""
@@ -360,12 +377,11 @@ class DelayedDreamer(Dreamer):
         """
         start = self._empty_branch(start)
         step = self._branch_step(p)
-        if ages is None:
-            reset_state = jax.tree.map(lambda x: jnp.zeros_like(x[0]), start)
+        if ages is None:  # the reset state is expected_latent's default: zeros
             out, _, _ = expected_latent(
                 step, start, issued, pmf, horizon=resets.shape[1], K=K or self.K,
                 model=self.model, merge=self._branch_merge, inputs=inputs, resets=resets,
-                reports=reports, reset_state=reset_state,
+                reports=reports,
             )  # fmt: skip
             return out
         actions = _path_actions(issued, ages, resets, self.dmax_action)
@@ -398,7 +414,9 @@ class DelayedDreamer(Dreamer):
         """The filter over steps ``1..T`` under the training belief (see the module docstring)."""
         c, B, T = self.config, *tokens.shape[:2]
         noise = _noise(key, B, T, (c.stoch, c.classes))
-        open_noise = _noise(jax.random.fold_in(key, 1), B, T, (c.stoch, c.classes))
+        open_noise = None
+        if self.open_loop:
+            open_noise = _noise(jax.random.fold_in(key, 1), B, T, (c.stoch, c.classes))
         return self.observe_noise(params, start, tokens, batch, delay, noise, open_noise)
 
     def observe_noise(self, params, start, tokens, batch, pmf, noise, open_noise=None):
@@ -414,11 +432,10 @@ class DelayedDreamer(Dreamer):
         elif belief == "mode":
             ages = most_likely_paths(pmf, reports.reshape(-1), 1, self.model).reshape(B, T)
         p = params["rssm"]
-        open_loop = belief == "expected" and self.prior != "closed_loop"
-        K = 1 if open_loop else None
+        K = 1 if self.open_loop else None
         out = self.filter(p, start, issued, inputs, resets, reports, pmf, ages, K=K)
         post = RSSMState(out.deter, out.stoch)
-        if not open_loop:
+        if not self.open_loop:
             return post, out.post, out.prior
         prior = self._open_loop_prior(p, start, post, issued, resets, reports, pmf, open_noise)
         return post, out.post, prior
@@ -432,11 +449,6 @@ class DelayedDreamer(Dreamer):
         T = resets.shape[1]
         eq3 = self.prior == "open_loop_eq3"
 
-        def step(s: Branch, action: jax.Array, x: OpenInput) -> Branch:
-            deter = rssm.core(p, s.deter[None], s.stoch[None], action[None])[0]
-            prior = unimix(rssm.prior(p, deter), mix)
-            return Branch(deter, rssm.sample_noise(prior, x.noise), prior, prior)
-
         def merge(b: Branch, w: jax.Array, x: OpenInput) -> Merged:
             wt = w.astype(jnp.float32)
             if eq3:
@@ -449,9 +461,8 @@ class DelayedDreamer(Dreamer):
         inputs = OpenInput(post.deter, post.stoch, noise)
         start = self._empty_branch(start)
         out, _, _ = expected_latent(
-            step, start, issued, pmf, horizon=T, K=self.K, model=self.model, merge=merge,
-            inputs=inputs, resets=resets, reports=reports,
-            reset_state=jax.tree.map(lambda x: jnp.zeros_like(x[0]), start),
+            self._prior_step(p), start, issued, pmf, horizon=T, K=self.K, model=self.model,
+            merge=merge, inputs=inputs, resets=resets, reports=reports,
         )  # fmt: skip
         return out.extra
 
@@ -591,29 +602,24 @@ class DelayedDreamer(Dreamer):
         """The expected latent ``[E, H]`` after each of the ``H = dmax_o`` steps from the held
         posterior (paper Sec. 4.2): ``z`` the merged law (``mean``) or its one-hot sample with
         straight-through gradients (``sample``)."""
-        H, rssm, mix = self.dmax_obs, self.rssm, self.config.unimix
+        H = self.dmax_obs
         start = RSSMState(post.deter, post.stoch.astype(jnp.float32))
         kw = dict(horizon=H, K=self.K, model=self.model, init_age=report, for_gradients=False)
         if self.expected_state == "mean":
-            states, _, _ = expected_latent(mean_step(rssm, p), start, issued, pmf, **kw)
+            states, _, _ = expected_latent(mean_step(self.rssm, p), start, issued, pmf, **kw)
             return states
 
-        # z carries [sample, law]: the GRU and the actor see the sample; the law is merged.
-        def step(s: RSSMState, action: jax.Array, noise: jax.Array) -> RSSMState:
-            deter = rssm.core(p, s.deter[None], s.stoch[0][None], action[None])[0]
-            probs = unimix(rssm.prior(p, deter), mix)
-            return RSSMState(deter, jnp.stack([rssm.sample_noise(probs, noise), probs]))
-
-        def merge(b: RSSMState, w: jax.Array, noise: jax.Array) -> RSSMState:
-            deter = jnp.tensordot(w, b.deter.astype(w.dtype), 1).astype(b.deter.dtype)
-            probs = jnp.tensordot(w, b.stoch[:, 1], 1)
-            return RSSMState(deter, jnp.stack([rssm.sample_noise(probs, noise), probs]))
-
+        # Unobserved filter steps imagined with the prior: the GRU and the actor see the sample
+        # of the merged law, which the merge draws with the step's noise.
         E, c = start.deter.shape[0], self.config
-        start = RSSMState(start.deter, jnp.stack([start.stoch, start.stoch], 1))
-        noise = _noise(key, E, H, (c.stoch, c.classes))
-        states, _, _ = expected_latent(step, start, issued, pmf, merge=merge, inputs=noise, **kw)
-        return RSSMState(states.deter, states.stoch[:, :, 0])
+        unobserved = StepInput(
+            jnp.zeros((E, H, 0)), jnp.zeros((E, H), bool), _noise(key, E, H, (c.stoch, c.classes))
+        )
+        states, _, _ = expected_latent(
+            self._prior_step(p), self._empty_branch(start), issued, pmf,
+            merge=self._branch_merge, inputs=unobserved, **kw,
+        )  # fmt: skip
+        return RSSMState(states.deter, states.stoch)
 
     def act(
         self,
