@@ -19,7 +19,9 @@ with ``merge`` the probability-weighted mean (Eq. 2) or a caller's rebuild of th
 Merge period ``K`` (``paper``/``exact``): the tree is expanded level by level, ``vmap`` over the
 nodes; after every ``K`` steps the frontier is replaced by its merged mean and expansion restarts
 from it (Fig. 4, "balanced"), with the executed age's marginal law carried across the merge.
-``K >= T`` expands the full tree; ``K = 1`` is the per-step expectation.
+``K >= T`` expands the full tree; ``K = 1`` is the per-step expectation. An optional ``adapt``
+predicate (e.g. ``spread_below``) merges the branches' states earlier, at the steps of a block
+where it holds; the branch count stays that of ``K``.
 
 ``init_age`` is the executed age at the step *before* imagination step 0 (the executor's report
 that came with the observation imagination starts from, ``AgentObservation.executed_age``; for a
@@ -52,6 +54,7 @@ DEFAULT_MEMORY_LIMIT = 4 * 2**30  # bytes of branch states alive at once
 
 Step = Callable[[Any, jax.Array], Any]
 Merge = Callable[[Any, jax.Array], Any]
+Adapt = Callable[[Any, jax.Array], jax.Array]
 
 
 def weighted_mean(states: Any, weights: jax.Array) -> Any:
@@ -67,6 +70,43 @@ def weighted_mean(states: Any, weights: jax.Array) -> Any:
         return x[jnp.argmax(weights)]
 
     return jax.tree.map(mean, states)
+
+
+def spread_below(threshold: float, field: Callable[[Any], Any] = lambda s: s) -> Adapt:
+    """An ``adapt`` predicate for ``expected_latent``: merge when the branches agree.
+
+    ``adapt(children, probs)`` is true when the branch-weighted relative spread
+
+        Σ_n p_n ||x_n - x̄||² / max(||x̄||², 1e-8),    x̄ = Σ_n p_n x_n,
+
+    is at or below ``threshold``, with ``x = field(children)`` (its leaves flattened per branch
+    and concatenated to ``[n, -1]``, in float32) and ``p = probs / Σ probs``. ``threshold = 0``
+    merges only branches that coincide; ``inf`` merges at every step.
+
+    Raises:
+      ValueError: if ``threshold`` is not a real number ``>= 0``.
+    """
+    if (
+        isinstance(threshold, bool)
+        or not isinstance(threshold, numbers.Real)
+        or not float(threshold) >= 0  # also rejects NaN
+    ):
+        raise ValueError(f"spread_below: threshold must be a number >= 0, got {threshold!r}")
+    limit = float(threshold)
+
+    def adapt(children: Any, probs: jax.Array) -> jax.Array:
+        p = jnp.asarray(probs).astype(jnp.float32)
+        n = p.shape[0]
+        leaves = jax.tree.leaves(field(children))
+        if not leaves:
+            raise ValueError("spread_below: field(children) has no array leaves")
+        x = jnp.concatenate([jnp.reshape(v, (n, -1)).astype(jnp.float32) for v in leaves], axis=1)
+        p = p / jnp.maximum(p.sum(), jnp.finfo(jnp.float32).tiny)
+        mean = jnp.sum(p[:, None] * x, axis=0)  # elementwise: no reduced-precision matmul
+        spread = jnp.sum(p * jnp.sum((x - mean) ** 2, axis=1))
+        return spread / jnp.maximum(jnp.sum(mean**2), 1e-8) <= limit
+
+    return adapt
 
 
 # -- the static plan --------------------------------------------------------------------------
@@ -327,11 +367,33 @@ def _where(cond: jax.Array, a: Any, b: Any) -> Any:
     return jax.tree.map(lambda u, v: jnp.where(cond, u, v), a, b)
 
 
+def _adapt_merge(adapt: Adapt, children: Any, probs: jax.Array, merged: Any) -> Any:
+    """``children`` ``[n, ...]``, or ``merged`` broadcast to ``[n, ...]`` where
+    ``adapt(children, probs)`` holds."""
+    flag = jnp.asarray(adapt(children, probs))
+    if flag.shape != () or flag.dtype != jnp.bool_:
+        raise ValueError(
+            f"adapt(children, probs) must return a bool scalar, got {flag.dtype} {flag.shape}"
+        )
+    if jax.tree.structure(merged) != jax.tree.structure(children):
+        raise ValueError(
+            "adapt: the merged state must have the structure of the branch states, got "
+            f"{jax.tree.structure(merged)} and {jax.tree.structure(children)}"
+        )
+    return jax.tree.map(
+        lambda c, s: jnp.where(flag, jnp.broadcast_to(jnp.asarray(s, c.dtype), c.shape), c),
+        children,
+        merged,
+    )
+
+
 def _tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: _Steps, reset_state,
-          static: bool) -> Any:  # fmt: skip
+          static: bool, adapt: Adapt | None = None) -> Any:  # fmt: skip
     """``paper``/``exact`` over the step grid ``steps`` ``[S]`` in blocks of ``min(K, T)``
-    levels. ``static``: no resets (every block's depth is its level). Returns the per-step
-    outputs ``[S, ...]`` of ``merge``."""
+    levels. ``static``: no resets (every block's depth is its level). ``adapt``: at every level
+    but a block's last, a true ``adapt(children, probs)`` replaces the frontier's states by the
+    step's merged state (ages and probabilities kept). Returns the per-step outputs ``[S, ...]``
+    of ``merge``."""
     d, T = plan.dmax, plan.horizon
     length = min(plan.K, T)
     tables = _depth_tables(plan.model, d, length)
@@ -352,7 +414,8 @@ def _tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: _Steps
     def block(carry, inputs: _Steps):
         start, law, last_reset = carry
         outs, frontier = [], None
-        for m in range(inputs.t.shape[0]):
+        n_levels = inputs.t.shape[0]
+        for m in range(n_levels):
             inp = _take(inputs, m)
             last_reset = jnp.where(inp.reset, inp.t, last_reset)
             if static:
@@ -385,6 +448,8 @@ def _tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: _Steps
                 children = jax.vmap(lambda s, a, x=inp.x: _call(step, x, s, a))(parents, acts)
             probs = probs * jnp.asarray(valid, probs.dtype)
             outs.append(_call(merge, inp.x, children, probs))
+            if adapt is not None and m < n_levels - 1:  # the block's last level merges anyway
+                children = _adapt_merge(adapt, children, probs, _split(outs[-1])[0])
             frontier = (children, probs, ages, None if static else depth)
         last_state = _split(outs[-1])[0]
         law = jnp.zeros(d + 1, frontier[1].dtype).at[frontier[2]].add(frontier[1])
@@ -509,6 +574,7 @@ def expected_latent(
     reset_state: Any = None,
     memory_limit: int = DEFAULT_MEMORY_LIMIT,
     for_gradients: bool = True,
+    adapt: Adapt | None = None,
 ) -> tuple[Any, Any, jax.Array]:
     """The expected state after each of ``horizon`` imagination steps under random execution.
 
@@ -549,6 +615,15 @@ def expected_latent(
         or those alive at once in a forward pass (``False``). A ``jax.vmap`` applied on top hides
         the batch from it: pass the batch in ``issued`` instead.
       for_gradients: which of the two estimates ``memory_limit`` applies to.
+      adapt: optional ``adapt(children, probs) -> bool scalar`` (``paper``/``exact`` only; e.g.
+        ``spread_below``), called at every step of a block but its last, after the step's
+        branches ``[n, ...]`` and probabilities ``[n]`` are formed and merged (the step's output
+        is unchanged). Where it is true (traced, per batch element), every branch's state is
+        replaced by the step's merged state, keeping the branches' ages and probabilities: the
+        rest of the block expands from the merged state with the carried age law, as a merge
+        with restart would, except that a known report is not re-read there. It changes the
+        result, not the cost: the branch count is that of ``K`` and nothing is saved under
+        ``jit``.
 
     Returns:
       ``(per_step, last, branch_counts)``: the expected states stacked ``[T, ...]`` (``[B, T, ...]``
@@ -564,6 +639,12 @@ def expected_latent(
         raise ValueError(f"pmf must be [dmax_a + 1], got shape {pmf.shape}")
     if (concrete := _concrete(pmf)) is not None:
         validate_pmf(concrete)
+    if adapt is not None and model == "collapsed":
+        raise ValueError(
+            "adapt is not supported with model 'collapsed': it already merges every step"
+        )
+    if adapt is not None and not callable(adapt):
+        raise ValueError(f"adapt must be callable (children, probs) -> bool, got {adapt!r}")
     dmax = pmf.shape[0] - 1
     plan = expected_latent_plan(dmax, horizon=horizon, K=K, model=model)
     issued = jnp.asarray(issued)
@@ -613,7 +694,8 @@ def expected_latent(
             return _collapse(step, merge, s, acts, pmf, plan, law0, steps, reset_state)
         if not shifted:
             steps = _Steps(t, x, rst, rep)
-            return _tree(step, merge, s, acts, pmf, plan, law0, steps, reset_state, resets is None)
+            static = resets is None
+            return _tree(step, merge, s, acts, pmf, plan, law0, steps, reset_state, static, adapt)
         # Shift so that a block starts at the first reset; padding steps in front (t < 0) and
         # behind (t >= T) are dropped.
         first = jnp.where(rst.any(), jnp.argmax(rst), 0).astype(jnp.int32)
@@ -627,7 +709,7 @@ def expected_latent(
             rst[idx] & real,
             jnp.where(real, rep[idx], -1),
         )
-        outs = _tree(step, merge, s, acts, pmf, plan, law0, steps, reset_state, False)
+        outs = _tree(step, merge, s, acts, pmf, plan, law0, steps, reset_state, False, adapt)
         return jax.tree.map(lambda v: jax.lax.dynamic_slice_in_dim(v, pad, horizon), outs)
 
     if batched:
@@ -650,5 +732,6 @@ __all__ = [
     "branch_probabilities",
     "expected_latent",
     "expected_latent_plan",
+    "spread_below",
     "weighted_mean",
 ]
