@@ -7,7 +7,7 @@ decoders and heads (:mod:`.heads`), LaProp with adaptive clipping (:mod:`.optim`
 The agent (:mod:`.agent`: init, act, loss, train), its hyperparameters and presets
 (:mod:`.config`) and the jitted collect-and-train loop (:mod:`.loop`). The delay-aware agent
 (:mod:`.delayed`, :mod:`.beliefs`, :mod:`.delayed_loop`) and its dynamics diagnostics
-(:mod:`.diagnostics`, :mod:`.gradvar`).
+(:mod:`.diagnostics`, :mod:`.gradvar`); the world model trained alone (:mod:`.world_model`).
 """
 
 from delayjax.dreamer.agent import ActState, Dreamer, Losses, TrainState, param_count
@@ -36,6 +36,13 @@ from delayjax.dreamer.transforms import (
     twohot_decode,
     twohot_encode,
 )
+from delayjax.dreamer.world_model import (
+    WorldModelState,
+    world_model_init,
+    world_model_loss,
+    world_model_loss_grad_variance,
+    world_model_update,
+)
 
 __all__ = [
     "PRESETS",
@@ -55,6 +62,7 @@ __all__ = [
     "RSSMState",
     "ReturnNormState",
     "TrainState",
+    "WorldModelState",
     "block_shape",
     "categorical_kl",
     "delayed_envs",
@@ -77,4 +85,8 @@ __all__ = [
     "twohot_decode",
     "twohot_encode",
     "unimix",
+    "world_model_init",
+    "world_model_loss",
+    "world_model_loss_grad_variance",
+    "world_model_update",
 ]

@@ -98,6 +98,28 @@ class Losses(NamedTuple):
     repval: jax.Array
 
 
+class WorldModelTerms(NamedTuple):
+    """The world model's part of the loss on windows ``[B, 1 + T]`` (``Dreamer.world_model_terms``).
+
+    Attributes:
+      post: posterior states ``[B, T]``. post_probs / prior_probs: ``[B, T, stoch, classes]``
+        (unimix applied). feat: features ``[B, T, F]``. rest: the records of steps ``1..T``.
+      mask: float32 ``[B, T]``, 1 on real records. rec / rew / con: per-step losses ``[B, T]``.
+      kl: ``KLTerms`` per step (``dyn`` and ``rep`` with free bits, ``kl`` without).
+    """
+
+    post: RSSMState
+    post_probs: jax.Array
+    prior_probs: jax.Array
+    feat: jax.Array
+    rest: dict
+    mask: jax.Array
+    rec: jax.Array
+    rew: jax.Array
+    con: jax.Array
+    kl: Any
+
+
 @dataclass(frozen=True)
 class Dreamer:
     """DreamerV3 for one observation shape and a bounded continuous action space [-1, 1]^A.
@@ -313,6 +335,37 @@ class Dreamer:
         out = self.modules[name].apply(params, *flat)
         return jax.tree.map(lambda y: y.reshape((*lead, *y.shape[1:])), out)
 
+    def world_model_terms(
+        self, params: dict, batch: dict, key: jax.Array, delay: Any = None
+    ) -> WorldModelTerms:
+        """The world model's per-step terms on windows ``[B, 1 + T, ...]`` (``key``: the
+        filter's noise): the filter from step 0's stored latent over steps ``1..T``, then
+        reconstruction, reward and continue losses and the KL terms (free bits applied)."""
+        c = self.config
+        start = RSSMState(
+            batch["deter"][:, 0].astype(c.compute_dtype),
+            jax.nn.one_hot(batch["stoch"][:, 0], c.classes, dtype=c.compute_dtype),
+        )
+        rest = jax.tree.map(lambda x: x[:, 1:], batch)
+        mask = self.step_mask(rest)  # [B, T] 1 where the record is real
+        tokens = self._flat_apply("enc", params["enc"], rest["obs"])
+        post, post_probs, prior_probs = self.observe(params, start, tokens, batch, key, delay)
+        kl = kl_loss_probs(post_probs, prior_probs, c.free_nats, 1.0, 1.0)
+        recon = self._flat_apply("dec", params["dec"], post.deter, post.stoch)
+        if is_image(self.obs_shape):
+            target = rest["obs"].astype(jnp.float32) / 255.0
+            rec = jnp.square(recon - target).sum((-3, -2, -1))
+        else:
+            rec = jnp.square(recon - symlog(rest["obs"])).sum(-1)
+        feat = self.features(post)
+        rew = -twohot_log_prob(
+            self._flat_apply("rew", params["rew"], feat), rest["reward"], self.bins
+        )
+        con_target = (1.0 - rest["is_terminal"].astype(jnp.float32)) * c.discount
+        con_logit = self._flat_apply("con", params["con"], feat)[..., 0]
+        con = optax.sigmoid_binary_cross_entropy(con_logit, con_target)
+        return WorldModelTerms(post, post_probs, prior_probs, feat, rest, mask, rec, rew, con, kl)
+
     def loss(
         self,
         params: dict,
@@ -331,29 +384,12 @@ class Dreamer:
         c = self.config
         bins = self.bins
         k_obs, k_img = jax.random.split(key)
-        start = RSSMState(
-            batch["deter"][:, 0].astype(c.compute_dtype),
-            jax.nn.one_hot(batch["stoch"][:, 0], c.classes, dtype=c.compute_dtype),
-        )
-        rest = jax.tree.map(lambda x: x[:, 1:], batch)
+        wm = self.world_model_terms(params, batch, k_obs, delay)
+        post, post_probs, prior_probs, feat, rest, mask, kl = (
+            wm.post, wm.post_probs, wm.prior_probs, wm.feat, wm.rest, wm.mask, wm.kl
+        )  # fmt: skip
+        rec, rew, con = wm.rec, wm.rew, wm.con
         B, T = rest["reward"].shape
-        mask = self.step_mask(rest)  # [B, T] 1 where the record is real
-
-        # World model.
-        tokens = self._flat_apply("enc", params["enc"], rest["obs"])
-        post, post_probs, prior_probs = self.observe(params, start, tokens, batch, k_obs, delay)
-        kl = kl_loss_probs(post_probs, prior_probs, c.free_nats, 1.0, 1.0)
-        recon = self._flat_apply("dec", params["dec"], post.deter, post.stoch)
-        if is_image(self.obs_shape):
-            target = rest["obs"].astype(jnp.float32) / 255.0
-            rec = jnp.square(recon - target).sum((-3, -2, -1))
-        else:
-            rec = jnp.square(recon - symlog(rest["obs"])).sum(-1)
-        feat = self.features(post)
-        rew = -twohot_log_prob(self._flat_apply("rew", params["rew"], feat), rest["reward"], bins)
-        con_target = (1.0 - rest["is_terminal"].astype(jnp.float32)) * c.discount
-        con_logit = self._flat_apply("con", params["con"], feat)[..., 0]
-        con = optax.sigmoid_binary_cross_entropy(con_logit, con_target)
 
         # Imagination from every posterior state, on stop-gradient features.
         starts = jax.tree.map(lambda x: sg(x.reshape((B * T, *x.shape[2:]))), post)
@@ -496,5 +532,6 @@ __all__ = [
     "Dreamer",
     "Losses",
     "TrainState",
+    "WorldModelTerms",
     "param_count",
 ]

@@ -74,7 +74,13 @@ from delayjax.dreamer.beliefs import (
 )
 from delayjax.dreamer.categorical import unimix
 from delayjax.dreamer.rssm import RSSMState
-from delayjax.expected import EXPECTED_MODELS, Merged, expected_latent, expected_latent_plan
+from delayjax.expected import (
+    EXPECTED_MODELS,
+    Merged,
+    expected_latent,
+    expected_latent_plan,
+    spread_below,
+)
 
 sg = jax.lax.stop_gradient
 
@@ -156,6 +162,9 @@ class DelayedDreamer(Dreamer):
       pred_steps: horizon of the d-step prediction-error diagnostic.
       prior: KL prior of ``expected`` in training, one of ``PRIORS``.
       expected_state: ``z`` of the expected latent at inference, one of ``EXPECTED_STATES``.
+      merge_spread: adaptive merge (ours, ``paper``/``exact`` only): the tree also merges at
+        any step where the branch-weighted relative spread of ``h`` is below this threshold
+        (:func:`delayjax.expected.spread_below`); ``None``: every ``K`` steps only.
     """
 
     method: str = "expected"
@@ -169,6 +178,7 @@ class DelayedDreamer(Dreamer):
     pred_steps: int = 8
     prior: str = "closed_loop"
     expected_state: str = "mean"
+    merge_spread: float | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -202,6 +212,13 @@ class DelayedDreamer(Dreamer):
                 raise ValueError(
                     f"unknown {name} {getattr(self, name)!r}; valid choices: {', '.join(valid)}"
                 )
+        if self.merge_spread is not None:
+            if self.model == "collapsed":
+                raise ValueError(
+                    "merge_spread needs execution model paper or exact: collapsed already "
+                    "merges every step"
+                )
+            spread_below(self.merge_spread)  # validates the threshold
         if self.stats_prior < 0:
             raise ValueError(f"stats_prior must be >= 0, got {self.stats_prior}")
         # Fail now, not deep inside jit, on a tree that cannot be planned.
@@ -345,6 +362,13 @@ class DelayedDreamer(Dreamer):
         prior = jnp.tensordot(wt, b.prior, 1)
         return Branch(deter, self.rssm.sample_noise(post, x.noise), post, prior)
 
+    @property
+    def _adapt(self):
+        """The adaptive merge predicate on the branches' ``h`` (``None``: fixed period)."""
+        if self.merge_spread is None:
+            return None
+        return spread_below(self.merge_spread, lambda s: s.deter)
+
     def _empty_branch(self, state: RSSMState) -> Branch:
         probs = jnp.zeros(state.stoch.shape, jnp.float32)
         return Branch(state.deter, state.stoch, probs, probs)
@@ -381,7 +405,7 @@ class DelayedDreamer(Dreamer):
             out, _, _ = expected_latent(
                 step, start, issued, pmf, horizon=resets.shape[1], K=K or self.K,
                 model=self.model, merge=self._branch_merge, inputs=inputs, resets=resets,
-                reports=reports,
+                reports=reports, adapt=self._adapt,
             )  # fmt: skip
             return out
         actions = _path_actions(issued, ages, resets, self.dmax_action)
@@ -532,9 +556,10 @@ class DelayedDreamer(Dreamer):
         start = tau - t + self.buffer_size + 1  # index of a_tau; >= 0 for tau >= t - N - 1
         return jax.vmap(lambda h, s: jax.lax.dynamic_slice_in_dim(h, s, n, 0))(padded, start)
 
-    def _filter(self, p, carry, history, t, obs, token, first, key, pmf):
+    def _filter(self, p, carry, history, t, obs, token, first, key, pmf, true_ages=None):
         """The posterior at the newly held observation: :meth:`filter` from the last one over
-        the ``gap`` steps since (the skipped observations unobserved), merged at the start."""
+        the ``gap`` steps since (the skipped observations unobserved), merged at the start.
+        ``true_ages``: see :meth:`perceive`."""
         c, d, G = self.config, self.dmax_action, self.dmax_obs + 1
         E = first.shape[0]
         held = t - obs.age
@@ -548,7 +573,10 @@ class DelayedDreamer(Dreamer):
         tokens = jnp.broadcast_to(token[:, None], (E, G, token.shape[-1]))
         inputs = StepInput(tokens, observed, _noise(key, E, G, (c.stoch, c.classes)))
         ages = None
-        if self.belief != "expected":
+        if true_ages is not None:  # step held_at + i has age true_ages[held_at + i - (t - G)]
+            at = jnp.clip(carry.held_at[:, None] + i[None] - (t[:, None] - G), 0, G - 1)
+            ages = jnp.take_along_axis(true_ages.astype(jnp.int32), at, 1)
+        elif self.belief != "expected":
             ages = jnp.zeros((E, G), jnp.int32)
             if self.belief != "issued":  # the most likely path over exactly the gap's steps
                 paths = jnp.stack(
@@ -568,26 +596,17 @@ class DelayedDreamer(Dreamer):
         post = jax.tree.map(lambda a, b: _where(gap > 0, a, b), new, carry.post)
         return post, held
 
-    def _current(self, p, post, history, t, held, age, report, key, pmf):
+    def _current(self, p, post, history, t, held, age, report, key, pmf, true_ages=None):
         """The state the actor sees at step ``t`` from the posterior at ``held = t - age``."""
-        how, H = INFER_BELIEF[self.method], self.dmax_obs
-        if how == "posterior" or H == 0:
+        H, d = self.dmax_obs, self.dmax_action
+        if (INFER_BELIEF[self.method] == "posterior" and true_ages is None) or H == 0:
             return post
-        d = self.dmax_action
-        if how == "mode":
-            paths = most_likely_paths(pmf, report, H, self.model)
-
-            def step(state, inputs):
-                i, k = inputs
-                window = self._since(history, t, held + i - d, d + 1)
-                state, _ = self.rssm.img_step(p, state, take_age(window, paths[:, i]), k)
-                return state, state
-
-            _, states = jax.lax.scan(step, post, (jnp.arange(H), jax.random.split(key, H)))
-            states = _swap_tree(states)  # [E, H]
-        else:
-            issued = self._since(history, t, held - d, d + H)
-            states = self._expected_now(p, post, issued, report, key, pmf)
+        ages = None
+        if true_ages is not None:  # step held + i has age true_ages[held + i - (t - H - 1)]
+            at = jnp.clip(held[:, None] + jnp.arange(H)[None] - (t[:, None] - H - 1), 0, H)
+            ages = jnp.take_along_axis(true_ages.astype(jnp.int32), at, 1)
+        issued = self._since(history, t, held - d, d + H)
+        states = self.predict(p, post, issued, report, key, pmf, H, ages)
         level = jnp.clip(age - 1, 0, H - 1)
         picked = jax.tree.map(
             lambda x: jnp.take_along_axis(x, level.reshape((-1,) + (1,) * (x.ndim - 1)), 1)[:, 0],
@@ -598,13 +617,42 @@ class DelayedDreamer(Dreamer):
         )
         return jax.tree.map(lambda a, b: _where(age > 0, a, b), picked, post)
 
-    def _expected_now(self, p, post, issued, report, key, pmf) -> RSSMState:
-        """The expected latent ``[E, H]`` after each of the ``H = dmax_o`` steps from the held
-        posterior (paper Sec. 4.2): ``z`` the merged law (``mean``) or its one-hot sample with
-        straight-through gradients (``sample``)."""
-        H = self.dmax_obs
+    def predict(self, p, post, issued, report, key, pmf, horizon, ages=None) -> RSSMState:
+        """The states ``[E, horizon]`` after each of ``horizon`` steps from ``post`` ``[E]`` under
+        the method's inference belief: ``issued`` ``[E, dmax_a + horizon, A]`` (step ``i``
+        executes ``issued[i + dmax_a - e_i]``), ``report`` ``[E]`` the age ``e_{-1}`` before the
+        first step, ``p`` the RSSM's parameters.
+
+        Path beliefs step one branch (``z`` sampled): ``dreamer``/``extended`` the issued
+        actions (age 0), ``latent`` the most likely path, and ``ages`` ``[E, horizon]`` a given
+        path (the ``executed`` upper bound). ``expected``: the expected latent
+        (:meth:`_expected_now`)."""
+        d, belief = self.dmax_action, INFER_BELIEF[self.method]
+        if ages is None and belief == "expected":
+            return self._expected_now(p, post, issued, report, key, pmf, horizon)
+        if ages is None and belief == "mode":
+            ages = most_likely_paths(pmf, report, horizon, self.model)
+        elif ages is None:
+            ages = jnp.zeros((post.deter.shape[0], horizon), jnp.int32)
+
+        def step(state, inputs):
+            i, k = inputs
+            window = jax.lax.dynamic_slice_in_dim(issued, i, d + 1, 1)
+            state, _ = self.rssm.img_step(p, state, take_age(window, ages[:, i]), k)
+            return state, state
+
+        keys = jax.random.split(key, horizon)
+        _, states = jax.lax.scan(step, post, (jnp.arange(horizon), keys))
+        return _swap_tree(states)
+
+    def _expected_now(self, p, post, issued, report, key, pmf, horizon=None) -> RSSMState:
+        """The expected latent ``[E, H]`` after each of ``H`` steps (default ``dmax_o``) from
+        the held posterior (paper Sec. 4.2): ``z`` the merged law (``mean``) or its one-hot
+        sample with straight-through gradients (``sample``)."""
+        H = self.dmax_obs if horizon is None else horizon
         start = RSSMState(post.deter, post.stoch.astype(jnp.float32))
         kw = dict(horizon=H, K=self.K, model=self.model, init_age=report, for_gradients=False)
+        kw.update(adapt=self._adapt)
         if self.expected_state == "mean":
             states, _, _ = expected_latent(mean_step(self.rssm, p), start, issued, pmf, **kw)
             return states
@@ -620,6 +668,52 @@ class DelayedDreamer(Dreamer):
             merge=self._branch_merge, inputs=unobserved, **kw,
         )  # fmt: skip
         return RSSMState(states.deter, states.stoch)
+
+    def perceive(
+        self,
+        params: dict,
+        carry: DelayedActState,
+        obs: AgentObservation,
+        is_first: jax.Array,
+        key: jax.Array,
+        delay: jax.Array,
+        true_ages: jax.Array | None = None,
+    ) -> tuple[RSSMState, DelayedActState]:
+        """The agent's belief about the present step ``t`` of ``E`` delayed environments, from
+        what it knows at decision time (``obs`` the wrapper's ``AgentObservation`` ``[E]``,
+        ``is_first`` bool ``[E]``, ``delay`` the action-delay pmf): the posterior at the newly
+        held observation carried to ``t`` by the method's inference belief.
+
+        ``true_ages``: int ``[E, dmax_o + 1]``, the true executed ages ``e_{t-1-dmax_o} ..
+        e_{t-1}`` (ground truth, for the ``executed`` upper bound of ``experiments.fidelity``):
+        the filter and the step to the present then follow the true execution path.
+
+        Returns ``(state at t [E], carry)``; the carry's action history does not yet hold
+        ``a_t`` (:meth:`act` appends it, :meth:`issue` for a given action).
+        """
+        p = params["rssm"]
+        k_filter, k_now, _ = jax.random.split(key, 3)  # the third is act's
+        t = jnp.where(is_first, 0, carry.time + 1)
+        history = jnp.where(is_first[:, None, None], 0.0, carry.history)
+        token = self.modules["enc"].apply(params["enc"], obs.latest)
+        post, held = self._filter(
+            p, carry, history, t, obs, token, is_first, k_filter, delay, true_ages
+        )
+        state = self._current(
+            p, post, history, t, held, obs.age, obs.executed_age, k_now, delay, true_ages
+        )
+        new = DelayedActState(
+            post=post, held_at=held, report=obs.executed_age.astype(jnp.int32),
+            history=history, time=t,
+        )  # fmt: skip
+        return state, new
+
+    @staticmethod
+    def issue(carry: DelayedActState, action: jax.Array) -> DelayedActState:
+        """The carry after issuing ``action`` ``[E, A]`` (clipped to [-1, 1], as the environment
+        gets it) from the carry of :meth:`perceive`."""
+        history = jnp.concatenate([carry.history[:, 1:], jnp.clip(action, -1, 1)[:, None]], 1)
+        return carry.replace(history=history)
 
     def act(
         self,
@@ -638,23 +732,11 @@ class DelayedDreamer(Dreamer):
         """
         if delay is None:
             raise ValueError("DelayedDreamer.act needs delay=the action-delay pmf")
-        p = params["rssm"]
-        k_filter, k_now, k_act = jax.random.split(key, 3)
-        t = jnp.where(is_first, 0, carry.time + 1)
-        history = jnp.where(is_first[:, None, None], 0.0, carry.history)
-        token = self.modules["enc"].apply(params["enc"], obs.latest)
-        post, held = self._filter(p, carry, history, t, obs, token, is_first, k_filter, delay)
-        state = self._current(p, post, history, t, held, obs.age, obs.executed_age, k_now, delay)
-        mean, std = self.policy(params, state, self._aug(history[:, 1:]))
+        state, carry = self.perceive(params, carry, obs, is_first, key, delay)
+        k_act = jax.random.split(key, 3)[2]
+        mean, std = self.policy(params, state, self._aug(carry.history[:, 1:]))
         action = mean + std * jax.random.normal(k_act, mean.shape) if explore else mean
-        new = DelayedActState(
-            post=post,
-            held_at=held,
-            report=obs.executed_age.astype(jnp.int32),
-            history=jnp.concatenate([history[:, 1:], jnp.clip(action, -1, 1)[:, None]], 1),
-            time=t,
-        )
-        return action, new
+        return action, self.issue(carry, action)
 
 
 def _expand(cond: jax.Array, like: jax.Array) -> jax.Array:
