@@ -3,7 +3,7 @@
 # GPU machine where delayjax's dependencies import (MuJoCo included). Each finished benchmark is
 # appended at once to $OUT/<part>.jsonl (DELAYJAX_BENCH_JSONL, see benchmarks/conftest.py), so a
 # part cut short by its time cap keeps what it measured.
-#   benchmarks/run_device.sh [all|expected|env|render|train|core|delayed|baselines|lease]
+#   benchmarks/run_device.sh [all|expected|env|render|train|core|delayed|baselines|lease|fidelity]
 #   (OUT: ./bench-out)
 # (all = expected, env, render; train, the DreamerV3 speed benchmark, runs only when named;
 #  core = env and train in one call: the MJX env cases compile in the background while the
@@ -16,6 +16,10 @@
 #  DELAYJAX_LEASE_S seconds (default 480): a SIGTERM then lets running cells checkpoint and
 #  the same call on the still-warm machine resumes them; then the report (reduced.md and a
 #  tarball of its figures and the runs' logs, 3 files))
+#  fidelity = issue 23's whole world-model fidelity table (python -m experiments.fidelity --size
+#  accelerator: 3 tasks x action delays 2, 4, 8, one process per cell side by side, stopped after
+#  DELAYJAX_FIDELITY_S seconds, default 540; results resume in a later call; the report
+#  fidelity-accelerator.md, its figures and the result files in fidelity.tgz)
 # Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
 # python benchmarks/report_env.py $OUT/env.jsonl; render rates are in render.jsonl's extra_info.
 set -u
@@ -100,4 +104,19 @@ if [[ $part == lease ]]; then
   tar -C /tmp/lease-report -czf "$out/reduced-figures.tgz" .
   tar -czf "$out/lease-runs.tgz" runs/lease/*.log runs/lease/*/metrics.jsonl \
     runs/lease/*/config.json runs/lease/*/done 2>/dev/null
+fi
+if [[ $part == fidelity ]]; then
+  for task in cartpole_swingup finger_turn_easy walker_walk; do
+    for d in 2 4 8; do
+      XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_PYTHON_CLIENT_MEM_FRACTION=0.1 \
+        timeout -k 20 ${DELAYJAX_FIDELITY_S:-540} python3 -m experiments.fidelity \
+        --size accelerator --tasks $task --action-delays $d --root runs/fidelity-accelerator \
+        --out /tmp/fidelity-$task-$d.md >"/tmp/fidelity-$task-$d.out" 2>&1 &
+    done
+  done
+  wait
+  tail -n 3 /tmp/fidelity-*.out
+  python3 -m experiments.fidelity --size accelerator --report-only \
+    --root runs/fidelity-accelerator --out "$out/fidelity-accelerator.md" | tail -n 1
+  tar -czf "$out/fidelity.tgz" runs/fidelity-accelerator "$out"/fidelity-accelerator 2>/dev/null
 fi

@@ -1,0 +1,269 @@
+"""The fidelity benchmark's markdown report and figures, from the result files of a root.
+
+Every number is a mean over seeds with its 95% interval (Student's t, ``n - 1`` degrees of
+freedom). An entry is bold when its interval lies entirely below the intervals of both
+``dreamer`` and ``latent``: better than both baselines beyond the seed spread.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+from pathlib import Path
+
+import numpy as np
+
+from experiments.learn_cpu import commit, machine
+from experiments.plot import figure
+
+#: A hand-written section at the end of the report survives a rewrite.
+NOTES = "## Reading (written by hand)"
+BASELINES = ("dreamer", "latent")
+#: Columns of the main table: (label, key of a reading, index into a list or None).
+OPEN_AT = (1, 4, 8)
+
+
+#: Student's t 0.975 quantiles for 1..10 degrees of freedom (where scipy is missing).
+T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
+
+
+def t_quantile(df: int) -> float:
+    """Student's t 0.975 quantile with ``df`` degrees of freedom."""
+    try:
+        from scipy.stats import t as student
+    except ImportError:  # e.g. on an accelerator image without scipy
+        return T975[df - 1] if df <= len(T975) else 1.96
+    return float(student.ppf(0.975, df))
+
+
+def interval(values) -> tuple[float, float]:
+    """``(mean, half-width of the 95% t interval)`` of per-seed values (0 for one seed)."""
+    x = np.asarray(values, np.float64)
+    if x.size < 2:
+        return float(x.mean()), 0.0
+    half = t_quantile(x.size - 1) * x.std(ddof=1) / np.sqrt(x.size)
+    return float(x.mean()), float(half)
+
+
+def below(a, b) -> bool:
+    """The 95% interval of ``a`` lies entirely below that of ``b``."""
+    (ma, ha), (mb, hb) = interval(a), interval(b)
+    return ma + ha < mb - hb
+
+
+def load(root: Path) -> dict[str, dict[str, dict]]:
+    """``{cell: {variant: result}}`` of every result file under ``root``."""
+    cells: dict[str, dict[str, dict]] = {}
+    for path in sorted(root.glob("*/*/*.json")):
+        try:
+            result = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        cells.setdefault(f"{path.parent.parent.name}/{path.parent.name}", {})[path.stem] = result
+    return cells
+
+
+def rows(cell: dict[str, dict]) -> list[tuple[str, dict, dict]]:
+    """``(label, reading, result)`` per variant and inference reading, in the results' order."""
+    out = []
+    for name, result in cell.items():
+        for how in ("mean", "sample"):
+            if how in result:
+                label = name if how == "mean" else f"{name} (sample)"
+                out.append((label, result[how], result))
+    return out
+
+
+def _metric(reading: dict, result: dict, key: str):
+    if key.startswith("open_"):
+        d = int(key.split("_")[1])
+        per_seed = np.asarray(reading["open_loop"])
+        return per_seed[:, d - 1] if per_seed.shape[1] >= d else None
+    return reading.get(key, result.get(key))
+
+
+def fmt(values, bold: bool = False, digits: int = 3) -> str:
+    if values is None:
+        return "-"
+    m, h = interval(values)
+    text = f"{m:.{digits}g} ± {h:.2g}"
+    return f"**{text}**" if bold else text
+
+
+def main_table(cell: dict[str, dict]) -> list[str]:
+    keys = [("present-state error", "present"), ("reward error", "present_reward")]
+    keys += [(f"open loop d={d}", f"open_{d}") for d in OPEN_AT]
+    keys += [("dyn loss (free bits)", "dyn"), ("dyn loss (raw)", "dyn_raw"),
+             ("grad variance", "grad_var")]  # fmt: skip
+    base = {n: cell[n] for n in BASELINES if n in cell}
+    dreamer_s = cell.get("dreamer", {}).get("update_s")
+    head = "| variant | " + " | ".join(k for k, _ in keys) + " | update time / dreamer |"
+    lines = [head, "|---" * (len(keys) + 2) + "|"]
+    for label, reading, result in rows(cell):
+        cols = []
+        for _, key in keys:
+            v = _metric(reading, result, key)
+            refs = [_metric(r["mean"], r, key) for r in base.values()]
+            bold = (
+                v is not None
+                and len(refs) == len(BASELINES)
+                and label not in BASELINES
+                and all(r is not None and below(v, r) for r in refs)
+            )
+            cols.append(fmt(v, bold))
+        ratio = f"{result['update_s'] / dreamer_s:.2f}" if dreamer_s else "-"
+        lines.append(f"| {label} | " + " | ".join(cols) + f" | {ratio} |")
+    return lines
+
+
+def age_table(cell: dict[str, dict], dmax_obs: int) -> list[str]:
+    head = "| variant | " + " | ".join(f"ω={w}" for w in range(dmax_obs + 1)) + " |"
+    lines = [head, "|---" * (dmax_obs + 2) + "|"]
+    for label, reading, _ in rows(cell):
+        per_age = np.asarray(reading["present_by_age"], np.float64)  # [S, dmax_o + 1]
+        cols = [fmt(per_age[:, w]) if np.isfinite(per_age[:, w]).all() else "-"
+                for w in range(per_age.shape[1])]  # fmt: skip
+        lines.append(f"| {label} | " + " | ".join(cols) + " |")
+    return lines
+
+
+def _best(cell: dict[str, dict], prefix: str) -> tuple[str, dict] | None:
+    cands = [(label, r) for label, r, _ in rows(cell) if label.startswith(prefix)]
+    if not cands:
+        return None
+    return min(cands, key=lambda c: np.mean(c[1]["present"]))
+
+
+def answers(cell: dict[str, dict]) -> list[str]:
+    """The issue's questions, answered from the present-state error."""
+    present = {label: r["present"] for label, r, _ in rows(cell)}
+    mean = {k: float(np.mean(v)) for k, v in present.items()}
+    out = []
+    best = _best(cell, "expected")
+    if best and all(b in present for b in BASELINES):
+        label, r = best
+        verdict = []
+        for b in BASELINES:
+            if below(r["present"], present[b]):
+                verdict.append(f"better than `{b}` (intervals apart)")
+            elif below(present[b], r["present"]):
+                verdict.append(f"**worse** than `{b}` (intervals apart)")
+            else:
+                verdict.append(f"not distinguishable from `{b}` (intervals overlap)")
+        out.append(f"- Best expected variant `{label}`: {mean[label]:.3g}; "
+                   + "; ".join(verdict) + ".")  # fmt: skip
+        if "executed" in mean:
+            gap = mean["dreamer"] - mean["executed"]
+            share = (mean["dreamer"] - mean[label]) / gap if abs(gap) > 1e-12 else float("nan")
+            out.append(f"- Gap from `dreamer` ({mean['dreamer']:.3g}) to `executed` "
+                       f"({mean['executed']:.3g}) closed by `{label}`: "
+                       f"{100 * share:.0f}%.")  # fmt: skip
+    for model in ("paper", "exact", "collapsed"):
+        by_k = [(k, mean.get(f"expected-{model}-K{k}")) for k in (1, 2, 4)]
+        by_k = [(k, v) for k, v in by_k if v is not None]
+        if len(by_k) > 1:
+            out.append(f"- `{model}`, closed-loop prior, by K: "
+                       + ", ".join(f"K={k}: {v:.3g}" for k, v in by_k) + ".")  # fmt: skip
+    pairs = [(n, f"{n}-open") for n in mean if n.startswith("expected") and f"{n}-open" in mean]
+    if pairs:
+        wins = sum(below(present[o], present[c]) for c, o in pairs)
+        losses = sum(below(present[c], present[o]) for c, o in pairs)
+        out.append(f"- Open-loop against closed-loop prior, {len(pairs)} pairs: open-loop "
+                   f"better in {wins}, worse in {losses}, indistinguishable in "
+                   f"{len(pairs) - wins - losses}.")  # fmt: skip
+    for label in mean:
+        if label.startswith("adaptive") and "(sample)" not in label:
+            fixed = label.replace("adaptive", "expected")
+            ratio = None
+            if "dreamer" in cell:
+                ratio = cell[label]["update_s"] / cell["dreamer"]["update_s"]
+            out.append(f"- `{label}`: {mean[label]:.3g} against `{fixed}` "
+                       f"{mean.get(fixed, float('nan')):.3g} and `expected-exact-K1` "
+                       f"{mean.get('expected-exact-K1', float('nan')):.3g}; update time "
+                       f"{ratio:.2f}x `dreamer`." if ratio else "")  # fmt: skip
+    return out
+
+
+def plot_cell(cell: dict[str, dict], title: str, path: Path) -> Path:
+    """Present-state error by observation age and open-loop error by horizon."""
+    fig = figure((10, 3.8))
+    by_age, by_d = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    show = [n for n in ("executed", "dreamer", "latent") if n in cell]
+    show += [n for n in ("expected-exact-K1", "expected-exact-K2", "expected-exact-K4",
+                         "expected-collapsed-K4", "expected-paper-K4") if n in cell]  # fmt: skip
+    show += [n for n in cell if n.startswith("adaptive")]
+    for name in show:
+        r = cell[name]["mean"]
+        age = np.nanmean(np.asarray(r["present_by_age"], np.float64), 0)
+        by_age.plot(np.arange(age.size), age, marker="o", ms=3, label=name)
+        ol = np.asarray(r["open_loop"]).mean(0)
+        by_d.plot(np.arange(1, ol.size + 1), ol, marker="o", ms=3, label=name)
+    by_age.set(xlabel="observation age ω (steps)", ylabel="present-state error",
+               title=f"{title}: belief about now")  # fmt: skip
+    by_d.set(xlabel="steps d after the held observation", ylabel="open-loop error",
+             title="open-loop prediction")  # fmt: skip
+    by_d.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def write(root: Path, out: Path, command: str = "python -m experiments.fidelity") -> str:
+    """Writes ``out`` and its figures (folder ``out`` without suffix); returns the markdown."""
+    cells = load(root)
+    figdir = out.with_suffix("")
+    lines = [
+        "# World-model fidelity under random delays",
+        "",
+        f"- command: `{command}`; commit `{commit()}`; date {datetime.date.today().isoformat()}",
+        f"- machine: {machine()}",
+        "- metrics (held-out split, mean ± 95% interval over seeds): present-state error = "
+        "normalised squared error of the decoded belief about the current step against the "
+        "true observation; reward error = |predicted - true| of the reward that came with it; "
+        "open loop d = the same error d steps after a held observation; dynamics loss "
+        "KL(sg(post) || prior) in nats with and without free bits; gradient variance of the "
+        "world-model loss across 4 micro-batches (Fig. 6's statistic); update time relative to "
+        "`dreamer` in the same run.",
+        "- **bold**: the interval lies entirely below those of both `dreamer` and `latent`.",
+        "",
+    ]
+    if not cells:
+        lines.append("No results yet.")
+    for name, cell in cells.items():
+        first = next(iter(cell.values()))
+        s = first["settings"]
+        lines += [
+            f"## {s['task']} ({s['obs']}), observation delay U[0, {s['obs_delay']}], "
+            f"action delay U[0, {s['action_delay']}]",
+            "",
+            f"{len(cell)} variants; {s['budget']['seeds']} seeds; {s['budget']['updates']} "
+            f"updates of {s['budget']['batch']} x {s['budget']['length']} windows; preset "
+            f"`{s['preset']}`; data {s['train_envs']} (train) + {s['test_envs']} (held-out) "
+            f"episodes x {s['steps']} steps; device {first.get('device', '?')}.",
+            "",
+            *main_table(cell),
+            "",
+            *answers(cell),
+            "",
+            "Present-state error by observation age ω:",
+            "",
+            *age_table(cell, s["obs_delay"]),
+            "",
+        ]
+        title = f"{s['task']} d={s['action_delay']}"
+        try:
+            png = plot_cell(cell, title, figdir / f"{name.replace('/', '-')}.png")
+            lines += [f"![{name}]({figdir.name}/{png.name})", ""]
+        except ImportError as err:  # matplotlib missing: the tables still stand
+            lines += [f"(no figure: {err})", ""]
+    text = "\n".join(lines)
+    written = out.read_text() if out.exists() else ""
+    if NOTES in written:
+        text = text.rstrip("\n") + "\n\n" + written[written.index(NOTES) :]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    return text
+
+
+__all__ = ["NOTES", "answers", "interval", "load", "main_table", "write"]

@@ -1,0 +1,182 @@
+"""``python -m experiments.fidelity``: world-model fidelity under random delays (the paper's
+dynamics claim, Sec. 5.3, measured without reinforcement learning).
+
+For every task and action-delay bound ``d``: record delayed episodes of a fixed behaviour policy
+(a train split and a held-out split from other seeds), train every world-model variant on the
+same data with the same updates and seeds, and measure on the held-out split what each knows
+about the present (see :mod:`experiments.fidelity.bench`). Each variant's result is one JSON
+file under ``--root``; a finished one is not run again, so an interrupted run resumes. The
+report (``--out``) is rewritten from every result found.
+
+Sizes: ``--size cpu`` (default) is the committed CPU table, cartpole_swingup at ``d`` in {2, 4};
+``--size accelerator`` the whole table (three tasks, ``d`` in {2, 4, 8}) for one accelerator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import jax
+
+from delayjax import envs
+from delayjax.delays import DelayConfig, DelayedEnv, uniform
+from delayjax.dreamer import preset
+from experiments.fidelity import bench, report, variants
+from experiments.fidelity import data as fdata
+
+
+@dataclass(frozen=True)
+class Size:
+    """Defaults of one table size (every one can be overridden by its flag)."""
+
+    tasks: tuple[str, ...]
+    action_delays: tuple[int, ...]
+    preset: str
+    obs: str
+    train_envs: int
+    test_envs: int
+    steps: int
+    budget: bench.Budget
+
+
+SIZES = {
+    "cpu": Size(
+        tasks=("cartpole_swingup",),
+        action_delays=(2, 4),
+        preset="debug",
+        obs="proprio",
+        train_envs=16,
+        test_envs=8,
+        steps=250,
+        budget=bench.Budget(updates=600, batch=16, length=32, chunk=100, seeds=3),
+    ),
+    "accelerator": Size(
+        tasks=("cartpole_swingup", "finger_turn_easy", "walker_walk"),
+        action_delays=(2, 4, 8),
+        preset="size1m",
+        obs="proprio",
+        train_envs=64,
+        test_envs=16,
+        steps=500,
+        budget=bench.Budget(updates=2000, batch=16, length=64, chunk=250, seeds=3),
+    ),
+}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m experiments.fidelity", description=__doc__)
+    p.add_argument("--size", choices=sorted(SIZES), default="cpu")
+    p.add_argument("--tasks", nargs="+", default=None)
+    p.add_argument("--action-delays", nargs="+", type=int, default=None, metavar="D",
+                   help="action delays U[0, D]")  # fmt: skip
+    p.add_argument("--obs-delay", type=int, default=8, help="observation delays U[0, N]")
+    p.add_argument("--variants", nargs="+", default=None, help="default: all")
+    p.add_argument("--ks", nargs="+", type=int, default=[1, 2, 4], help="merge periods K")
+    p.add_argument("--preset", default=None)
+    p.add_argument("--obs", choices=("proprio", "pixels"), default=None)
+    p.add_argument("--seeds", type=int, default=None)
+    p.add_argument("--updates", type=int, default=None)
+    p.add_argument("--train-envs", type=int, default=None)
+    p.add_argument("--test-envs", type=int, default=None)
+    p.add_argument("--steps", type=int, default=None, help="agent steps recorded per env")
+    p.add_argument("--root", type=Path, default=Path("runs/fidelity"))
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results/fidelity.md"))
+    p.add_argument("--report-only", action="store_true", help="rewrite the report only")
+    args = p.parse_args(argv)
+    size = SIZES[args.size]
+    for name in ("tasks", "action_delays", "preset", "obs", "train_envs", "test_envs", "steps"):
+        if getattr(args, name) is None:
+            setattr(args, name, getattr(size, name))
+    budget = size.budget
+    if args.seeds is not None or args.updates is not None:
+        budget = bench.Budget(**{
+            **asdict(budget),
+            **({"seeds": args.seeds} if args.seeds is not None else {}),
+            **({"updates": args.updates} if args.updates is not None else {}),
+        })  # fmt: skip
+    args.budget = budget
+    for task in args.tasks:
+        envs.check_task(task)
+    variants.by_name(args.variants, tuple(args.ks))  # fail now on an unknown name
+    return args
+
+
+def cell_dir(root: Path, task: str, obs: str, dmax_obs: int, d: int) -> Path:
+    return root / f"{task}-{obs}" / f"obs{dmax_obs}-act{d}"
+
+
+def settings(args: argparse.Namespace, task: str, d: int) -> dict:
+    """What a result depends on: a result with other settings is run again."""
+    return dict(
+        task=task, obs=args.obs, obs_delay=args.obs_delay, action_delay=d, preset=args.preset,
+        train_envs=args.train_envs, test_envs=args.test_envs, steps=args.steps,
+        budget=asdict(args.budget),
+    )  # fmt: skip
+
+
+def _done(path: Path, want: dict) -> bool:
+    if not path.exists():
+        return False
+    try:
+        return json.loads(path.read_text()).get("settings") == want
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
+    """Every variant of one ``(task, d)`` cell on one recording."""
+    todo_dir = cell_dir(args.root, task, args.obs, args.obs_delay, d)
+    want = settings(args, task, d)
+    todo = [
+        v
+        for v in variants.by_name(args.variants, tuple(args.ks))
+        if not _done(todo_dir / f"{v.name}.json", want)
+    ]
+    if not todo:
+        log(f"{task} d={d}: every variant is done")
+        return
+    delay = DelayConfig(obs_delay=uniform(args.obs_delay), action_delay=uniform(d))
+    base = envs.make(task, obs=args.obs, num_envs=1).env
+    env = DelayedEnv(base, delay)
+    rec = jax.jit(fdata.record, static_argnums=(0, 1, 3, 4))
+    key = jax.random.key(0)
+    t0 = time.perf_counter()
+    train = rec(env, fdata.Behaviour(), jax.random.fold_in(key, 0), args.train_envs, args.steps)
+    test = rec(env, fdata.Behaviour(), jax.random.fold_in(key, 1), args.test_envs, args.steps)
+    jax.block_until_ready(test)
+    log(f"{task} d={d}: recorded {args.train_envs}+{args.test_envs} x {args.steps} steps "
+        f"in {time.perf_counter() - t0:.0f} s")  # fmt: skip
+    config = preset(args.preset)
+    todo_dir.mkdir(parents=True, exist_ok=True)
+    for v in todo:
+        agent = v.agent(config, base.observation_shape, base.action_size, delay)
+        t0 = time.perf_counter()
+        out = bench.run_variant(v, agent, train, test, args.budget, jax.random.key(1), log)
+        wall = time.perf_counter() - t0
+        out.update(settings=want, wall_s=wall, device=jax.devices()[0].device_kind)
+        (todo_dir / f"{v.name}.json").write_text(json.dumps(out, indent=1))
+        log(f"{task} d={d}: {v.name} done in {out['wall_s']:.0f} s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+
+    def log(msg: str) -> None:
+        print(f"[fidelity {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+    if not args.report_only:
+        for task in args.tasks:
+            for d in args.action_delays:
+                run_cell(args, task, d, log)
+    text = report.write(args.root, args.out)
+    log(f"wrote {args.out} ({len(text)} characters)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,242 @@
+"""The fidelity benchmark's pieces against independent references, its machinery end to end on a
+tiny delayed LinearEnv, and the check that the executed upper bound beats dreamer there."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from delayjax.delays import DelayConfig, DelayedEnv, constant, uniform
+from delayjax.dreamer import preset, world_model_init, world_model_loss, world_model_update
+from delayjax.dreamer.delayed import DelayedDreamer
+from delayjax.dreamer.world_model import WORLD_MODEL
+from delayjax.envs import LinearEnv
+from experiments.fidelity import bench, report, variants
+from experiments.fidelity import data as fdata
+
+CFG = preset("debug")
+
+
+def _record(delay: DelayConfig, key: int, envs: int, steps: int, length: int = 12):
+    env = DelayedEnv(LinearEnv(action_size=1, episode_length=length), delay)
+    rec = jax.jit(fdata.record, static_argnums=(0, 1, 3, 4))
+    return rec(env, fdata.Behaviour(), jax.random.key(key), envs, steps)
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return _record(DelayConfig(obs_delay=uniform(2), action_delay=uniform(2)), 0, 3, 40)
+
+
+def test_the_recording_is_what_the_wrapper_showed(episodes):
+    """LinearEnv's observation is ``(x_t, u_{t-1}, t)``: the held observation is the true one
+    ``age`` steps back, the stream's records are the true observations in order, and the
+    executed action is the issued one of the recorded age."""
+    true = np.asarray(episodes.true_obs)
+    held = np.asarray(episodes.view.latest)
+    age = np.asarray(episodes.view.age)
+    live = np.asarray(episodes.live)
+    E, L = live.shape
+    seen = 0
+    for e in range(E):
+        for t in range(L):
+            if live[e, t] and age[e, t] <= true[e, t, -1]:
+                assert np.allclose(held[e, t], true[e, t - age[e, t]])
+                seen += 1
+    assert seen > E * L // 2
+    stream = episodes.stream
+    valid = np.asarray(stream["valid"])
+    assert np.all(np.asarray(stream["obs"])[valid][:, -1] >= 0)
+    # u_t, the executed action of step t, is in o_{t+1}; the issued one of age e_t was a_{t-e_t}.
+    act = np.asarray(episodes.action)[..., 0]
+    ages = np.asarray(episodes.true_age)
+    checked = 0
+    for e in range(E):
+        for t in range(1, L - 1):
+            k = int(true[e, t + 1, -1])  # episode step of o_{t+1}
+            if live[e, t + 1] and k >= 1 and k - 1 - ages[e, t] >= 0:
+                assert np.isclose(true[e, t + 1, 1], act[e, t - ages[e, t]], atol=1e-6)
+                checked += 1
+    assert checked > E * L // 3
+
+
+def test_recent_ages_and_windows_are_slices():
+    rng = np.random.default_rng(1)
+    ages = rng.integers(0, 5, (3, 9)).astype(np.int32)
+    got = np.asarray(fdata.recent_ages(jnp.asarray(ages), 4))
+    for e in range(3):
+        for t in range(9):
+            want = [ages[e, t - 4 + i] if t - 4 + i >= 0 else 0 for i in range(4)]
+            assert got[e, t].tolist() == want
+    stream = dict(valid=jnp.asarray(rng.random((3, 20)) > 0.2), x=jnp.asarray(rng.random((3, 20))))
+    w = fdata.windows(stream, jax.random.key(2), 7, 5, lo=2)
+    x = np.asarray(stream["x"])
+    for row in np.asarray(w["x"]):
+        hits = [(e, s) for e in range(3) for s in range(2, 15) if np.allclose(x[e, s : s + 6], row)]
+        assert hits
+    with pytest.raises(ValueError, match="do not fit"):
+        fdata.windows(stream, jax.random.key(0), 2, 19, lo=2)
+
+
+def test_by_age_interval_and_scale_match_numpy():
+    rng = np.random.default_rng(3)
+    err, age = rng.random((4, 30)), rng.integers(0, 3, (4, 30))
+    live = rng.random((4, 30)) > 0.3
+    got = bench.by_age(err, age, live, 3)
+    for w in range(3):
+        assert np.isclose(got[w], err[live & (age == w)].mean())
+    assert np.isnan(got[3])
+    x = rng.normal(size=5)
+    m, h = report.interval(x)
+    lo, hi = stats.t.interval(0.95, 4, loc=x.mean(), scale=stats.sem(x))
+    assert np.isclose(m - h, lo) and np.isclose(m + h, hi)
+    assert report.below([1.0, 1.1, 0.9], [3.0, 3.1, 2.9]) and not report.below([1, 2, 3], [2, 3, 4])
+
+
+def _agent(method="dreamer", delay=None, **kw):
+    delay = delay or DelayConfig(obs_delay=uniform(2), action_delay=uniform(2))
+    return DelayedDreamer(
+        CFG, (3,), 1, method=method, dmax_obs=delay.dmax_obs, dmax_action=delay.dmax_action,
+        true_pmf=delay.action_delay, **kw,
+    )  # fmt: skip
+
+
+def _batch(agent, episodes, key=0):
+    w = fdata.windows(episodes.stream, jax.random.key(key), 4, 8, agent.dmax_obs)
+    return fdata.with_latent(w, CFG.deter, CFG.stoch, CFG.compute_dtype)
+
+
+@pytest.mark.parametrize("method", ["dreamer", "expected"])
+def test_world_model_loss_is_the_world_model_part_of_the_full_loss(episodes, method):
+    agent = _agent(method, K=2)
+    state = agent.init(jax.random.key(1))
+    batch, key = _batch(agent, episodes), jax.random.key(4)
+    pmf = agent.delay_input(state)
+    full = jax.jit(
+        lambda: agent.loss(state.params, state.slow_critic, state.retnorm, batch, key, pmf)
+    )
+    losses = full()[1][0]
+    k_obs = jax.random.split(key)[0]  # the full loss filters with the first half of its key
+    wm = {m: state.params[m] for m in WORLD_MODEL}
+    total, terms = jax.jit(lambda: world_model_loss(agent, wm, batch, k_obs, pmf))()
+    for name in ("rec", "rew", "con", "dyn", "rep"):
+        assert np.isclose(terms[name], getattr(losses, name), rtol=1e-5), name
+    c = CFG
+    want = (c.rec_scale * losses.rec + c.rew_scale * losses.rew + c.con_scale * losses.con
+            + c.dyn_scale * losses.dyn + c.rep_scale * losses.rep)  # fmt: skip
+    assert np.isclose(total, want, rtol=1e-5)
+    assert terms["dyn_raw"] <= terms["dyn"] + 1e-6  # free bits only raise it
+
+
+def test_world_model_update_trains_only_the_world_model_and_lowers_its_loss(episodes):
+    agent = _agent("dreamer")
+    state = world_model_init(agent, jax.random.key(0))
+    assert set(state.params) == set(WORLD_MODEL)
+    batch, pmf = _batch(agent, episodes), agent.delay_input(None)
+    step = jax.jit(lambda s, k: world_model_update(agent, s, batch, k, pmf))
+    first = None
+    for i in range(30):
+        state, metrics = step(state, jax.random.key(i))
+        first = first if first is not None else float(metrics["loss"])
+    assert int(state.updates) == 30
+    assert float(metrics["loss"]) < 0.8 * first
+
+
+@pytest.mark.parametrize("method", ["dreamer", "latent", "expected"])
+def test_perceive_then_policy_is_act(episodes, method):
+    agent = _agent(method, K=2)
+    state = agent.init(jax.random.key(2))
+    pmf = agent.delay_input(state)
+    view = jax.tree.map(lambda x: x[:, 0], episodes.view)
+    first = episodes.first[:, 0]
+    carry = agent.act_initial(3)
+    key = jax.random.key(5)
+    action, after = agent.act(state.params, carry, view, first, key, delay=pmf)
+    belief, mid = agent.perceive(state.params, carry, view, first, key, pmf)
+    mean, std = agent.policy(state.params, belief, agent._aug(mid.history[:, 1:]))
+    noise = jax.random.normal(jax.random.split(key, 3)[2], mean.shape)
+    assert np.array_equal(np.asarray(action), np.asarray(mean + std * noise))
+    issued = agent.issue(mid, action)
+    for a, b in zip(jax.tree.leaves(issued), jax.tree.leaves(after), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_with_a_constant_action_delay_the_true_path_is_the_most_likely_one():
+    """A constant action delay leaves one execution path: the ground-truth reading of
+    ``perceive`` must equal the most likely path's, step after step."""
+    delay = DelayConfig(obs_delay=uniform(2), action_delay=constant(2))
+    eps = _record(delay, 5, 2, 16)
+    agent = _agent("latent", delay)
+    params = agent.init(jax.random.key(0)).params
+    pmf = agent.delay_input(None)
+    ages = fdata.recent_ages(eps.true_age, agent.dmax_obs + 1)
+
+    def both(carries, t):
+        a_carry, b_carry = carries
+        view = jax.tree.map(lambda x: x[:, t], eps.view)
+        first, k, act = eps.first[:, t], jax.random.key(t), eps.action[:, t]
+        a, a_carry = agent.perceive(params, a_carry, view, first, k, pmf)
+        b, b_carry = agent.perceive(params, b_carry, view, first, k, pmf, ages[:, t])
+        return (agent.issue(a_carry, act), agent.issue(b_carry, act)), (a, b)
+
+    carry = agent.act_initial(2)
+    _, (a, b) = jax.jit(lambda: jax.lax.scan(both, (carry, carry), jnp.arange(12)))()
+    assert np.allclose(a.deter, b.deter, atol=1e-6) and np.allclose(a.stoch, b.stoch)
+    assert float(jnp.abs(a.deter[1:] - a.deter[:-1]).max()) > 1e-3  # the states move
+
+
+def test_variants_are_named_and_validated():
+    names = [v.name for v in variants.all_variants()]
+    assert names[:3] == ["executed", "dreamer", "latent"]
+    assert "expected-exact-K1-open" not in names and "expected-paper-K4-open" in names
+    assert len(names) == len(set(names)) == 3 + 3 + 12 + 1
+    with pytest.raises(ValueError, match=r"unknown fidelity variant.*valid choices"):
+        variants.by_name(["expected-K9"])
+    with pytest.raises(ValueError, match="merge_spread needs execution model paper or exact"):
+        _agent("expected", model="collapsed", merge_spread=0.1)
+
+
+def _train_and_report(tmp_path, names, updates, seeds=2, delay=None):
+    delay = delay or DelayConfig(obs_delay=uniform(2), action_delay=uniform(2))
+    train = _record(delay, 10, 8, 60, length=30)
+    test = _record(delay, 11, 4, 60, length=30)
+    budget = bench.Budget(updates=updates, chunk=updates // 2, batch=8, length=12, seeds=seeds,
+                          eval_batches=2)  # fmt: skip
+    cell = tmp_path / "linear-proprio" / "obs2-act2"
+    cell.mkdir(parents=True)
+    results = {}
+    for v in variants.by_name(names):
+        agent = v.agent(CFG, (3,), 1, delay)
+        out = bench.run_variant(v, agent, train, test, budget, jax.random.key(1))
+        settings = dict(task="linear", obs="proprio", obs_delay=2, action_delay=2,
+                        preset="debug", train_envs=8, test_envs=4, steps=60,
+                        budget=dict(seeds=seeds, updates=updates, batch=8, length=12))  # fmt: skip
+        out.update(settings=settings, device="cpu")
+        (cell / f"{v.name}.json").write_text(json.dumps(out))
+        results[v.name] = out
+    return results
+
+
+def test_the_benchmark_runs_end_to_end_and_executed_beats_dreamer(tmp_path):
+    """On LinearEnv the observation holds the executed action ``u_{t-1}``: knowing the true
+    execution path must predict the present better than the held posterior (dreamer)."""
+    results = _train_and_report(tmp_path, ["executed", "dreamer"], 200)
+    for out in results.values():
+        assert len(out["mean"]["present"]) == 2 and np.isfinite(out["mean"]["present"]).all()
+        assert len(out["mean"]["open_loop"][0]) == 2
+        assert len(out["mean"]["present_by_age"][0]) == 3
+        assert np.isfinite(out["grad_var"]).all() and out["update_s"] > 0
+    executed = np.asarray(results["executed"]["mean"]["present"])
+    dreamer = np.asarray(results["dreamer"]["mean"]["present"])
+    assert np.all(executed < dreamer), (executed, dreamer)
+    out = tmp_path / "fidelity.md"
+    text = report.write(tmp_path, out)
+    assert "| executed |" in text and "| dreamer |" in text
+    assert (tmp_path / "fidelity" / "linear-proprio-obs2-act2.png").exists()
+    out.write_text(text + "\n" + report.NOTES + "\nkept\n")
+    assert report.write(tmp_path, out).endswith("kept\n")
