@@ -240,3 +240,34 @@ def test_the_benchmark_runs_end_to_end_and_executed_beats_dreamer(tmp_path):
     assert (tmp_path / "fidelity" / "linear-proprio-obs2-act2.png").exists()
     out.write_text(text + "\n" + report.NOTES + "\nkept\n")
     assert report.write(tmp_path, out).endswith("kept\n")
+
+
+def test_a_path_carried_as_laws_is_the_mean_step_along_it():
+    from delayjax.dreamer.beliefs import mean_step, take_age
+    from delayjax.dreamer.rssm import RSSMState
+
+    agent = _agent("latent")
+    params = agent.init(jax.random.key(3)).params["rssm"]
+    rng = np.random.default_rng(4)
+    E, H, d = 2, 4, agent.dmax_action
+    post = RSSMState(
+        jnp.asarray(rng.normal(size=(E, CFG.deter)), jnp.float32),
+        jax.nn.one_hot(rng.integers(0, CFG.classes, (E, CFG.stoch)), CFG.classes),
+    )
+    issued = jnp.asarray(rng.uniform(-1, 1, (E, d + H, 1)), jnp.float32)
+    ages = jnp.asarray(rng.integers(0, d + 1, (E, H)), jnp.int32)
+    pmf = agent.delay_input(None)
+    got = agent.predict(params, post, issued, jnp.zeros(E, jnp.int32), jax.random.key(0), pmf, H,
+                        ages, laws=True)  # fmt: skip
+    step = mean_step(agent.rssm, params)
+    for e in range(E):
+        state = RSSMState(post.deter[e], post.stoch[e])
+        for i in range(H):
+            action = take_age(issued[e, i : i + d + 1], ages[e, i])
+            state = step(state, action)
+            assert np.allclose(got.deter[e, i], state.deter, atol=1e-5)
+            assert np.allclose(got.stoch[e, i], state.stoch, atol=1e-6)
+    sampled = agent.predict(params, post, issued, jnp.zeros(E, jnp.int32), jax.random.key(0), pmf,
+                            H, ages)  # fmt: skip
+    z = np.asarray(sampled.stoch)  # one-hot samples (straight-through: 1 up to rounding)
+    assert ((z > 0.5).sum(-1) == 1).all() and np.allclose(z.max(-1), 1)

@@ -596,7 +596,8 @@ class DelayedDreamer(Dreamer):
         post = jax.tree.map(lambda a, b: _where(gap > 0, a, b), new, carry.post)
         return post, held
 
-    def _current(self, p, post, history, t, held, age, report, key, pmf, true_ages=None):
+    def _current(self, p, post, history, t, held, age, report, key, pmf, true_ages=None,
+                 laws=False):  # fmt: skip
         """The state the actor sees at step ``t`` from the posterior at ``held = t - age``."""
         H, d = self.dmax_obs, self.dmax_action
         if (INFER_BELIEF[self.method] == "posterior" and true_ages is None) or H == 0:
@@ -606,7 +607,7 @@ class DelayedDreamer(Dreamer):
             at = jnp.clip(held[:, None] + jnp.arange(H)[None] - (t[:, None] - H - 1), 0, H)
             ages = jnp.take_along_axis(true_ages.astype(jnp.int32), at, 1)
         issued = self._since(history, t, held - d, d + H)
-        states = self.predict(p, post, issued, report, key, pmf, H, ages)
+        states = self.predict(p, post, issued, report, key, pmf, H, ages, laws)
         level = jnp.clip(age - 1, 0, H - 1)
         picked = jax.tree.map(
             lambda x: jnp.take_along_axis(x, level.reshape((-1,) + (1,) * (x.ndim - 1)), 1)[:, 0],
@@ -617,7 +618,9 @@ class DelayedDreamer(Dreamer):
         )
         return jax.tree.map(lambda a, b: _where(age > 0, a, b), picked, post)
 
-    def predict(self, p, post, issued, report, key, pmf, horizon, ages=None) -> RSSMState:
+    def predict(
+        self, p, post, issued, report, key, pmf, horizon, ages=None, laws=False
+    ) -> RSSMState:
         """The states ``[E, horizon]`` after each of ``horizon`` steps from ``post`` ``[E]`` under
         the method's inference belief: ``issued`` ``[E, dmax_a + horizon, A]`` (step ``i``
         executes ``issued[i + dmax_a - e_i]``), ``report`` ``[E]`` the age ``e_{-1}`` before the
@@ -625,7 +628,8 @@ class DelayedDreamer(Dreamer):
 
         Path beliefs step one branch (``z`` sampled): ``dreamer``/``extended`` the issued
         actions (age 0), ``latent`` the most likely path, and ``ages`` ``[E, horizon]`` a given
-        path (the ``executed`` upper bound). ``expected``: the expected latent
+        path (the ``executed`` upper bound); with ``laws``, ``z`` is carried as its law
+        (the prior probabilities, ``mean_step``) instead. ``expected``: the expected latent
         (:meth:`_expected_now`)."""
         d, belief = self.dmax_action, INFER_BELIEF[self.method]
         if ages is None and belief == "expected":
@@ -635,11 +639,20 @@ class DelayedDreamer(Dreamer):
         elif ages is None:
             ages = jnp.zeros((post.deter.shape[0], horizon), jnp.int32)
 
+        law_step = jax.vmap(mean_step(self.rssm, p))
+
         def step(state, inputs):
             i, k = inputs
             window = jax.lax.dynamic_slice_in_dim(issued, i, d + 1, 1)
-            state, _ = self.rssm.img_step(p, state, take_age(window, ages[:, i]), k)
+            action = take_age(window, ages[:, i])
+            if laws:
+                state = law_step(state, action)
+            else:
+                state, _ = self.rssm.img_step(p, state, action, k)
             return state, state
+
+        if laws:
+            post = RSSMState(post.deter, post.stoch.astype(jnp.float32))
 
         keys = jax.random.split(key, horizon)
         _, states = jax.lax.scan(step, post, (jnp.arange(horizon), keys))
@@ -678,6 +691,7 @@ class DelayedDreamer(Dreamer):
         key: jax.Array,
         delay: jax.Array,
         true_ages: jax.Array | None = None,
+        laws: bool = False,
     ) -> tuple[RSSMState, DelayedActState]:
         """The agent's belief about the present step ``t`` of ``E`` delayed environments, from
         what it knows at decision time (``obs`` the wrapper's ``AgentObservation`` ``[E]``,
@@ -687,6 +701,8 @@ class DelayedDreamer(Dreamer):
         ``true_ages``: int ``[E, dmax_o + 1]``, the true executed ages ``e_{t-1-dmax_o} ..
         e_{t-1}`` (ground truth, for the ``executed`` upper bound of ``experiments.fidelity``):
         the filter and the step to the present then follow the true execution path.
+        ``laws``: path beliefs carry ``z`` to the present as its law, not a sample (see
+        :meth:`predict`; ``expected`` follows ``expected_state``).
 
         Returns ``(state at t [E], carry)``; the carry's action history does not yet hold
         ``a_t`` (:meth:`act` appends it, :meth:`issue` for a given action).
@@ -700,7 +716,7 @@ class DelayedDreamer(Dreamer):
             p, carry, history, t, obs, token, is_first, k_filter, delay, true_ages
         )
         state = self._current(
-            p, post, history, t, held, obs.age, obs.executed_age, k_now, delay, true_ages
+            p, post, history, t, held, obs.age, obs.executed_age, k_now, delay, true_ages, laws
         )
         new = DelayedActState(
             post=post, held_at=held, report=obs.executed_age.astype(jnp.int32),

@@ -4,6 +4,10 @@ All seeds of a variant are trained at once (``jax.vmap`` over the seed axis ``S`
 gets the same initial parameters and the same batches in every variant, so that variants differ
 only in their execution belief. Metrics, on the held-out episodes, per seed:
 
+Two readings of every belief that imagines: ``mean`` carries ``z`` as its law along the
+imagined steps (the expected latent's merged law, a path's prior probabilities) and ``sample``
+draws it, as the actor sees it; both start from the held posterior's sample.
+
 * ``present``: normalised squared error of the decoded belief about the current step ``t``
   (the posterior at the held observation carried to ``t`` by the variant's inference belief,
   :meth:`DelayedDreamer.perceive`) against the true ``o_t``, ``Σ_i ((ô_i - o_i) / s_i)² / D``
@@ -86,9 +90,9 @@ def as_target(agent: DelayedDreamer, obs: jax.Array) -> jax.Array:
     return obs.astype(jnp.float32)
 
 
-def present_errors(agent, params, episodes, ages, pmf, key, scale, executed: bool) -> dict:
+def present_errors(agent, params, episodes, ages, pmf, key, scale, executed, laws) -> dict:
     """Present-state errors ``[E, L]`` (module docstring) of one parameter set; ``ages``
-    ``[E, L, dmax_o + 1]`` from :func:`data.recent_ages`."""
+    ``[E, L, dmax_o + 1]`` from :func:`data.recent_ages`; ``laws``: the ``mean`` reading."""
     E, L = episodes.shape
     xs = (episodes.view, episodes.first, episodes.action, ages, jax.random.split(key, L))
     xs = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1) if x.ndim >= 2 else x, xs[:-1]) + xs[-1:]
@@ -96,7 +100,7 @@ def present_errors(agent, params, episodes, ages, pmf, key, scale, executed: boo
     def body(carry, x):
         view, first, action, recent, k = x
         state, carry = agent.perceive(
-            params, carry, view, first, k, pmf, recent if executed else None
+            params, carry, view, first, k, pmf, recent if executed else None, laws
         )
         obs, rew = _decode(agent, params, state)
         return agent.issue(carry, action), (obs, rew)
@@ -107,7 +111,7 @@ def present_errors(agent, params, episodes, ages, pmf, key, scale, executed: boo
     return dict(obs=err, reward=jnp.abs(rew - episodes.true_reward))
 
 
-def open_loop_errors(agent, params, batch, key, pmf, scale, horizon: int, executed: bool):
+def open_loop_errors(agent, params, batch, key, pmf, scale, horizon, executed, laws):
     """Normalised errors ``[horizon]`` ``d = 1..horizon`` steps after each record of windows
     ``[B, 1 + T]`` (module docstring) and the count of predictions averaged per ``d``."""
     B, T = batch["valid"].shape[0], batch["valid"].shape[1] - 1
@@ -123,7 +127,7 @@ def open_loop_errors(agent, params, batch, key, pmf, scale, horizon: int, execut
     issued = jnp.concatenate([before, later], 2).reshape(B * n, d + horizon, -1)
     report = batch["prev_age"][:, r].reshape(B * n)
     ages = batch["executed_age"][:, r[:, None] + i].reshape(B * n, horizon) if executed else None
-    states = agent.predict(params["rssm"], start, issued, report, k_pred, pmf, horizon, ages)
+    states = agent.predict(params["rssm"], start, issued, report, k_pred, pmf, horizon, ages, laws)
     obs, _ = _decode(agent, params, states)  # [B * n, horizon, D]
     target = as_target(agent, batch["obs"][:, r[:, None] + 1 + i]).reshape(B * n, horizon, -1)
     err = jnp.mean(jnp.square((obs - target) / scale), -1)
@@ -222,15 +226,15 @@ def evaluate(variant, agent, params, test: fdata.Episodes, budget: Budget, key) 
         reader = reading(agent, how)
         present = jax.jit(
             jax.vmap(
-                lambda p, r=reader: present_errors(
-                    r, p, test, ages, pmf, k_present, scale, variant.executed
+                lambda p, r=reader, m=how == "mean": present_errors(
+                    r, p, test, ages, pmf, k_present, scale, variant.executed, m
                 )
             )
         )(params)
         opened = jax.jit(
             jax.vmap(
-                lambda p, b, r=reader: open_loop_errors(
-                    r, p, b, k_win, pmf, scale, H, variant.executed
+                lambda p, b, r=reader, m=how == "mean": open_loop_errors(
+                    r, p, b, k_win, pmf, scale, H, variant.executed, m
                 ),
                 in_axes=(0, None),
             )

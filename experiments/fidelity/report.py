@@ -59,8 +59,23 @@ def load(root: Path) -> dict[str, dict[str, dict]]:
             result = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError):
             continue
+        if "error" in result:  # a failed variant: listed by ``failures``
+            continue
         cells.setdefault(f"{path.parent.parent.name}/{path.parent.name}", {})[path.stem] = result
     return cells
+
+
+def failures(root: Path) -> list[str]:
+    """One line per variant that failed to run (its error)."""
+    out = []
+    for path in sorted(root.glob("*/*/*.failed.json")):
+        try:
+            err = json.loads(path.read_text())["error"]
+        except (OSError, json.JSONDecodeError, KeyError):
+            continue
+        out.append(f"- not run: `{path.parent.parent.name}/{path.parent.name}` "
+                   f"`{path.name.removesuffix('.failed.json')}`: {err}")  # fmt: skip
+    return out
 
 
 def rows(cell: dict[str, dict]) -> list[tuple[str, dict, dict]]:
@@ -257,6 +272,7 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
             lines += [f"![{name}]({figdir.name}/{png.name})", ""]
         except ImportError as err:  # matplotlib missing: the tables still stand
             lines += [f"(no figure: {err})", ""]
+    lines += failures(root)
     text = "\n".join(lines)
     written = out.read_text() if out.exists() else ""
     if NOTES in written:

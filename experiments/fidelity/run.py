@@ -156,7 +156,14 @@ def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
     for v in todo:
         agent = v.agent(config, base.observation_shape, base.action_size, delay)
         t0 = time.perf_counter()
-        out = bench.run_variant(v, agent, train, test, args.budget, jax.random.key(1), log)
+        try:
+            out = bench.run_variant(v, agent, train, test, args.budget, jax.random.key(1), log)
+        except (ValueError, FloatingPointError, RuntimeError, MemoryError) as err:
+            # e.g. a tree over the memory limit: the cell's other variants still run
+            log(f"{task} d={d}: {v.name} FAILED: {type(err).__name__}: {err}")
+            failed = dict(variant=v.name, settings=want, error=f"{type(err).__name__}: {err}")
+            (todo_dir / f"{v.name}.failed.json").write_text(json.dumps(failed, indent=1))
+            continue
         wall = time.perf_counter() - t0
         out.update(settings=want, wall_s=wall, device=jax.devices()[0].device_kind)
         (todo_dir / f"{v.name}.json").write_text(json.dumps(out, indent=1))

@@ -14,8 +14,9 @@ present (``DelayedDreamer``'s method, ``K``, execution model and KL prior):
 * ``adaptive-exact-K<K>``: ours, beyond the paper: the exact tree of period ``K`` that also
   merges at any step where the branch-weighted spread of ``h`` falls below ``spread``.
 
-``expected`` variants are read twice at inference (``mean``: ``z`` the merged law; ``sample``:
-a one-hot sample of it), which changes nothing in training.
+Every variant that imagines is read twice at inference (``mean``: ``z`` carried as its law;
+``sample``: one-hot samples; :mod:`.bench`), which changes nothing in training; ``dreamer``
+imagines nothing (its belief is the held posterior).
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ class Variant:
     @property
     def readings(self) -> tuple[str, ...]:
         """The ``expected_state`` readings evaluated at inference."""
-        return ("mean", "sample") if self.method == "expected" else ("mean",)
+        return ("mean",) if self.method == "dreamer" else ("mean", "sample")
 
     def agent(self, config: DreamerConfig, obs_shape, action_size: int, delay: DelayConfig):
         """The ``DelayedDreamer`` of this variant, given the true action-delay pmf."""
