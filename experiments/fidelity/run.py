@@ -9,7 +9,8 @@ file under ``--root``; a finished one is not run again, so an interrupted run re
 report (``--out``) is rewritten from every result found.
 
 Sizes: ``--size cpu`` (default) is the committed CPU table, cartpole_swingup at ``d`` in {2, 4};
-``--size accelerator`` the whole table (three tasks, ``d`` in {2, 4, 8}) for one accelerator.
+``--size accelerator`` the whole table (three tasks from pixels, ``d`` in {2, 4, 8}) for one
+accelerator.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ SIZES = {
         tasks=("cartpole_swingup", "finger_turn_easy", "walker_walk"),
         action_delays=(2, 4, 8),
         preset="size1m",
-        obs="proprio",
+        obs="pixels",
         train_envs=64,
         test_envs=16,
         steps=500,
