@@ -212,7 +212,7 @@ def _train_and_report(tmp_path, names, updates, seeds=2, delay=None):
     results = {}
     for v in variants.by_name(names):
         agent = v.agent(CFG, (3,), 1, delay)
-        out = bench.run_variant(v, agent, train, test, budget, jax.random.key(1))
+        out = bench.run_variant(v, agent, train, test, budget, jax.random.key(1), None, ("mean",))
         settings = dict(task="linear", obs="proprio", obs_delay=2, action_delay=2,
                         preset="debug", train_envs=8, test_envs=4, steps=60,
                         budget=dict(seeds=seeds, updates=updates, batch=8, length=12))  # fmt: skip

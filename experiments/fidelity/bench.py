@@ -156,8 +156,10 @@ def run_variant(
     budget: Budget,
     key: jax.Array,
     progress=None,
+    readings: tuple[str, ...] | None = None,
 ) -> dict:
-    """Trains ``variant`` (all seeds) and returns its metrics as plain lists, per seed."""
+    """Trains ``variant`` (all seeds) and returns its metrics as plain lists, per seed
+    (``readings``: the inference readings to evaluate, default ``variant.readings``)."""
     c, S, pmf = agent.config, budget.seeds, agent.delay_input(None)
     lo = agent.dmax_obs
     k_init, k_data, k_eval = jax.random.split(key, 3)
@@ -199,11 +201,11 @@ def run_variant(
         compile_s=max(times[0] - float(np.mean(steady)), 0.0) if len(times) > 1 else None,
         loss_curve=curve,
     )
-    out.update(evaluate(variant, agent, states.params, test, budget, k_eval))
+    out.update(evaluate(variant, agent, states.params, test, budget, k_eval, readings))
     return out
 
 
-def evaluate(variant, agent, params, test: fdata.Episodes, budget: Budget, key) -> dict:
+def evaluate(variant, agent, params, test: fdata.Episodes, budget: Budget, key, readings=None):
     """The held-out metrics (module docstring) of seed-stacked ``params`` ``[S, ...]``."""
     pmf, H = agent.delay_input(None), max(agent.dmax_obs, 1)
     scale = jnp.asarray(obs_scale(test))
@@ -222,7 +224,7 @@ def evaluate(variant, agent, params, test: fdata.Episodes, budget: Budget, key) 
     ]
     live, age = np.asarray(test.live), np.asarray(test.view.age)
     out: dict = {}
-    for how in variant.readings:
+    for how in readings or variant.readings:
         reader = reading(agent, how)
         present = jax.jit(
             jax.vmap(
