@@ -78,6 +78,14 @@ def failures(root: Path) -> list[str]:
     return out
 
 
+def missing(cell: dict[str, dict]) -> list[str]:
+    """The variants of the full table (``K`` in 1, 2, 4) that this cell has no result for."""
+    from experiments.fidelity.variants import all_variants
+
+    absent = [v.name for v in all_variants() if v.name not in cell]
+    return [f"- not in this table: {', '.join(f'`{n}`' for n in absent)}."] if absent else []
+
+
 def rows(cell: dict[str, dict]) -> list[tuple[str, dict, dict]]:
     """``(label, reading, result)`` per variant and inference reading, in the results' order."""
     out = []
@@ -260,6 +268,7 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
             *main_table(cell),
             "",
             *answers(cell),
+            *missing(cell),
             "",
             "Present-state error by observation age ω:",
             "",

@@ -155,6 +155,8 @@ def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
     config = preset(args.preset)
     todo_dir.mkdir(parents=True, exist_ok=True)
     for v in todo:
+        if _done(todo_dir / f"{v.name}.json", want):  # finished meanwhile by another process
+            continue
         agent = v.agent(config, base.observation_shape, base.action_size, delay)
         t0 = time.perf_counter()
         try:
