@@ -303,21 +303,11 @@ class DelayedDreamer(Dreamer):
 
         The latent starts at zeros; training writes the posteriors back (replay context).
         """
-        c = self.config
-        n = record.reward.shape[0]
+        c, n = self.config, record.reward.shape[0]
         return dict(
-            obs=record.obs,
-            action=record.action.astype(jnp.float32),
-            reward=record.reward.astype(jnp.float32),
-            is_first=record.first,
-            is_last=record.last,
-            is_terminal=record.terminal,
+            stream_fields(record),
             deter=jnp.zeros((n, c.deter), c.compute_dtype),
             stoch=jnp.zeros((n, c.stoch), jnp.uint8),
-            valid=record.valid,
-            executed_age=record.executed_age.astype(jnp.int32),
-            prev_age=record.prev_executed_age.astype(jnp.int32),
-            action_buffer=record.action_buffer.astype(jnp.float32),
         )
 
     def step_mask(self, rest: dict) -> jax.Array:
@@ -755,6 +745,22 @@ class DelayedDreamer(Dreamer):
         return action, self.issue(carry, action)
 
 
+def stream_fields(record: StepRecord) -> dict:
+    """The replay fields of the wrapper's released records, without the latent."""
+    return dict(
+        obs=record.obs,
+        action=record.action.astype(jnp.float32),
+        reward=record.reward.astype(jnp.float32),
+        is_first=record.first,
+        is_last=record.last,
+        is_terminal=record.terminal,
+        valid=record.valid,
+        executed_age=record.executed_age.astype(jnp.int32),
+        prev_age=record.prev_executed_age.astype(jnp.int32),
+        action_buffer=record.action_buffer.astype(jnp.float32),
+    )
+
+
 def _expand(cond: jax.Array, like: jax.Array) -> jax.Array:
     return cond.reshape(cond.shape + (1,) * (like.ndim - cond.ndim))
 
@@ -799,4 +805,5 @@ __all__ = [
     "DelayedDreamer",
     "OpenInput",
     "StepInput",
+    "stream_fields",
 ]

@@ -29,6 +29,7 @@ from flax import struct
 
 from delayjax.delays import DelayedEnv
 from delayjax.delays.wrapper import AgentObservation
+from delayjax.dreamer.delayed import stream_fields
 
 
 @dataclass(frozen=True)
@@ -84,21 +85,6 @@ class Episodes:
         return tuple(self.first.shape)
 
 
-def _stream(record) -> dict:
-    return dict(
-        obs=record.obs,
-        action=record.action.astype(jnp.float32),
-        reward=record.reward.astype(jnp.float32),
-        is_first=record.first,
-        is_last=record.last,
-        is_terminal=record.terminal,
-        valid=record.valid,
-        executed_age=record.executed_age.astype(jnp.int32),
-        prev_age=record.prev_executed_age.astype(jnp.int32),
-        action_buffer=record.action_buffer.astype(jnp.float32),
-    )
-
-
 def record(
     env: DelayedEnv, behaviour: Behaviour, key: jax.Array, num_envs: int, steps: int
 ) -> Episodes:
@@ -115,7 +101,7 @@ def record(
         action = jnp.clip(u, -1.0, 1.0)
         new = jax.vmap(env.step)(state, action)
         out = dict(
-            stream=_stream(new.record),
+            stream=stream_fields(new.record),
             view=state.obs,
             first=state.first,
             action=action,
