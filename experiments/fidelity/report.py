@@ -62,7 +62,13 @@ def load(root: Path) -> dict[str, dict[str, dict]]:
         if "error" in result:  # a failed variant: listed by ``failures``
             continue
         cells.setdefault(f"{path.parent.parent.name}/{path.parent.name}", {})[path.stem] = result
-    return cells
+    from experiments.fidelity.variants import all_variants
+
+    order = {v.name: i for i, v in enumerate(all_variants())}
+    return {
+        name: dict(sorted(cell.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0])))
+        for name, cell in cells.items()
+    }
 
 
 def failures(root: Path) -> list[str]:
@@ -86,11 +92,11 @@ def missing(cell: dict[str, dict]) -> list[str]:
     return [f"- not in this table: {', '.join(f'`{n}`' for n in absent)}."] if absent else []
 
 
-def rows(cell: dict[str, dict]) -> list[tuple[str, dict, dict]]:
+def rows(cell: dict[str, dict], readings=("mean", "sample")) -> list[tuple[str, dict, dict]]:
     """``(label, reading, result)`` per variant and inference reading, in the results' order."""
     out = []
     for name, result in cell.items():
-        for how in ("mean", "sample"):
+        for how in readings:
             if how in result:
                 label = name if how == "mean" else f"{name} (sample)"
                 out.append((label, result[how], result))
@@ -122,7 +128,7 @@ def main_table(cell: dict[str, dict]) -> list[str]:
     dreamer_s = cell.get("dreamer", {}).get("update_s")
     head = "| variant | " + " | ".join(k for k, _ in keys) + " | update time / dreamer |"
     lines = [head, "|---" * (len(keys) + 2) + "|"]
-    for label, reading, result in rows(cell):
+    for label, reading, result in rows(cell, ("mean",)):
         cols = []
         for _, key in keys:
             v = _metric(reading, result, key)
@@ -139,10 +145,24 @@ def main_table(cell: dict[str, dict]) -> list[str]:
     return lines
 
 
+def sample_table(cell: dict[str, dict]) -> list[str]:
+    """Both readings side by side: present-state and 8-step open-loop error."""
+    lines = ["| variant | present (mean) | present (sample) | open loop d=8 (mean) | "
+             "open loop d=8 (sample) |", "|---|---|---|---|---|"]  # fmt: skip
+    for name, result in cell.items():
+        if "sample" not in result:
+            continue
+        m, smp = result["mean"], result["sample"]
+        cols = [fmt(m["present"]), fmt(smp["present"]), fmt(_metric(m, result, "open_8")),
+                fmt(_metric(smp, result, "open_8"))]  # fmt: skip
+        lines.append(f"| {name} | " + " | ".join(cols) + " |")
+    return lines
+
+
 def age_table(cell: dict[str, dict], dmax_obs: int) -> list[str]:
     head = "| variant | " + " | ".join(f"ω={w}" for w in range(dmax_obs + 1)) + " |"
     lines = [head, "|---" * (dmax_obs + 2) + "|"]
-    for label, reading, _ in rows(cell):
+    for label, reading, _ in rows(cell, ("mean",)):
         per_age = np.asarray(reading["present_by_age"], np.float64)  # [S, dmax_o + 1]
         cols = [fmt(per_age[:, w]) if np.isfinite(per_age[:, w]).all() else "-"
                 for w in range(per_age.shape[1])]  # fmt: skip
@@ -151,7 +171,7 @@ def age_table(cell: dict[str, dict], dmax_obs: int) -> list[str]:
 
 
 def _best(cell: dict[str, dict], prefix: str) -> tuple[str, dict] | None:
-    cands = [(label, r) for label, r, _ in rows(cell) if label.startswith(prefix)]
+    cands = [(label, r) for label, r, _ in rows(cell, ("mean",)) if label.startswith(prefix)]
     if not cands:
         return None
     return min(cands, key=lambda c: np.mean(c[1]["present"]))
@@ -159,7 +179,7 @@ def _best(cell: dict[str, dict], prefix: str) -> tuple[str, dict] | None:
 
 def answers(cell: dict[str, dict]) -> list[str]:
     """The issue's questions, answered from the present-state error."""
-    present = {label: r["present"] for label, r, _ in rows(cell)}
+    present = {label: r["present"] for label, r, _ in rows(cell, ("mean",))}
     mean = {k: float(np.mean(v)) for k, v in present.items()}
     out = []
     best = _best(cell, "expected")
@@ -175,12 +195,17 @@ def answers(cell: dict[str, dict]) -> list[str]:
                 verdict.append(f"not distinguishable from `{b}` (intervals overlap)")
         out.append(f"- Best expected variant `{label}`: {mean[label]:.3g}; "
                    + "; ".join(verdict) + ".")  # fmt: skip
-        if "executed" in mean:
+        if "executed" in mean and mean["executed"] < mean["dreamer"]:
             gap = mean["dreamer"] - mean["executed"]
-            share = (mean["dreamer"] - mean[label]) / gap if abs(gap) > 1e-12 else float("nan")
+            share = (mean["dreamer"] - mean[label]) / gap
             out.append(f"- Gap from `dreamer` ({mean['dreamer']:.3g}) to `executed` "
                        f"({mean['executed']:.3g}) closed by `{label}`: "
                        f"{100 * share:.0f}%.")  # fmt: skip
+        elif "executed" in mean:
+            out.append(f"- `executed` ({mean['executed']:.3g}) is **not better** than `dreamer` "
+                       f"({mean['dreamer']:.3g}) here: knowing the true execution path does "
+                       "not help this world model, so there is no gap for the beliefs to "
+                       "close.")  # fmt: skip
     for model in ("paper", "exact", "collapsed"):
         by_k = [(k, mean.get(f"expected-{model}-K{k}")) for k in (1, 2, 4)]
         by_k = [(k, v) for k, v in by_k if v is not None]
@@ -270,7 +295,12 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
             *answers(cell),
             *missing(cell),
             "",
-            "Present-state error by observation age ω:",
+            "Both inference readings (`mean`: z carried as its law along imagined steps; "
+            "`sample`: one-hot samples, as the actor sees them):",
+            "",
+            *sample_table(cell),
+            "",
+            "Present-state error by observation age ω (`mean` reading):",
             "",
             *age_table(cell, s["obs_delay"]),
             "",
