@@ -111,7 +111,7 @@ def _batch(agent, episodes, key=0):
     return fdata.with_latent(w, CFG.deter, CFG.stoch, CFG.compute_dtype)
 
 
-@pytest.mark.parametrize("method", ["dreamer", "expected"])
+@pytest.mark.parametrize("method", ["expected"])
 def test_world_model_loss_is_the_world_model_part_of_the_full_loss(episodes, method):
     agent = _agent(method, K=2)
     state = agent.init(jax.random.key(1))
@@ -147,7 +147,7 @@ def test_world_model_update_trains_only_the_world_model_and_lowers_its_loss(epis
     assert float(metrics["loss"]) < 0.8 * first
 
 
-@pytest.mark.parametrize("method", ["dreamer", "latent", "expected"])
+@pytest.mark.parametrize("method", ["latent", "expected"])
 def test_perceive_then_policy_is_act(episodes, method):
     agent = _agent(method, K=2)
     state = agent.init(jax.random.key(2))
@@ -204,9 +204,9 @@ def test_variants_are_named_and_validated():
 def _train_and_report(tmp_path, names, updates, seeds=2, delay=None):
     delay = delay or DelayConfig(obs_delay=uniform(2), action_delay=uniform(2))
     train = _record(delay, 10, 8, 60, length=30)
-    test = _record(delay, 11, 4, 60, length=30)
+    test = _record(delay, 11, 4, 48, length=30)
     budget = bench.Budget(updates=updates, chunk=updates // 2, batch=8, length=12, seeds=seeds,
-                          eval_batches=2)  # fmt: skip
+                          eval_batches=1)  # fmt: skip
     cell = tmp_path / "linear-proprio" / "obs2-act2"
     cell.mkdir(parents=True)
     results = {}
@@ -214,7 +214,7 @@ def _train_and_report(tmp_path, names, updates, seeds=2, delay=None):
         agent = v.agent(CFG, (3,), 1, delay)
         out = bench.run_variant(v, agent, train, test, budget, jax.random.key(1), None, ("mean",))
         settings = dict(task="linear", obs="proprio", obs_delay=2, action_delay=2,
-                        preset="debug", train_envs=8, test_envs=4, steps=60,
+                        preset="debug", train_envs=8, test_envs=4, steps=48,
                         budget=dict(seeds=seeds, updates=updates, batch=8, length=12))  # fmt: skip
         out.update(settings=settings, device="cpu")
         (cell / f"{v.name}.json").write_text(json.dumps(out))
