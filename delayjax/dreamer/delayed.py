@@ -563,9 +563,8 @@ class DelayedDreamer(Dreamer):
         tokens = jnp.broadcast_to(token[:, None], (E, G, token.shape[-1]))
         inputs = StepInput(tokens, observed, _noise(key, E, G, (c.stoch, c.classes)))
         ages = None
-        if true_ages is not None:  # step held_at + i has age true_ages[held_at + i - (t - G)]
-            at = jnp.clip(carry.held_at[:, None] + i[None] - (t[:, None] - G), 0, G - 1)
-            ages = jnp.take_along_axis(true_ages.astype(jnp.int32), at, 1)
+        if true_ages is not None:
+            ages = self._true_path(true_ages, t, carry.held_at, G)
         elif self.belief != "expected":
             ages = jnp.zeros((E, G), jnp.int32)
             if self.belief != "issued":  # the most likely path over exactly the gap's steps
@@ -586,16 +585,20 @@ class DelayedDreamer(Dreamer):
         post = jax.tree.map(lambda a, b: _where(gap > 0, a, b), new, carry.post)
         return post, held
 
+    def _true_path(self, true_ages, t, start, n) -> jax.Array:
+        """``[E, n]`` ages of steps ``start .. start + n - 1`` from ``true_ages`` ``[E, G]``, the
+        ages ``e_{t-G} .. e_{t-1}`` (``G = dmax_o + 1``; see :meth:`perceive`)."""
+        G = self.dmax_obs + 1
+        at = jnp.clip(start[:, None] + jnp.arange(n)[None] - (t[:, None] - G), 0, G - 1)
+        return jnp.take_along_axis(true_ages.astype(jnp.int32), at, 1)
+
     def _current(self, p, post, history, t, held, age, report, key, pmf, true_ages=None,
                  laws=False):  # fmt: skip
         """The state the actor sees at step ``t`` from the posterior at ``held = t - age``."""
         H, d = self.dmax_obs, self.dmax_action
         if (INFER_BELIEF[self.method] == "posterior" and true_ages is None) or H == 0:
             return post
-        ages = None
-        if true_ages is not None:  # step held + i has age true_ages[held + i - (t - H - 1)]
-            at = jnp.clip(held[:, None] + jnp.arange(H)[None] - (t[:, None] - H - 1), 0, H)
-            ages = jnp.take_along_axis(true_ages.astype(jnp.int32), at, 1)
+        ages = None if true_ages is None else self._true_path(true_ages, t, held, H)
         issued = self._since(history, t, held - d, d + H)
         states = self.predict(p, post, issued, report, key, pmf, H, ages, laws)
         level = jnp.clip(age - 1, 0, H - 1)
