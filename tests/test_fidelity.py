@@ -12,7 +12,13 @@ import pytest
 from scipy import stats
 
 from delayjax.delays import DelayConfig, DelayedEnv, constant, uniform
-from delayjax.dreamer import preset, world_model_init, world_model_loss, world_model_update
+from delayjax.dreamer import (
+    preset,
+    world_model_init,
+    world_model_loss,
+    world_model_loss_grad_variance,
+    world_model_update,
+)
 from delayjax.dreamer.delayed import DelayedDreamer
 from delayjax.dreamer.world_model import WORLD_MODEL
 from delayjax.envs import LinearEnv
@@ -98,6 +104,21 @@ def test_by_age_interval_and_scale_match_numpy():
     assert report.below([1.0, 1.1, 0.9], [3.0, 3.1, 2.9]) and not report.below([1, 2, 3], [2, 3, 4])
 
 
+def test_paired_difference_is_scipys_paired_t_interval():
+    rng = np.random.default_rng(11)
+    shared = rng.normal(size=5) * 3.0  # what the seeds share: large against the difference
+    a, b = shared + rng.normal(size=5) * 0.1, shared + 0.5 + rng.normal(size=5) * 0.1
+    m, h = report.paired(a, b)
+    ci = stats.ttest_rel(a, b).confidence_interval(0.95)
+    assert np.isclose(m - h, ci.low) and np.isclose(m + h, ci.high)
+    assert not report.below(a, b)  # the unpaired intervals overlap ...
+    assert report.paired_mark(a, b).endswith("▼")  # ... the paired one is below zero
+    assert report.paired_mark(b, a).endswith("▲")
+    assert not report.paired_mark([1.0, 2.0, 3.0], [1.1, 1.9, 3.05]).endswith(("▼", "▲"))
+    with pytest.raises(ValueError, match="different shapes"):
+        report.paired([1.0, 2.0], [1.0, 2.0, 3.0])
+
+
 def _agent(method="dreamer", delay=None, **kw):
     delay = delay or DelayConfig(obs_delay=uniform(2), action_delay=uniform(2))
     return DelayedDreamer(
@@ -147,6 +168,32 @@ def test_world_model_update_trains_only_the_world_model_and_lowers_its_loss(epis
     assert float(metrics["loss"]) < 0.8 * first
 
 
+def test_grad_variance_reports_the_loss_terms_of_its_micro_batches(episodes):
+    """Each term is the mean of ``world_model_loss`` over the micro-batches with their keys, and
+    the variance is that of the separately taken micro-batch gradients (float64 numpy)."""
+    agent = _agent("latent")
+    params = world_model_init(agent, jax.random.key(2)).params
+    batch, pmf, key, M = (
+        _batch(agent, episodes, key=3),
+        agent.delay_input(None),
+        jax.random.key(5),
+        2,
+    )
+    got = jax.jit(lambda: world_model_loss_grad_variance(agent, params, batch, key, M, pmf))()
+    keys = jax.random.split(key, M)
+    micro = [jax.tree.map(lambda x, m=m: x[m * 2 : (m + 1) * 2], batch) for m in range(M)]
+    f = jax.jit(
+        jax.value_and_grad(lambda p, b, k: world_model_loss(agent, p, b, k, pmf), has_aux=True)
+    )
+    outs = [f(params, b, k) for b, k in zip(micro, keys, strict=True)]
+    for name in ("rec", "rew", "con", "dyn", "rep", "dyn_raw", "loss"):
+        want = np.mean([float(o[0][1][name]) for o in outs])
+        assert np.isclose(float(got[name]), want, rtol=1e-4), name
+    flat = [np.concatenate([np.ravel(np.asarray(g, np.float64)) for g in jax.tree.leaves(o[1])])
+            for o in outs]  # fmt: skip
+    assert np.isclose(float(got["grad_var"]), np.sum(np.var(np.stack(flat), 0, ddof=1)), rtol=1e-3)
+
+
 @pytest.mark.parametrize("method", ["latent", "expected"])
 def test_perceive_then_policy_is_act(episodes, method):
     agent = _agent(method, K=2)
@@ -188,6 +235,21 @@ def test_with_a_constant_action_delay_the_true_path_is_the_most_likely_one():
     _, (a, b) = jax.jit(lambda: jax.lax.scan(both, (carry, carry), jnp.arange(12)))()
     assert np.allclose(a.deter, b.deter, atol=1e-6) and np.allclose(a.stoch, b.stoch)
     assert float(jnp.abs(a.deter[1:] - a.deter[:-1]).max()) > 1e-3  # the states move
+
+
+def test_workers_take_the_costliest_variants_first_and_each_once(tmp_path):
+    from experiments.fidelity import run
+
+    by = {v.name: v for v in variants.all_variants()}
+    nodes = lambda n, d: run.cost(by[n], d, 32)  # noqa: E731
+    # paper K = 4 at d = 4 expands (d + 1)^j branches at level j of each 4-step block
+    assert np.isclose(nodes("expected-paper-K4", 4), 8 * (5 + 25 + 125 + 625) / 32)
+    assert nodes("expected-paper-K4", 4) > nodes("expected-exact-K4", 4) > nodes("latent", 4)
+    assert nodes("expected-exact-K2-open", 2) == 2 * nodes("expected-exact-K2", 2)
+    assert run._claim(tmp_path, "cell-a") and not run._claim(tmp_path, "cell-a")
+    assert run._claim(tmp_path, "cell-b") and run._claim(None, "cell-a")
+    with pytest.raises(SystemExit):
+        run.parse_args(["--jobs", "0"])
 
 
 def test_variants_are_named_and_validated():

@@ -88,13 +88,17 @@ def world_model_loss_grad_variance(
 ) -> dict:
     """The paper's Fig. 6 statistic for the world-model loss alone: the spread of its gradient
     across ``num_micro`` micro-batches of ``batch`` (see
-    :func:`delayjax.dreamer.gradvar.microbatch_grad_variance`)."""
+    :func:`delayjax.dreamer.gradvar.microbatch_grad_variance`), and beside it every term of
+    :func:`world_model_loss` as its mean over the micro-batches (from the same passes, so no
+    second graph is compiled; a micro-batch mean equals the batch mean up to how live steps
+    spread across micro-batches)."""
 
-    def loss(p: dict, b: dict, k: jax.Array) -> jax.Array:
-        return world_model_loss(agent, p, b, k, delay)[0]
+    def loss(p: dict, b: dict, k: jax.Array) -> tuple[jax.Array, dict]:
+        return world_model_loss(agent, p, b, k, delay)
 
-    out = microbatch_grad_variance(loss, params, batch, key, num_micro)
-    return {k: v for k, v in out.items() if k != "aux"}
+    out = microbatch_grad_variance(loss, params, batch, key, num_micro, has_aux=True)
+    terms = jax.tree.map(lambda v: jnp.mean(v, axis=0), out.pop("aux"))
+    return dict(terms, **out)
 
 
 __all__ = [

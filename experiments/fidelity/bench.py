@@ -17,7 +17,8 @@ draws it, as the actor sees it; both start from the held posterior's sample.
   posterior there, the issued actions known in hindsight (replay windows of the held-out
   stream; windows crossing an episode start are left out).
 * ``dyn`` / ``dyn_raw``: the dynamics loss with and without free bits (nats), the other loss
-  terms, and ``grad_var``: the world-model gradient variance across micro-batches (Fig. 6).
+  terms (means over the micro-batches), and ``grad_var``: the world-model gradient variance
+  across micro-batches (Fig. 6), both from one compiled pass.
 * ``update_s``: seconds per update (all seeds), compilation excluded.
 """
 
@@ -253,10 +254,8 @@ def evaluate(variant, agent, params, test: fdata.Episodes, budget: Budget, key, 
         )
 
     @jax.jit
-    def losses(p, b, k):
-        terms = wmod.world_model_loss(agent, p, b, k, pmf)[1]
-        var = wmod.world_model_loss_grad_variance(agent, p, b, k, budget.micro, pmf)
-        return dict(terms, **var)
+    def losses(p, b, k):  # the loss terms and the gradient variance from one graph
+        return wmod.world_model_loss_grad_variance(agent, p, b, k, budget.micro, pmf)
 
     per_batch = [
         jax.vmap(losses, in_axes=(0, None, None))(params, b, jax.random.fold_in(k_loss, j))

@@ -2,7 +2,9 @@
 
 Every number is a mean over seeds with its 95% interval (Student's t, ``n - 1`` degrees of
 freedom). An entry is bold when its interval lies entirely below the intervals of both
-``dreamer`` and ``latent``: better than both baselines beyond the seed spread.
+``dreamer`` and ``latent``: better than both baselines beyond the seed spread. Seed ``s`` of
+every variant starts from the same key on the same windows, so differences are also given paired
+by seed (the t interval of the per-seed differences), which removes what the seeds share.
 """
 
 from __future__ import annotations
@@ -49,6 +51,25 @@ def below(a, b) -> bool:
     """The 95% interval of ``a`` lies entirely below that of ``b``."""
     (ma, ha), (mb, hb) = interval(a), interval(b)
     return ma + ha < mb - hb
+
+
+def paired(a, b) -> tuple[float, float]:
+    """``(mean, half-width)`` of the 95% t interval of the per-seed differences ``a - b``.
+
+    Every variant trains seed ``s`` from the same initial key on the same windows, so the
+    difference removes what the seeds share (initialisation, data order): a paired test."""
+    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f"paired: per-seed values of different shapes {x.shape} and {y.shape}")
+    return interval(x - y)
+
+
+def paired_mark(a, b) -> str:
+    """``a - b`` as ``mean ± half``, with ``▼`` where the whole interval is below zero (``a``
+    lower) and ``▲`` where it is above."""
+    m, h = paired(a, b)
+    mark = " ▼" if m + h < 0 else " ▲" if m - h > 0 else ""
+    return f"{m:+.3g} ± {h:.2g}{mark}"
 
 
 def load(root: Path) -> dict[str, dict[str, dict]]:
@@ -145,6 +166,22 @@ def main_table(cell: dict[str, dict]) -> list[str]:
     return lines
 
 
+def paired_table(cell: dict[str, dict]) -> list[str]:
+    """Present-state error (``mean`` reading) of each variant minus that of ``executed``,
+    ``dreamer`` and ``latent``, paired by seed."""
+    refs = [n for n in ("executed", *BASELINES) if n in cell]
+    if not refs:
+        return []
+    lines = ["| variant | " + " | ".join(f"minus `{r}`" for r in refs) + " |",
+             "|---" * (len(refs) + 1) + "|"]  # fmt: skip
+    for name, result in cell.items():
+        cols = ["" if name == r else paired_mark(result["mean"]["present"],
+                                                 cell[r]["mean"]["present"])
+                for r in refs]  # fmt: skip
+        lines.append(f"| {name} | " + " | ".join(cols) + " |")
+    return lines
+
+
 def sample_table(cell: dict[str, dict]) -> list[str]:
     """Both readings side by side: present-state and 8-step open-loop error."""
     lines = ["| variant | present (mean) | present (sample) | open loop d=8 (mean) | "
@@ -195,6 +232,7 @@ def answers(cell: dict[str, dict]) -> list[str]:
                 verdict.append(f"not distinguishable from `{b}` (intervals overlap)")
         out.append(f"- Best expected variant `{label}`: {mean[label]:.3g}; "
                    + "; ".join(verdict) + ".")  # fmt: skip
+        out.append("- " + _paired_verdicts(present, label))
         if "executed" in mean and mean["executed"] < mean["dreamer"]:
             gap = mean["dreamer"] - mean["executed"]
             share = (mean["dreamer"] - mean[label]) / gap
@@ -230,6 +268,16 @@ def answers(cell: dict[str, dict]) -> list[str]:
                        f"{mean.get('expected-exact-K1', float('nan')):.3g}; update time "
                        f"{ratio:.2f}x `dreamer`." if ratio else "")  # fmt: skip
     return out
+
+
+def _paired_verdicts(present: dict, label: str) -> str:
+    parts = []
+    for b in ("executed", *BASELINES):
+        if b in present:
+            m, h = paired(present[label], present[b])
+            word = "lower" if m + h < 0 else "higher" if m - h > 0 else "not distinguishable"
+            parts.append(f"`{b}` {m:+.3g} ± {h:.2g} ({word})")
+    return f"Paired by seed, `{label}` minus " + ", ".join(parts) + "."
 
 
 def plot_cell(cell: dict[str, dict], title: str, path: Path) -> Path:
@@ -273,7 +321,9 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
         "KL(sg(post) || prior) in nats with and without free bits; gradient variance of the "
         "world-model loss across 4 micro-batches (Fig. 6's statistic); update time relative to "
         "`dreamer` in the same run.",
-        "- **bold**: the interval lies entirely below those of both `dreamer` and `latent`.",
+        "- **bold**: the interval lies entirely below those of both `dreamer` and `latent`. "
+        "Seed `s` of every variant starts from the same initial key on the same windows, so "
+        "differences paired by seed are also given: they remove what the seeds share.",
         "",
     ]
     if not cells:
@@ -294,6 +344,11 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
             "",
             *answers(cell),
             *missing(cell),
+            "",
+            "Present-state error minus that of a reference, paired by seed (mean ± 95% "
+            "interval of the per-seed differences; ▼ the whole interval below zero, ▲ above):",
+            "",
+            *paired_table(cell),
             "",
             "Both inference readings (`mean`: z carried as its law along imagined steps; "
             "`sample`: one-hot samples, as the actor sees them):",
@@ -321,4 +376,4 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
     return text
 
 
-__all__ = ["NOTES", "answers", "interval", "load", "main_table", "write"]
+__all__ = ["NOTES", "answers", "interval", "load", "main_table", "paired", "paired_table", "write"]

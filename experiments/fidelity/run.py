@@ -8,16 +8,24 @@ about the present (see :mod:`experiments.fidelity.bench`). Each variant's result
 file under ``--root``; a finished one is not run again, so an interrupted run resumes. The
 report (``--out``) is rewritten from every result found.
 
-Sizes: ``--size cpu`` (default) is the committed CPU table, cartpole_swingup at ``d`` in {2, 4};
-``--size accelerator`` the whole table (three tasks from pixels, ``d`` in {2, 4, 8}) for one
-accelerator.
+Sizes: ``--size cpu`` (default) is the committed CPU table, cartpole_swingup at ``d`` in {2, 4}
+(about an hour on two cores with ``--jobs 2``); ``--size cpu-long`` the same at three times the
+updates and twice the batch and held-out data; ``--size accelerator`` the whole table (three tasks
+from pixels, ``d`` in {2, 4, 8}) for one accelerator.
+
+``--jobs N`` runs ``N`` worker processes over the same list of (cell, variant) items, each
+claiming an item before it runs it (a file created exclusively under the root), the costliest
+first, so that one worker compiles while another computes.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,6 +35,7 @@ import jax
 from delayjax import envs
 from delayjax.delays import DelayConfig, DelayedEnv, uniform
 from delayjax.dreamer import preset
+from delayjax.expected import expected_latent_plan
 from experiments.fidelity import bench, report, variants
 from experiments.fidelity import data as fdata
 
@@ -47,6 +56,16 @@ class Size:
 
 SIZES = {
     "cpu": Size(
+        tasks=("cartpole_swingup",),
+        action_delays=(2, 4),
+        preset="debug",
+        obs="proprio",
+        train_envs=16,
+        test_envs=4,
+        steps=250,
+        budget=bench.Budget(updates=200, batch=8, length=32, chunk=100, seeds=3, eval_batches=2),
+    ),
+    "cpu-long": Size(
         tasks=("cartpole_swingup",),
         action_delays=(2, 4),
         preset="debug",
@@ -88,7 +107,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--root", type=Path, default=Path("runs/fidelity"))
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/fidelity.md"))
     p.add_argument("--report-only", action="store_true", help="rewrite the report only")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes side by side")
+    p.add_argument("--claims", type=Path, default=None, help=argparse.SUPPRESS)  # a worker's
     args = p.parse_args(argv)
+    if args.jobs < 1:
+        p.error(f"--jobs must be >= 1, got {args.jobs}")
     size = SIZES[args.size]
     for name in ("tasks", "action_delays", "preset", "obs", "train_envs", "test_envs", "steps"):
         if getattr(args, name) is None:
@@ -120,6 +143,26 @@ def settings(args: argparse.Namespace, task: str, d: int) -> dict:
     )  # fmt: skip
 
 
+def cost(v: variants.Variant, d: int, length: int) -> float:
+    """Transitions per training step: the order in which workers take variants (costliest
+    first). The open-loop prior runs a second tree."""
+    if v.method != "expected":
+        return 1.0
+    nodes = expected_latent_plan(d, horizon=length, K=v.K, model=v.model).total_nodes / length
+    return nodes * (2.0 if v.prior == "open_loop" else 1.0)
+
+
+def _claim(claims: Path | None, item: str) -> bool:
+    """Whether this process may run ``item`` (always, without a claims folder)."""
+    if claims is None:
+        return True
+    try:
+        os.close(os.open(claims / item, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True
+
+
 def _done(path: Path, want: dict) -> bool:
     if not path.exists():
         return False
@@ -138,6 +181,10 @@ def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
         for v in variants.by_name(args.variants, tuple(args.ks))
         if not _done(todo_dir / f"{v.name}.json", want)
     ]
+    todo.sort(key=lambda v: -cost(v, d, args.budget.length))
+    cell = f"{task}-{args.obs}-act{d}"
+    if args.claims is not None and all((args.claims / f"{cell}-{v.name}").exists() for v in todo):
+        todo = []
     if not todo:
         log(f"{task} d={d}: every variant is done")
         return
@@ -157,6 +204,8 @@ def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
     for v in todo:
         if _done(todo_dir / f"{v.name}.json", want):  # finished meanwhile by another process
             continue
+        if not _claim(args.claims, f"{cell}-{v.name}"):  # another worker runs it
+            continue
         agent = v.agent(config, base.observation_shape, base.action_size, delay)
         t0 = time.perf_counter()
         try:
@@ -173,16 +222,40 @@ def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
         log(f"{task} d={d}: {v.name} done in {out['wall_s']:.0f} s")
 
 
+def run_workers(args: argparse.Namespace, argv: list[str], log) -> None:
+    """``args.jobs`` copies of this command side by side, sharing one claims folder."""
+    args.root.mkdir(parents=True, exist_ok=True)
+    rest = []
+    skip = False
+    for a in argv:  # this command's flags without --jobs
+        if skip:
+            skip = False
+        elif a == "--jobs":
+            skip = True
+        elif not a.startswith("--jobs="):
+            rest.append(a)
+    with tempfile.TemporaryDirectory(dir=args.root, prefix=".claims-") as claims:
+        cmd = [sys.executable, "-m", "experiments.fidelity", *rest, "--claims", claims]
+        procs = [subprocess.Popen(cmd) for _ in range(args.jobs)]
+        codes = [p.wait() for p in procs]
+    if any(codes):
+        log(f"workers exited with {codes}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
 
     def log(msg: str) -> None:
         print(f"[fidelity {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
-    if not args.report_only:
+    if not args.report_only and args.jobs > 1:
+        run_workers(args, argv if argv is not None else sys.argv[1:], log)
+    elif not args.report_only:
         for task in args.tasks:
             for d in args.action_delays:
                 run_cell(args, task, d, log)
+    if args.claims is not None:  # a worker: the parent writes the report
+        return 0
     text = report.write(args.root, args.out)
     log(f"wrote {args.out} ({len(text)} characters)")
     return 0
