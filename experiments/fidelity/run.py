@@ -15,7 +15,8 @@ from pixels, ``d`` in {2, 4, 8}) for one accelerator.
 
 ``--jobs N`` runs ``N`` worker processes over the same list of (cell, variant) items, each
 claiming an item before it runs it (a file created exclusively under the root), the costliest
-first, so that one worker compiles while another computes.
+first, so that one worker compiles while another computes. A single process takes the table's
+order, cheap rows first, which suits a run cut short by a time limit.
 """
 
 from __future__ import annotations
@@ -181,7 +182,10 @@ def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
         for v in variants.by_name(args.variants, tuple(args.ks))
         if not _done(todo_dir / f"{v.name}.json", want)
     ]
-    todo.sort(key=lambda v: -cost(v, d, args.budget.length))
+    # Workers sharing the list balance best with the costliest first; a lone process keeps the
+    # table's order (cheap rows first), which suits a run cut short by a time limit.
+    if args.claims is not None:
+        todo.sort(key=lambda v: -cost(v, d, args.budget.length))
     cell = f"{task}-{args.obs}-act{d}"
     if args.claims is not None and all((args.claims / f"{cell}-{v.name}").exists() for v in todo):
         todo = []
