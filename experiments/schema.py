@@ -121,7 +121,7 @@ def validate(row: dict, seeds: int) -> None:
 
 
 def markdown() -> str:
-    """The schema as a markdown table (the README's copy is checked against it)."""
+    """The schema as a markdown table (the copy in docs/experiments.md is checked against it)."""
     lines = ["| field | per | meaning |", "| --- | --- | --- |"]
     lines += [f"| `{k}` | run | {v} |" for k, v in RUN_FIELDS.items()]
     lines += [f"| `{k}` | seed | {v} |" for k, v in SEED_FIELDS.items()]

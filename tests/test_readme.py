@@ -1,4 +1,5 @@
-"""The README's Python example runs as written."""
+"""The README's Python examples run as written, its quick start is the one CI runs, and the
+metrics table of docs/experiments.md (moved there from the README) matches the schema."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import pathlib
 import re
 
 README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
+EXPERIMENTS = README.parent / "docs" / "experiments.md"
 
 
 def test_readme_python_blocks_run():
@@ -16,9 +18,11 @@ def test_readme_python_blocks_run():
 
 
 def test_readme_documents_the_metrics_schema():
+    """The metrics table moved from the README to docs/experiments.md; it is checked there."""
     from experiments import schema
 
-    assert schema.markdown() in README.read_text(), "README's metrics table is out of date"
+    text = EXPERIMENTS.read_text()
+    assert schema.markdown() in text, "the metrics table of docs/experiments.md is out of date"
 
 
 def test_ci_runs_the_readme_quick_start_as_written():
