@@ -15,8 +15,8 @@ same command continues), then the report ``--out`` (default
   ``experiments.report`` tables a grid, with the paper's ordering tested pair by pair.
 
 The sizes (the debug model, 8 environments, train ratio 64, the frame budgets) were picked from
-measurements on this machine to fit about two hours (README, Decisions). ``--report-only``
-rewrites the report from the runs there are.
+measurements on this machine to fit about two hours (docs/decisions/benchmarks.md).
+``--report-only`` rewrites the report from the runs there are.
 """
 
 from __future__ import annotations

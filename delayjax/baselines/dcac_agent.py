@@ -14,7 +14,7 @@ place of its ``kappa``). One update on windows ``x_0 .. x_n`` (``n = window - 1`
    gradient flowing through the reparameterised actions in the buffers.
 
 Deviation from rlrd: the temperature is learned (SAC v2, as for ``memoryless``) instead of a
-fixed entropy scale, so that one setting serves every task; README, Decisions.
+fixed entropy scale, so that one setting serves every task; docs/decisions/baselines.md.
 """
 
 from __future__ import annotations

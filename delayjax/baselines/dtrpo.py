@@ -20,7 +20,7 @@ by :class:`delayjax.baselines.loop.OnPolicyLoop`):
 
 Belief targets: the true current observation from proprioception; from pixels, the 8x8
 average-pooled grey image of the true frame (64 numbers), since a flow over 64x64x3 pixels is
-out of proportion with the rest (README, Decisions).
+out of proportion with the rest (docs/decisions/baselines.md).
 """
 
 from __future__ import annotations

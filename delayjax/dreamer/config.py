@@ -144,7 +144,8 @@ PRESETS: dict[str, dict] = {
         batch_length=16,
         imag_length=5,
         compute_dtype="float32",
-        # The tiny model learns far too slowly at the recipe's 4e-5 for a CPU test (README).
+        # The tiny model learns far too slowly at the recipe's 4e-5 for a CPU test
+        # (docs/decisions/dreamer.md).
         optim=OptimConfig(lr=1e-3, warmup=100),
     ),
 }

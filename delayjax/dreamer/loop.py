@@ -122,9 +122,10 @@ class Loop:
     its input state.
 
     ``fused``: one jitted program per chunk (the default on accelerators). On XLA's CPU backend
-    convolution gradients inside a loop run about 9x slower than outside one (README,
-    Decisions), so there (``fused=None`` on a CPU) the chunk's blocks are driven from the host:
-    one jitted call for the env steps of a block and one per update, same keys, same result.
+    convolution gradients inside a loop run about 9x slower than outside one
+    (docs/decisions/dreamer.md), so there (``fused=None`` on a CPU) the chunk's blocks are
+    driven from the host: one jitted call for the env steps of a block and one per update, same
+    keys, same result.
     """
 
     def __init__(
