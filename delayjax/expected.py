@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from delayjax._checks import concrete, positive_int
 from delayjax.delays import execution
 from delayjax.delays.distributions import check_dmax, validate_pmf
 from delayjax.delays.execution import AgeTreeLevel
@@ -179,8 +180,7 @@ def expected_latent_plan(dmax: int, *, horizon: int, K: int, model: ExpectedMode
     """Branch counts of a configuration, without tracing anything. Validates the arguments."""
     dmax = check_dmax(dmax, "dmax_a")
     for name, value in (("horizon", horizon), ("K", K)):
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        positive_int(value, name)
     if model not in EXPECTED_MODELS:
         raise ValueError(
             f"unknown execution model {model!r}; valid choices: {', '.join(EXPECTED_MODELS)}"
@@ -523,8 +523,8 @@ def _check_init_age(init_age: Any, dmax: int, batch: int | None) -> jax.Array:
         )
     if not jnp.issubdtype(age.dtype, jnp.integer):
         raise ValueError(f"init_age must be an integer age, got dtype {age.dtype}")
-    if (concrete := _concrete(age)) is not None and (concrete.min() < 0 or concrete.max() > dmax):
-        raise ValueError(f"init_age must be in 0..{dmax} (dmax_a), got {concrete.tolist()}")
+    if (value := concrete(age)) is not None and (value.min() < 0 or value.max() > dmax):
+        raise ValueError(f"init_age must be in 0..{dmax} (dmax_a), got {value.tolist()}")
     return age.astype(jnp.int32)
 
 
@@ -535,14 +535,6 @@ def _state_bytes(state: Any, batched: bool) -> int:
         shape = np.shape(leaf)[1:] if batched else np.shape(leaf)
         total += int(np.prod(shape)) * np.dtype(jnp.result_type(leaf)).itemsize
     return total
-
-
-def _concrete(x: Any) -> np.ndarray | None:
-    """``x`` as numpy if it is a concrete value, ``None`` if it is traced."""
-    try:
-        return np.asarray(x)
-    except jax.errors.TracerArrayConversionError:
-        return None
 
 
 def _check_steps(name: str, value: Any, batch: int | None, horizon: int, kind: str) -> jax.Array:
@@ -637,8 +629,8 @@ def expected_latent(
     pmf = jnp.asarray(pmf)
     if pmf.ndim != 1:
         raise ValueError(f"pmf must be [dmax_a + 1], got shape {pmf.shape}")
-    if (concrete := _concrete(pmf)) is not None:
-        validate_pmf(concrete)
+    if (value := concrete(pmf)) is not None:
+        validate_pmf(value)
     if adapt is not None and model == "collapsed":
         raise ValueError(
             "adapt is not supported with model 'collapsed': it already merges every step"

@@ -40,6 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from delayjax._checks import concrete, positive_int
+
 __all__ = [
     "ReplayConfig",
     "ReplayState",
@@ -71,9 +73,7 @@ class ReplayConfig:
 
     def __post_init__(self):
         for name in ("capacity", "num_envs", "sequence_length"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
-                raise ValueError(f"ReplayConfig.{name} must be a positive int, got {value!r}")
+            positive_int(getattr(self, name), f"ReplayConfig.{name}")
         if self.sequence_length > self.capacity:
             raise ValueError(
                 f"ReplayConfig.sequence_length ({self.sequence_length}) must be <= capacity "
@@ -245,13 +245,10 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int, config: ReplayCo
         Pass ``indices`` to ``update`` to write back into the same windows.
     """
     L = config.sequence_length
-    try:
-        filled = int(state.filled)
-    except (jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError):
-        filled = None  # traced under jit: cannot check here
-    if filled is not None and filled < L:
+    filled = concrete(state.filled)  # None when traced (under jit or vmap): cannot check here
+    if filled is not None and int(filled) < L:
         raise ValueError(
-            f"replay.sample: {filled} steps stored per env, need sequence_length={L}; "
+            f"replay.sample: {int(filled)} steps stored per env, need sequence_length={L}; "
             "check can_sample(state, config) before sampling"
         )
     key_env, key_start = jax.random.split(key)

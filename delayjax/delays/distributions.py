@@ -15,16 +15,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from delayjax._checks import nonnegative_int
+
 PMF_TOLERANCE = 1e-6
 
 
 def check_dmax(dmax: object, name: str = "dmax") -> int:
     """Returns ``dmax`` as an int, or raises ``ValueError`` unless it is a non-negative integer."""
-    if isinstance(dmax, bool) or not isinstance(dmax, numbers.Integral):
-        raise ValueError(f"{name} must be a non-negative integer number of steps, got {dmax!r}")
-    if dmax < 0:
-        raise ValueError(f"{name} must be a non-negative integer number of steps, got {dmax}")
-    return int(dmax)
+    return nonnegative_int(dmax, name, what="a non-negative integer number of steps")
 
 
 def validate_pmf(

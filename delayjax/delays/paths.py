@@ -9,12 +9,10 @@ row equal to the Eq. 7-8 marginal, i.e. the per-step argmax.
 
 from __future__ import annotations
 
-import numbers
-
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from delayjax._checks import concrete, positive_int
 from delayjax.delays.distributions import validate_pmf
 from delayjax.delays.execution import (
     Model,
@@ -30,14 +28,6 @@ from delayjax.delays.execution import (
 TIE_RTOL = 1e-5
 
 
-def _concrete(x: object) -> np.ndarray | None:
-    """``x`` as numpy if it is a concrete value, ``None`` if it is traced."""
-    try:
-        return np.asarray(x)
-    except jax.errors.TracerArrayConversionError:
-        return None
-
-
 def _check_init_age(init_age: object, dmax: int) -> jax.Array:
     age = jnp.asarray(init_age)
     if age.shape != ():
@@ -46,8 +36,8 @@ def _check_init_age(init_age: object, dmax: int) -> jax.Array:
         )
     if not jnp.issubdtype(age.dtype, jnp.integer):
         raise ValueError(f"init_age must be an integer age, got dtype {age.dtype}")
-    if (concrete := _concrete(age)) is not None and not 0 <= int(concrete) <= dmax:
-        raise ValueError(f"init_age must be in 0..{dmax} (dmax), got {int(concrete)}")
+    if (value := concrete(age)) is not None and not 0 <= int(value) <= dmax:
+        raise ValueError(f"init_age must be in 0..{dmax} (dmax), got {int(value)}")
     return age.astype(jnp.int32)
 
 
@@ -82,13 +72,12 @@ def most_likely_ages(
       ValueError: for an unknown model, ``horizon < 1``, a bad pmf or ``init_age``.
     """
     check_model(model)
-    if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral) or horizon < 1:
-        raise ValueError(f"horizon must be a positive integer number of steps, got {horizon!r}")
+    positive_int(horizon, "horizon", what="a positive integer number of steps")
     pmf = jnp.asarray(pmf)
     if pmf.ndim != 1:
         raise ValueError(f"pmf must be one delay pmf of shape [dmax + 1], got shape {pmf.shape}")
-    if (concrete := _concrete(pmf)) is not None:
-        validate_pmf(concrete)
+    if (value := concrete(pmf)) is not None:
+        validate_pmf(value)
     dmax = pmf.shape[0] - 1
     if init_age is not None:
         init_age = _check_init_age(init_age, dmax)

@@ -30,7 +30,6 @@ Semantics (docs/design.md §2; time ``t`` counts agent steps, one ``step`` call 
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -40,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from delayjax._checks import positive_int
 from delayjax.delays.distributions import check_dmax, constant, quantile, validate_pmf
 from delayjax.envs.protocol import Env, terminated, truncated
 from delayjax.envs.protocol import tree_where as _where
@@ -323,9 +323,7 @@ class DelayedEnv:
         for name in ("reset", "step", "action_size"):
             if not hasattr(env, name):
                 raise TypeError(f"env must follow the Env protocol; it has no {name!r}")
-        size = env.action_size
-        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
-            raise ValueError(f"env.action_size must be a positive integer, got {size!r}")
+        positive_int(env.action_size, "env.action_size")
         self.env = env
         self.config = config
         self._obs_pmf = jnp.asarray(config.obs_delay, jnp.float32)

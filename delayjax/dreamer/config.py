@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from delayjax._checks import positive_int
 from delayjax.dreamer.optim import OptimConfig
 
 COMPUTE_DTYPES = ("float32", "bfloat16")
@@ -89,9 +90,7 @@ class DreamerConfig:
             "batch_length",
         ]
         for name in positive:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"DreamerConfig.{name} must be a positive int, got {v!r}")
+            positive_int(getattr(self, name), f"DreamerConfig.{name}", numpy=False)
         for name in [
             "enc_layers",
             "dec_layers",

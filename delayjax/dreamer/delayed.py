@@ -59,6 +59,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from delayjax._checks import nonnegative_int, positive_int
 from delayjax.delays import stats as delay_stats
 from delayjax.delays.distributions import validate_pmf
 from delayjax.delays.wrapper import AgentObservation, StepRecord
@@ -188,13 +189,9 @@ class DelayedDreamer(Dreamer):
                 "(oracle is delayjax.dreamer.Dreamer on the undelayed task)"
             )
         for name in ("dmax_obs", "dmax_action"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"{name} must be a non-negative int, got {v!r}")
+            nonnegative_int(getattr(self, name), name, numpy=False)
         for name in ("K", "pred_steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive int, got {v!r}")
+            positive_int(getattr(self, name), name, numpy=False)
         if self.model not in EXPECTED_MODELS:
             raise ValueError(
                 f"unknown execution model {self.model!r}; valid choices: "

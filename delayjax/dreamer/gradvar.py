@@ -9,12 +9,13 @@ extra passes over data: one batch ``[B, ...]`` is split into ``M`` contiguous mi
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+
+from delayjax._checks import is_int
 
 #: Added to the squared mean-gradient norm in ``grad_var_ratio`` (float32 ``tiny``).
 RATIO_TINY = float(jnp.finfo(jnp.float32).tiny)
@@ -45,7 +46,7 @@ def _batch_size(batch: Any, num_micro: object) -> int:
 
 def _check_num_micro(num_micro: object, batch_size: int) -> int:
     """``num_micro`` as an int ``M >= 2`` dividing ``B``, else ``ValueError``."""
-    if isinstance(num_micro, bool) or not isinstance(num_micro, numbers.Integral):
+    if not is_int(num_micro):
         raise ValueError(
             f"microbatch_grad_variance: num_micro M must be a static Python int, got "
             f"{num_micro!r} (batch size B={batch_size})"

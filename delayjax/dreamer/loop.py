@@ -27,6 +27,7 @@ import numpy as np
 from flax import struct
 
 from delayjax import replay as rb
+from delayjax._checks import positive_int
 from delayjax.dreamer.agent import ActState, Dreamer, TrainState
 from delayjax.dreamer.diagnostics import diagnostics
 from delayjax.envs.protocol import terminated
@@ -63,9 +64,7 @@ class LoopConfig:
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "capacity", "blocks_per_chunk", "max_denominator"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"LoopConfig.{name} must be a positive int, got {v!r}")
+            positive_int(getattr(self, name), f"LoopConfig.{name}", numpy=False)
         if not self.train_ratio > 0:
             raise ValueError(f"LoopConfig.train_ratio must be > 0, got {self.train_ratio}")
         if self.diag_steps < 1 or self.diag_micro < 2:
@@ -144,8 +143,7 @@ class Loop:
             raise ValueError(
                 f"env has {env.action_size} actions but the agent was built for {agent.action_size}"
             )
-        if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
-            raise ValueError(f"seeds must be a positive int, got {seeds!r}")
+        positive_int(seeds, "seeds", numpy=False)
         c = agent.config
         self.agent, self.env, self.config, self.seeds = agent, env, config, seeds
         self.replay_config = rb.ReplayConfig(

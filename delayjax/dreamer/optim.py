@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from delayjax._checks import is_int
+
 __all__ = [
     "OptimConfig",
     "ScaleByMomentumState",
@@ -66,7 +68,7 @@ class OptimConfig:
     def __post_init__(self) -> None:
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if isinstance(self.warmup, bool) or not isinstance(self.warmup, int):
+        if not is_int(self.warmup, numpy=False):
             raise ValueError(f"warmup must be an int, got {self.warmup!r}")
         if self.warmup < 0:
             raise ValueError(f"warmup must be >= 0, got {self.warmup}")

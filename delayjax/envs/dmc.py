@@ -44,6 +44,7 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
+from delayjax._checks import is_int, positive_int
 from delayjax.envs import cartpole, finger, walker
 from delayjax.envs import physics as sim
 from delayjax.envs.protocol import check_batched_action, tree_where
@@ -116,7 +117,7 @@ class DMCConfig:
         if self.obs not in OBS:
             raise ValueError(f"unknown obs {self.obs!r}; valid: {', '.join(OBS)}")
         repeat = self.action_repeat
-        if isinstance(repeat, bool) or not isinstance(repeat, int):
+        if not is_int(repeat, numpy=False):
             raise ValueError(f"action_repeat must be an int, got {repeat!r}")
         if not 1 <= repeat <= MAX_ACTION_REPEAT:
             raise ValueError(f"action_repeat must be in 1..{MAX_ACTION_REPEAT}, got {repeat}")
@@ -306,10 +307,8 @@ class BatchedDMCEnv:
     """
 
     def __init__(self, env: DMCEnv, num_envs: int) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         self.env = env
-        self.num_envs = num_envs
+        self.num_envs = positive_int(num_envs, "num_envs", numpy=False)
         self.reset = jax.jit(self._reset)
         self.step = jax.jit(self._step)
 

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from delayjax._checks import positive_int
 from delayjax.envs.protocol import Env, check_batched_action, tree_where, truncated
 
 
@@ -62,10 +63,8 @@ class VectorEnv:
     """See the module docstring. ``reset`` and ``step`` are pure and jittable."""
 
     def __init__(self, env: Env, num_envs: int, auto_reset: bool = True) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         self.env = env
-        self.num_envs = num_envs
+        self.num_envs = positive_int(num_envs, "num_envs", numpy=False)
         self.auto_reset = bool(auto_reset)
 
     @property
