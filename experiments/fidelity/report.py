@@ -250,6 +250,10 @@ def answers(cell: dict[str, dict]) -> list[str]:
         if len(by_k) > 1:
             out.append(f"- `{model}`, closed-loop prior, by K: "
                        + ", ".join(f"K={k}: {v:.3g}" for k, v in by_k) + ".")  # fmt: skip
+            base = f"expected-{model}-K{by_k[0][0]}"
+            deltas = [f"K={k} {paired_mark(present[f'expected-{model}-K{k}'], present[base])}"
+                      for k, _ in by_k[1:]]  # fmt: skip
+            out.append(f"  Paired by seed, minus K={by_k[0][0]}: " + ", ".join(deltas) + ".")
     pairs = [(n, f"{n}-open") for n in mean if n.startswith("expected") and f"{n}-open" in mean]
     if pairs:
         wins = sum(below(present[o], present[c]) for c, o in pairs)
@@ -257,6 +261,10 @@ def answers(cell: dict[str, dict]) -> list[str]:
         out.append(f"- Open-loop against closed-loop prior, {len(pairs)} pairs: open-loop "
                    f"better in {wins}, worse in {losses}, indistinguishable in "
                    f"{len(pairs) - wins - losses}.")  # fmt: skip
+        marks = [paired_mark(present[o], present[c]) for c, o in pairs]
+        out.append(f"  Paired by seed (open minus closed): lower in "
+                   f"{sum(m.endswith('▼') for m in marks)}, higher in "
+                   f"{sum(m.endswith('▲') for m in marks)} of {len(pairs)}.")  # fmt: skip
     for label in mean:
         if label.startswith("adaptive") and "(sample)" not in label:
             fixed = label.replace("adaptive", "expected")

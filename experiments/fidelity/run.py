@@ -89,6 +89,16 @@ SIZES = {
 }
 
 
+#: Where each size's results live by default: the CPU table's are committed beside its report
+#: (a rerun of the command only rewrites the report; ``--root`` elsewhere measures afresh).
+ROOTS = {"cpu": Path("benchmarks/results/fidelity/results")}
+#: The command each size's report names.
+COMMANDS = {
+    "cpu": "python -m experiments.fidelity --jobs 2",
+    "accelerator": "benchmarks/run_device.sh fidelity",
+}
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m experiments.fidelity", description=__doc__)
     p.add_argument("--size", choices=sorted(SIZES), default="cpu")
@@ -105,7 +115,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--train-envs", type=int, default=None)
     p.add_argument("--test-envs", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="agent steps recorded per env")
-    p.add_argument("--root", type=Path, default=Path("runs/fidelity"))
+    p.add_argument("--root", type=Path, default=None,
+                   help="result files (default: the committed ones for --size cpu, "
+                   "runs/fidelity-<size> otherwise)")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/fidelity.md"))
     p.add_argument("--report-only", action="store_true", help="rewrite the report only")
     p.add_argument("--jobs", type=int, default=1, help="worker processes side by side")
@@ -125,6 +137,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             **({"updates": args.updates} if args.updates is not None else {}),
         })  # fmt: skip
     args.budget = budget
+    if args.root is None:
+        args.root = ROOTS.get(args.size, Path(f"runs/fidelity-{args.size}"))
     for task in args.tasks:
         envs.check_task(task)
     variants.by_name(args.variants, tuple(args.ks))  # fail now on an unknown name
@@ -260,7 +274,8 @@ def main(argv: list[str] | None = None) -> int:
                 run_cell(args, task, d, log)
     if args.claims is not None:  # a worker: the parent writes the report
         return 0
-    text = report.write(args.root, args.out)
+    command = COMMANDS.get(args.size, f"python -m experiments.fidelity --size {args.size}")
+    text = report.write(args.root, args.out, command)
     log(f"wrote {args.out} ({len(text)} characters)")
     return 0
 
