@@ -8,10 +8,11 @@ about the present (see :mod:`experiments.fidelity.bench`). Each variant's result
 file under ``--root``; a finished one is not run again, so an interrupted run resumes. The
 report (``--out``) is rewritten from every result found.
 
-Sizes: ``--size cpu`` (default) is the committed CPU table, cartpole_swingup at ``d`` in {2, 4}
-(about an hour on two cores with ``--jobs 2``); ``--size cpu-long`` the same at three times the
-updates and twice the batch and held-out data; ``--size accelerator`` the whole table (three tasks
-from pixels, ``d`` in {2, 4, 8}) for one accelerator.
+Sizes: ``--size cpu`` (default) is the CPU table, cartpole_swingup at ``d`` in {2, 4} (several
+hours on two cores); ``--size cpu-quick`` the same at a sixth of the training samples and half the
+held-out data, which checks the machinery but leaves the model untrained (its reward error is
+that of a constant; ``benchmarks/results/fidelity-quick.md``); ``--size accelerator`` the whole
+table (three tasks from pixels, ``d`` in {2, 4, 8}) for one accelerator.
 
 ``--jobs N`` runs ``N`` worker processes over the same list of (cell, variant) items, each
 claiming an item before it runs it (a file created exclusively under the root), the costliest
@@ -62,19 +63,19 @@ SIZES = {
         preset="debug",
         obs="proprio",
         train_envs=16,
-        test_envs=4,
+        test_envs=8,
         steps=250,
-        budget=bench.Budget(updates=200, batch=8, length=32, chunk=100, seeds=3, eval_batches=2),
+        budget=bench.Budget(updates=600, batch=16, length=32, chunk=100, seeds=3),
     ),
-    "cpu-long": Size(
+    "cpu-quick": Size(
         tasks=("cartpole_swingup",),
         action_delays=(2, 4),
         preset="debug",
         obs="proprio",
         train_envs=16,
-        test_envs=8,
+        test_envs=4,
         steps=250,
-        budget=bench.Budget(updates=600, batch=16, length=32, chunk=100, seeds=3),
+        budget=bench.Budget(updates=200, batch=8, length=32, chunk=100, seeds=3, eval_batches=2),
     ),
     "accelerator": Size(
         tasks=("cartpole_swingup", "finger_turn_easy", "walker_walk"),
@@ -91,10 +92,17 @@ SIZES = {
 
 #: Where each size's results live by default: the CPU table's are committed beside its report
 #: (a rerun of the command only rewrites the report; ``--root`` elsewhere measures afresh).
-ROOTS = {"cpu": Path("benchmarks/results/fidelity/results")}
+ROOTS = {
+    "cpu": Path("benchmarks/results/fidelity/results"),
+    "cpu-quick": Path("benchmarks/results/fidelity-quick/results"),
+}
+#: Each size's report.
+OUTS = {"cpu": Path("benchmarks/results/fidelity.md"),
+        "cpu-quick": Path("benchmarks/results/fidelity-quick.md")}  # fmt: skip
 #: The command each size's report names.
 COMMANDS = {
     "cpu": "python -m experiments.fidelity --jobs 2",
+    "cpu-quick": "python -m experiments.fidelity --size cpu-quick --jobs 2",
     "accelerator": "benchmarks/run_device.sh fidelity",
 }
 
@@ -118,7 +126,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--root", type=Path, default=None,
                    help="result files (default: the committed ones for --size cpu, "
                    "runs/fidelity-<size> otherwise)")  # fmt: skip
-    p.add_argument("--out", type=Path, default=Path("benchmarks/results/fidelity.md"))
+    p.add_argument("--out", type=Path, default=None,
+                   help="the report (default: benchmarks/results/fidelity.md for --size cpu, "
+                   "fidelity-quick.md for cpu-quick, runs/fidelity-<size>.md "
+                   "otherwise)")  # fmt: skip
     p.add_argument("--report-only", action="store_true", help="rewrite the report only")
     p.add_argument("--jobs", type=int, default=1, help="worker processes side by side")
     p.add_argument("--claims", type=Path, default=None, help=argparse.SUPPRESS)  # a worker's
@@ -139,6 +150,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.budget = budget
     if args.root is None:
         args.root = ROOTS.get(args.size, Path(f"runs/fidelity-{args.size}"))
+    if args.out is None:
+        args.out = OUTS.get(args.size, Path(f"runs/fidelity-{args.size}.md"))
     for task in args.tasks:
         envs.check_task(task)
     variants.by_name(args.variants, tuple(args.ks))  # fail now on an unknown name
@@ -274,6 +287,9 @@ def main(argv: list[str] | None = None) -> int:
                 run_cell(args, task, d, log)
     if args.claims is not None:  # a worker: the parent writes the report
         return 0
+    if not report.load(args.root) and args.out.exists():
+        log(f"no results under {args.root}: {args.out} is left as it is")
+        return 1
     command = COMMANDS.get(args.size, f"python -m experiments.fidelity --size {args.size}")
     text = report.write(args.root, args.out, command)
     log(f"wrote {args.out} ({len(text)} characters)")
