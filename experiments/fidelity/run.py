@@ -29,7 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import jax
@@ -56,25 +56,21 @@ class Size:
     budget: bench.Budget
 
 
+_CPU = Size(
+    tasks=("cartpole_swingup",),
+    action_delays=(2, 4),
+    preset="debug",
+    obs="proprio",
+    train_envs=16,
+    test_envs=8,
+    steps=250,
+    budget=bench.Budget(updates=600, batch=16, length=32, chunk=100, seeds=3),
+)
 SIZES = {
-    "cpu": Size(
-        tasks=("cartpole_swingup",),
-        action_delays=(2, 4),
-        preset="debug",
-        obs="proprio",
-        train_envs=16,
-        test_envs=8,
-        steps=250,
-        budget=bench.Budget(updates=600, batch=16, length=32, chunk=100, seeds=3),
-    ),
-    "cpu-quick": Size(
-        tasks=("cartpole_swingup",),
-        action_delays=(2, 4),
-        preset="debug",
-        obs="proprio",
-        train_envs=16,
+    "cpu": _CPU,
+    "cpu-quick": replace(
+        _CPU,
         test_envs=4,
-        steps=250,
         budget=bench.Budget(updates=200, batch=8, length=32, chunk=100, seeds=3, eval_batches=2),
     ),
     "accelerator": Size(
