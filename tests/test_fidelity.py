@@ -114,6 +114,7 @@ def test_paired_difference_is_scipys_paired_t_interval():
     assert not report.below(a, b)  # the unpaired intervals overlap ...
     assert report.paired_mark(a, b).endswith("▼")  # ... the paired one is below zero
     assert report.paired_mark(b, a).endswith("▲")
+    assert report.paired_sign(a, b) == -1 and report.paired_sign(b, a) == 1
     assert not report.paired_mark([1.0, 2.0, 3.0], [1.1, 1.9, 3.05]).endswith(("▼", "▲"))
     with pytest.raises(ValueError, match="different shapes"):
         report.paired([1.0, 2.0], [1.0, 2.0, 3.0])
@@ -250,6 +251,10 @@ def test_workers_take_the_costliest_variants_first_and_each_once(tmp_path):
     assert run._claim(tmp_path, "cell-b") and run._claim(None, "cell-a")
     with pytest.raises(SystemExit):
         run.parse_args(["--jobs", "0"])
+    assert run.parse_args(["--jobs", "2", "--jobs", "1"]).jobs == 1  # how workers are started
+    quick = run.parse_args(["--size", "cpu-quick"])
+    assert quick.root == run.SIZES["cpu-quick"].root and quick.budget.updates == 200
+    assert run.parse_args(["--root", str(tmp_path)]).root == tmp_path
 
 
 def test_variants_are_named_and_validated():

@@ -64,12 +64,17 @@ def paired(a, b) -> tuple[float, float]:
     return interval(x - y)
 
 
+def paired_sign(a, b) -> int:
+    """``-1`` where the whole paired interval of ``a - b`` is below zero, ``1`` above, else 0."""
+    m, h = paired(a, b)
+    return -1 if m + h < 0 else 1 if m - h > 0 else 0
+
+
 def paired_mark(a, b) -> str:
     """``a - b`` as ``mean ± half``, with ``▼`` where the whole interval is below zero (``a``
     lower) and ``▲`` where it is above."""
     m, h = paired(a, b)
-    mark = " ▼" if m + h < 0 else " ▲" if m - h > 0 else ""
-    return f"{m:+.3g} ± {h:.2g}{mark}"
+    return f"{m:+.3g} ± {h:.2g}" + {-1: " ▼", 0: "", 1: " ▲"}[paired_sign(a, b)]
 
 
 def load(root: Path) -> dict[str, dict[str, dict]]:
@@ -261,10 +266,9 @@ def answers(cell: dict[str, dict]) -> list[str]:
         out.append(f"- Open-loop against closed-loop prior, {len(pairs)} pairs: open-loop "
                    f"better in {wins}, worse in {losses}, indistinguishable in "
                    f"{len(pairs) - wins - losses}.")  # fmt: skip
-        marks = [paired_mark(present[o], present[c]) for c, o in pairs]
-        out.append(f"  Paired by seed (open minus closed): lower in "
-                   f"{sum(m.endswith('▼') for m in marks)}, higher in "
-                   f"{sum(m.endswith('▲') for m in marks)} of {len(pairs)}.")  # fmt: skip
+        signs = [paired_sign(present[o], present[c]) for c, o in pairs]
+        out.append(f"  Paired by seed (open minus closed): lower in {signs.count(-1)}, higher "
+                   f"in {signs.count(1)} of {len(pairs)}.")  # fmt: skip
     for label in mean:
         if label.startswith("adaptive") and "(sample)" not in label:
             fixed = label.replace("adaptive", "expected")
@@ -283,7 +287,9 @@ def _paired_verdicts(present: dict, label: str) -> str:
     for b in ("executed", *BASELINES):
         if b in present:
             m, h = paired(present[label], present[b])
-            word = "lower" if m + h < 0 else "higher" if m - h > 0 else "not distinguishable"
+            word = {-1: "lower", 0: "not distinguishable", 1: "higher"}[
+                paired_sign(present[label], present[b])
+            ]
             parts.append(f"`{b}` {m:+.3g} ± {h:.2g} ({word})")
     return f"Paired by seed, `{label}` minus " + ", ".join(parts) + "."
 
@@ -384,4 +390,14 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
     return text
 
 
-__all__ = ["NOTES", "answers", "interval", "load", "main_table", "paired", "paired_table", "write"]
+__all__ = [
+    "NOTES",
+    "answers",
+    "interval",
+    "load",
+    "main_table",
+    "paired",
+    "paired_sign",
+    "paired_table",
+    "write",
+]

@@ -44,7 +44,8 @@ from experiments.fidelity import data as fdata
 
 @dataclass(frozen=True)
 class Size:
-    """Defaults of one table size (every one can be overridden by its flag)."""
+    """Defaults of one table size (every one can be overridden by its flag): what to run, where
+    its results and report go, and the command the report names."""
 
     tasks: tuple[str, ...]
     action_delays: tuple[int, ...]
@@ -54,8 +55,13 @@ class Size:
     test_envs: int
     steps: int
     budget: bench.Budget
+    root: Path
+    out: Path
+    command: str
 
 
+# The CPU sizes' results are committed beside their reports: a rerun resumes from them (and only
+# rewrites the report when all are done); ``--root`` elsewhere measures afresh.
 _CPU = Size(
     tasks=("cartpole_swingup",),
     action_delays=(2, 4),
@@ -65,6 +71,9 @@ _CPU = Size(
     test_envs=8,
     steps=250,
     budget=bench.Budget(updates=600, batch=16, length=32, chunk=100, seeds=3),
+    root=Path("benchmarks/results/fidelity/results"),
+    out=Path("benchmarks/results/fidelity.md"),
+    command="python -m experiments.fidelity --jobs 2",
 )
 SIZES = {
     "cpu": _CPU,
@@ -72,6 +81,9 @@ SIZES = {
         _CPU,
         test_envs=4,
         budget=bench.Budget(updates=200, batch=8, length=32, chunk=100, seeds=3, eval_batches=2),
+        root=Path("benchmarks/results/fidelity-quick/results"),
+        out=Path("benchmarks/results/fidelity-quick.md"),
+        command="python -m experiments.fidelity --size cpu-quick --jobs 2",
     ),
     "accelerator": Size(
         tasks=("cartpole_swingup", "finger_turn_easy", "walker_walk"),
@@ -82,24 +94,10 @@ SIZES = {
         test_envs=16,
         steps=500,
         budget=bench.Budget(updates=2000, batch=16, length=64, chunk=250, seeds=3),
+        root=Path("runs/fidelity-accelerator"),
+        out=Path("runs/fidelity-accelerator.md"),
+        command="benchmarks/run_device.sh fidelity",
     ),
-}
-
-
-#: Where each size's results live by default: the CPU table's are committed beside its report
-#: (a rerun of the command only rewrites the report; ``--root`` elsewhere measures afresh).
-ROOTS = {
-    "cpu": Path("benchmarks/results/fidelity/results"),
-    "cpu-quick": Path("benchmarks/results/fidelity-quick/results"),
-}
-#: Each size's report.
-OUTS = {"cpu": Path("benchmarks/results/fidelity.md"),
-        "cpu-quick": Path("benchmarks/results/fidelity-quick.md")}  # fmt: skip
-#: The command each size's report names.
-COMMANDS = {
-    "cpu": "python -m experiments.fidelity --jobs 2",
-    "cpu-quick": "python -m experiments.fidelity --size cpu-quick --jobs 2",
-    "accelerator": "benchmarks/run_device.sh fidelity",
 }
 
 
@@ -119,13 +117,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--train-envs", type=int, default=None)
     p.add_argument("--test-envs", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="agent steps recorded per env")
-    p.add_argument("--root", type=Path, default=None,
-                   help="result files (default: the committed ones for --size cpu, "
-                   "runs/fidelity-<size> otherwise)")  # fmt: skip
+    p.add_argument(
+        "--root",
+        type=Path,
+        default=None,
+        help="result files (default: the size's; committed for the CPU sizes)",
+    )
     p.add_argument("--out", type=Path, default=None,
-                   help="the report (default: benchmarks/results/fidelity.md for --size cpu, "
-                   "fidelity-quick.md for cpu-quick, runs/fidelity-<size>.md "
-                   "otherwise)")  # fmt: skip
+                   help="the report (default: the size's, in benchmarks/results for the CPU "
+                   "sizes)")  # fmt: skip
     p.add_argument("--report-only", action="store_true", help="rewrite the report only")
     p.add_argument("--jobs", type=int, default=1, help="worker processes side by side")
     p.add_argument("--claims", type=Path, default=None, help=argparse.SUPPRESS)  # a worker's
@@ -144,10 +144,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             **({"updates": args.updates} if args.updates is not None else {}),
         })  # fmt: skip
     args.budget = budget
-    if args.root is None:
-        args.root = ROOTS.get(args.size, Path(f"runs/fidelity-{args.size}"))
-    if args.out is None:
-        args.out = OUTS.get(args.size, Path(f"runs/fidelity-{args.size}.md"))
+    args.root = size.root if args.root is None else args.root
+    args.out = size.out if args.out is None else args.out
     for task in args.tasks:
         envs.check_task(task)
     variants.by_name(args.variants, tuple(args.ks))  # fail now on an unknown name
@@ -252,17 +250,10 @@ def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
 def run_workers(args: argparse.Namespace, argv: list[str], log) -> None:
     """``args.jobs`` copies of this command side by side, sharing one claims folder."""
     args.root.mkdir(parents=True, exist_ok=True)
-    rest = []
-    skip = False
-    for a in argv:  # this command's flags without --jobs
-        if skip:
-            skip = False
-        elif a == "--jobs":
-            skip = True
-        elif not a.startswith("--jobs="):
-            rest.append(a)
     with tempfile.TemporaryDirectory(dir=args.root, prefix=".claims-") as claims:
-        cmd = [sys.executable, "-m", "experiments.fidelity", *rest, "--claims", claims]
+        # the same flags; a later --jobs overrides the parent's
+        cmd = [sys.executable, "-m", "experiments.fidelity", *argv, "--jobs", "1", "--claims",
+               claims]  # fmt: skip
         procs = [subprocess.Popen(cmd) for _ in range(args.jobs)]
         codes = [p.wait() for p in procs]
     if any(codes):
@@ -286,8 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     if not report.load(args.root) and args.out.exists():
         log(f"no results under {args.root}: {args.out} is left as it is")
         return 1
-    command = COMMANDS.get(args.size, f"python -m experiments.fidelity --size {args.size}")
-    text = report.write(args.root, args.out, command)
+    text = report.write(args.root, args.out, SIZES[args.size].command)
     log(f"wrote {args.out} ({len(text)} characters)")
     return 0
 
