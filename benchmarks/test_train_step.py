@@ -28,7 +28,8 @@ import pytest
 
 from delayjax import envs
 from delayjax import replay as rb
-from delayjax.dreamer import Dreamer, Loop, LoopConfig, preset
+from delayjax.dreamer import Dreamer, preset
+from delayjax.training import Loop, LoopConfig
 
 
 def _env_list(name: str, default: str) -> list[str]:

@@ -11,19 +11,10 @@ import math
 import jax
 
 from delayjax import delays, envs
-from delayjax.baselines import (
-    DCAC,
-    DTRPO,
-    MemorylessSAC,
-    ModelFreeLoop,
-    OnPolicyLoop,
-    SACConfig,
-    TRPOConfig,
-)
+from delayjax.baselines import DCAC, DTRPO, MemorylessSAC, SACConfig, TRPOConfig
 from delayjax.delays import DelayConfig, DelayedEnv
-from delayjax.dreamer import Dreamer, Loop, LoopConfig, block_shape, preset
-from delayjax.dreamer.delayed import DelayedDreamer
-from delayjax.dreamer.delayed_loop import DelayedLoop, delayed_envs
+from delayjax.dreamer import DelayedDreamer, Dreamer, preset
+from delayjax.training import Loop, LoopConfig, delayed_envs, windows_and_block
 from experiments.flags import MODEL_FREE, sac_batch_size
 
 #: Jitted chunks (progress-bar updates) per report, at most.
@@ -80,7 +71,7 @@ class Plan:
 
 def make_plan(args: argparse.Namespace, env_steps_per_block: int) -> Plan:
     """The :class:`Plan` of ``--frames`` and ``--report-every`` (whole blocks of whole env
-    steps, see ``delayjax.dreamer.loop``)."""
+    steps, see ``delayjax.training.loop``)."""
     frames_per_env_step = args.num_envs * args.action_repeat
     report = args.report_every or max(500, args.frames // 100)
     frames_per_block = frames_per_env_step * env_steps_per_block
@@ -154,33 +145,19 @@ def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
     """The loop for the parsed arguments and a dict describing the run."""
     env, train_env = _envs(args, delay, args.num_envs)
     agent, name = make_agent(args, delay, env)
-    c = agent.config
-    if args.method == "dtrpo":  # on-policy: a block is one rollout
-        env_steps = c.rollout
-    else:
-        probe = LoopConfig(num_envs=args.num_envs, train_ratio=args.train_ratio)
-        env_steps, _ = block_shape(probe, c.batch_size, c.batch_length)
+    probe = LoopConfig(num_envs=args.num_envs, train_ratio=args.train_ratio)
+    windows, (env_steps, _) = windows_and_block(agent, probe)
     plan = make_plan(args, env_steps)
-    capacity = max(
-        plan.chunks * plan.blocks_per_chunk * env_steps, c.batch_length + c.replay_context
-    )
     config = LoopConfig(
         num_envs=args.num_envs,
         train_ratio=args.train_ratio,
-        capacity=capacity,
+        capacity=max(plan.chunks * plan.blocks_per_chunk * env_steps, windows.length),
         blocks_per_chunk=plan.blocks_per_chunk,
         max_replay_bytes=_replay_budget(),
-        diag_steps=max(1, min(delay.dmax_obs or 8, c.batch_length)),
-        diag_micro=max(2, min(4, c.batch_size)),
+        diag_steps=max(1, min(delay.dmax_obs or 8, windows.trained)),
+        diag_micro=max(2, min(4, windows.batch_size)),
     )
-    if args.method == "oracle":
-        loop = Loop(agent, train_env, config, seeds=args.seeds)
-    elif args.method == "dtrpo":
-        loop = OnPolicyLoop(agent, train_env, config, seeds=args.seeds)
-    elif args.method in MODEL_FREE:
-        loop = ModelFreeLoop(agent, train_env, config, seeds=args.seeds)
-    else:
-        loop = DelayedLoop(agent, train_env, config, seeds=args.seeds)
+    loop = Loop(agent, train_env, config, seeds=args.seeds)
     eval_env = None
     if args.eval_every:
         eval_env = _envs(args, delay, args.eval_episodes)[1]

@@ -25,9 +25,9 @@ import jax
 import numpy as np
 
 from delayjax import __version__, delays
+from delayjax.agent import param_count
 from delayjax.baselines import SACConfig, TRPOConfig
 from delayjax.checkpoint import CheckpointError, DamagedCheckpointError
-from delayjax.dreamer import param_count
 from experiments import rundir, scores
 from experiments.build import Plan, build, delay_config
 from experiments.flags import MODEL_FREE, run_config

@@ -1,7 +1,7 @@
 """``python -m experiments.train --task finger_spin``: train DreamerV3 on a DeepMind Control task.
 
 Builds the MJX environment (batched, auto-resetting, pixels rendered on the device), the agent
-and the jitted collect-and-train loop (``delayjax.dreamer.Loop``), then runs it chunk by chunk;
+and the jitted collect-and-train loop (``delayjax.training.Loop``), then runs it chunk by chunk;
 the host only prints a summary line per report and appends it to ``metrics.jsonl`` in the run
 directory (``--logdir``, by default a new ``runs/<task>-<method>-<date>-<time>``). ``--method
 oracle`` is DreamerV3 on the undelayed task; ``dreamer``, ``extended``, ``latent`` and

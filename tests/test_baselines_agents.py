@@ -9,12 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from delayjax.baselines import DCAC, MemorylessSAC, ModelFreeLoop, SACConfig
+from delayjax.baselines import DCAC, MemorylessSAC, SACConfig
 from delayjax.baselines import dcac as dcac_math
 from delayjax.delays.wrapper import DelayConfig, DelayedEnv
-from delayjax.dreamer.delayed_loop import delayed_envs
-from delayjax.dreamer.loop import LoopConfig
 from delayjax.envs.linear import LinearEnv
+from delayjax.training import Loop, LoopConfig, delayed_envs
 
 OBS, A = (5,), 2
 TINY = dict(batch_size=6, hidden=(16, 16))
@@ -222,7 +221,7 @@ def test_the_replay_holds_the_agents_view_in_dreamer_order():
     config = LoopConfig(
         num_envs=3, train_ratio=4, capacity=40, blocks_per_chunk=30, train_start=1000
     )
-    loop = ModelFreeLoop(agent, envs, config, fused=True)
+    loop = Loop(agent, envs, config, fused=True)
     state, _ = loop.chunk(loop.init(jax.random.key(0)))
     data = jax.device_get(state.replay.data)
     steps = int(state.replay.write)
@@ -241,9 +240,9 @@ def test_the_loop_refuses_a_mismatched_environment():
     envs = _linear_envs(2, [0.5, 0.5], [1.0])
     agent = DCAC(SACConfig(**TINY, window=3), (3,), 1, 2, 1)
     with pytest.raises(ValueError, match="dmax_obs=2"):
-        ModelFreeLoop(agent, envs, LoopConfig(num_envs=2, train_ratio=6))
+        Loop(agent, envs, LoopConfig(num_envs=2, train_ratio=6))
     with pytest.raises(TypeError, match="delayed_envs"):
-        ModelFreeLoop(agent, LinearEnv(), LoopConfig(num_envs=2, train_ratio=6))
+        Loop(agent, LinearEnv(), LoopConfig(num_envs=2, train_ratio=6))
 
 
 def test_memoryless_sac_learns_the_linear_task():
@@ -254,7 +253,7 @@ def test_memoryless_sac_learns_the_linear_task():
     config = LoopConfig(
         num_envs=8, train_ratio=64, capacity=2000, blocks_per_chunk=100, train_start=8
     )
-    loop = ModelFreeLoop(agent, envs, config, fused=True)
+    loop = Loop(agent, envs, config, fused=True)
     state = loop.init(jax.random.key(0))
     eval_envs = _linear_envs(16, [1.0], [1.0], length=20)
     before = float(loop.evaluate(state, eval_envs, jax.random.key(1), 25).mean())
@@ -341,16 +340,14 @@ def test_dtrpo_advantages_against_the_definition():
 
 
 def test_dtrpo_learns_the_linear_task_within_its_trust_region():
-    from delayjax.baselines import DTRPO, OnPolicyLoop, TRPOConfig
+    from delayjax.baselines import DTRPO, TRPOConfig
 
     envs = _linear_envs(8, [0.5, 0.5], [0.5, 0.5], length=20)
     config = TRPOConfig(
         rollout=32, hidden=(32, 32), belief_width=16, flow_blocks=2, value_steps=10, belief_steps=5
     )
     agent = DTRPO(config, (3,), 1, 1, 1)
-    loop = OnPolicyLoop(
-        agent, envs, LoopConfig(num_envs=8, train_ratio=1, blocks_per_chunk=5), fused=True
-    )
+    loop = Loop(agent, envs, LoopConfig(num_envs=8, train_ratio=1, blocks_per_chunk=5), fused=True)
     state = loop.init(jax.random.key(0))
     eval_envs = _linear_envs(16, [0.5, 0.5], [0.5, 0.5], length=20)
     before = float(loop.evaluate(state, eval_envs, jax.random.key(1), 25).mean())
@@ -371,7 +368,7 @@ def test_a_model_free_loop_state_round_trips_through_a_checkpoint(tmp_path):
     envs = _linear_envs(2, [0.5, 0.5], [0.5, 0.5])
     agent = DCAC(SACConfig(batch_size=4, window=3, hidden=(8,)), (3,), 1, 1, 1)
     config = LoopConfig(num_envs=2, train_ratio=4, capacity=30, blocks_per_chunk=12)
-    loop = ModelFreeLoop(agent, envs, config, seeds=2, fused=True)
+    loop = Loop(agent, envs, config, seeds=2, fused=True)
     state, _ = loop.chunk(loop.init(jax.random.key(0)))
     assert int(state.train.updates[0]) > 0
     saved = jax.device_get(state)

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from delayjax.checkpoint import CheckpointError, Checkpoints, config_diff
-from delayjax.dreamer import Dreamer, Loop, LoopConfig, preset
+from delayjax.dreamer import Dreamer, preset
 from delayjax.envs import LinearEnv, VectorEnv
+from delayjax.training import Loop, LoopConfig
 
 ENV = LinearEnv(action_size=2, episode_length=12)
 

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from delayjax.delays import DelayConfig, DelayedEnv, constant, uniform
-from delayjax.dreamer import Dreamer, LoopConfig, preset
+from delayjax.dreamer import Dreamer, preset
 from delayjax.dreamer.beliefs import age_window, take_age
 from delayjax.dreamer.categorical import unimix
 from delayjax.dreamer.delayed import DelayedDreamer
-from delayjax.dreamer.delayed_loop import DelayedLoop, delayed_envs
 from delayjax.dreamer.rssm import RSSMState
 from delayjax.envs import LinearEnv
+from delayjax.training import Loop, LoopConfig, delayed_envs
 
 OBS = (7,)
 CFG = preset("debug", batch_length=6, imag_length=3)
@@ -152,7 +152,7 @@ def _run(method: str, seed: int = 0, chunks: int = 2, **kwargs):
     )
     agent = DelayedDreamer(CFG, (5,), 2, method=method, dmax_obs=2, dmax_action=2, **kwargs)
     config = LoopConfig(num_envs=2, train_ratio=24, capacity=128, blocks_per_chunk=25)
-    loop = DelayedLoop(agent, delayed_envs(env, 2), config)
+    loop = Loop(agent, delayed_envs(env, 2), config)
     state = loop.init(jax.random.PRNGKey(seed))
     history = []
     for _ in range(chunks):
@@ -265,7 +265,7 @@ def test_loop_refuses_an_agent_built_for_other_delays():
     env = DelayedEnv(LinearEnv(action_size=2), DelayConfig(obs_delay=uniform(1)))
     agent = DelayedDreamer(CFG, (5,), 2, method="dreamer", dmax_obs=2)
     with pytest.raises(ValueError, match="dmax_obs=2"):
-        DelayedLoop(agent, delayed_envs(env, 2), LoopConfig(num_envs=2, train_ratio=24))
+        Loop(agent, delayed_envs(env, 2), LoopConfig(num_envs=2, train_ratio=24))
 
 
 @pytest.mark.parametrize(("K", "model"), [(2, "exact"), (3, "paper"), (3, "collapsed")])

@@ -8,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from delayjax.dreamer import Dreamer, Loop, LoopConfig, block_shape, preset
+from delayjax.dreamer import Dreamer, preset
 from delayjax.envs import LinearEnv, VectorEnv
+from delayjax.training import Loop, LoopConfig, block_shape
 
 NUM_ENVS = 2
 ENV = LinearEnv(action_size=2, episode_length=12)

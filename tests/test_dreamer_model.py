@@ -10,8 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from delayjax.agent import param_count
 from delayjax.dreamer import kl_loss, twohot_bins, twohot_decode, unimix
-from delayjax.dreamer.agent import RECORD_KEYS, ActState, Dreamer, TrainState, param_count
+from delayjax.dreamer.agent import RECORD_KEYS, ActState, Dreamer, TrainState
 from delayjax.dreamer.config import preset
 from delayjax.dreamer.heads import (
     Actor,

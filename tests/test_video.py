@@ -11,10 +11,10 @@ import numpy as np
 from PIL import Image
 
 from delayjax.delays import DelayConfig, DelayedEnv, uniform
-from delayjax.dreamer import Dreamer, Loop, LoopConfig, preset
+from delayjax.dreamer import Dreamer, preset
 from delayjax.dreamer.delayed import DelayedDreamer
-from delayjax.dreamer.delayed_loop import DelayedLoop, delayed_envs
 from delayjax.envs import LinearEnv, VectorEnv
+from delayjax.training import Loop, LoopConfig, delayed_envs
 from experiments import flags, plot, video
 
 ENV = LinearEnv(action_size=2, episode_length=10)
@@ -45,7 +45,7 @@ def test_delayed_rollout_executes_pending_issued_actions():
         preset("debug", batch_size=2, batch_length=8), OBS, 2,
         method="expected", dmax_obs=2, dmax_action=dmax, K=2,
     )  # fmt: skip
-    loop = DelayedLoop(agent, delayed_envs(DelayedEnv(ENV, config), 2), _loop_config())
+    loop = Loop(agent, delayed_envs(DelayedEnv(ENV, config), 2), _loop_config())
     state, _ = loop.chunk(loop.init(jax.random.key(1)))
     rec = jax.device_get(
         loop.rollout(state, delayed_envs(DelayedEnv(ENV, config), 2), jax.random.key(2), 9)

@@ -3,23 +3,26 @@
 * ``memoryless``: :class:`MemorylessSAC`, SAC on the latest received observation.
 * ``dcac``: :class:`DCAC`, delay-correcting actor-critic (Bouteiller et al., ICLR 2021).
 * ``dtrpo``: :class:`DTRPO`, TRPO on a learned belief (Liotet et al., IJCNN 2021), trained
-  on-policy by :class:`OnPolicyLoop`.
+  on-policy (:class:`OnPolicyRollout`).
 
-Both are SAC agents (``agent.py``) with DrQ's pixel encoder and random shifts (``nets.py``),
-trained by :class:`ModelFreeLoop` (``loop.py``); ``sac.py`` and ``dcac.py`` hold their pure math.
+The first two are SAC agents (``agent.py``) with DrQ's pixel encoder and random shifts
+(``nets.py``), trained off-policy on their own view of each step (:class:`AgentView`);
+``sac.py`` and ``dcac.py`` hold their pure math. All three are trained by
+:class:`delayjax.training.Loop` with the strategy of ``collect.py``; nothing here imports
+:mod:`delayjax.dreamer`.
 """
 
 from delayjax.baselines.agent import MemorylessSAC, SACConfig, SACState
+from delayjax.baselines.collect import AgentView, OnPolicyRollout
 from delayjax.baselines.dcac_agent import DCAC
 from delayjax.baselines.dtrpo import DTRPO, TRPOConfig, TRPOState
-from delayjax.baselines.loop import ModelFreeLoop, OnPolicyLoop
 
 __all__ = [
     "DCAC",
     "DTRPO",
+    "AgentView",
     "MemorylessSAC",
-    "ModelFreeLoop",
-    "OnPolicyLoop",
+    "OnPolicyRollout",
     "SACConfig",
     "SACState",
     "TRPOConfig",

@@ -1,8 +1,8 @@
 """Soft actor-critic agents on delayed environments: the shared machinery and ``memoryless``.
 
-An agent here has the interface :class:`delayjax.baselines.loop.ModelFreeLoop` drives (the same
-``init / act / record / train`` shape as the DreamerV3 agents, so the loop, checkpoints, logs,
-evaluation and videos are shared):
+An agent here is trained by :class:`delayjax.training.Loop` with the ``AgentView`` strategy of
+:mod:`.collect` (the same ``init / act / record / train`` shape as the DreamerV3 agents, so the
+loop, checkpoints, logs, evaluation and videos are shared):
 
 * ``init(key) -> SACState``; ``act(params, carry, obs, first, key, explore=True)`` on the
   wrapper's ``AgentObservation`` ``[N, ...]``;
@@ -32,9 +32,9 @@ import optax
 from flax import struct
 
 from delayjax.baselines import nets, sac
-from delayjax.dreamer.agent import param_count
+from delayjax.baselines.collect import AgentView
 
-__all__ = ["MemorylessSAC", "SACConfig", "SACState", "param_count"]
+__all__ = ["MemorylessSAC", "SACConfig", "SACState"]
 
 
 @dataclass(frozen=True)
@@ -78,16 +78,6 @@ class SACConfig:
         if self.init_alpha <= 0 or self.lr <= 0 or self.alpha_lr <= 0 or self.shift < 0:
             raise ValueError("SACConfig: init_alpha, lr and alpha_lr must be > 0, shift >= 0")
 
-    # What the loop reads to size the replay and the train ratio: one trained transition
-    # (batch_length 1) per window, the rest of the window is context.
-    @property
-    def batch_length(self) -> int:
-        return 1
-
-    @property
-    def replay_context(self) -> int:
-        return self.window - 1
-
 
 @struct.dataclass
 class SACState:
@@ -106,6 +96,10 @@ class SACBase:
     """Encoder, networks, optimisers and the update skeleton; subclasses define the agent's
     input (``inputs``, ``critic_inputs``), its record fields (``rest_of``, ``example_rest``),
     ``critic_loss`` and ``actor_loss``."""
+
+    collect = AgentView()  # how the loop trains it
+    dmax_obs: int | None = None  # the delay bounds it was built for (None: any)
+    dmax_action: int | None = None
 
     def __init__(self, config: SACConfig, observation_shape: tuple[int, ...], action_size: int):
         self.config, self.action_size = config, int(action_size)
@@ -177,9 +171,10 @@ class SACBase:
     def delay_input(self, state: SACState) -> None:
         return None
 
-    def act(self, params, carry, obs, first, key, explore: bool = True, **_) -> tuple:
-        """``[N, A]`` actions in ``(-1, 1)`` for the agent observations ``obs`` ``[N, ...]``:
-        a sample of the squashed Gaussian, or its mode with ``explore=False``."""
+    def act(self, params, carry, obs, first, key, explore: bool = True, delay: None = None):
+        """``([N, A] actions in (-1, 1), carry)`` for the agent observations ``obs`` ``[N, ...]``:
+        a sample of the squashed Gaussian, or its mode with ``explore=False`` (``delay``: no
+        estimate, :meth:`delay_input`'s ``None``)."""
         x = self.inputs(self.features(params, obs.latest), self.rest_of(obs))
         mean, log_std = self.actor.apply({"params": params["actor"]}, x)
         if not explore:

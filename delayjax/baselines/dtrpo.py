@@ -8,7 +8,7 @@ simulation, as in the paper). The Gaussian policy (state-independent ``log_std``
 act on ``stop_gradient(z)``.
 
 One update per rollout of ``rollout`` steps of every environment (on-policy, stored in order
-by :class:`delayjax.baselines.loop.OnPolicyLoop`):
+by :class:`delayjax.training.Loop` with ``collect.OnPolicyRollout``):
 
 1. GAE(λ) advantages per environment (``trpo.generalized_advantage``); the transition of
    ``x_t`` (acting on it, the reward arriving with ``x_{t+1}``) is invalid when ``x_t`` ends its
@@ -34,6 +34,7 @@ import optax
 from flax import struct
 
 from delayjax.baselines import belief, nets, trpo
+from delayjax.baselines.collect import OnPolicyRollout
 from delayjax.envs.protocol import terminated
 
 __all__ = ["DTRPO", "TRPOConfig", "TRPOState"]
@@ -80,19 +81,6 @@ class TRPOConfig:
         if not 0 < self.gamma <= 1 or not 0 <= self.lam <= 1 or self.max_kl <= 0:
             raise ValueError("TRPOConfig needs 0 < gamma <= 1, 0 <= lam <= 1 and max_kl > 0")
 
-    # What the loop reads: the whole rollout is one "window" and one update.
-    @property
-    def batch_size(self) -> int:
-        return 1
-
-    @property
-    def batch_length(self) -> int:
-        return 1
-
-    @property
-    def replay_context(self) -> int:
-        return self.rollout - 1
-
 
 @struct.dataclass
 class TRPOState:
@@ -119,6 +107,8 @@ class _MLP(nn.Module):
 
 class DTRPO:
     """D-TRPO on ``DelayedEnv`` observations with delay maxima ``dmax_obs``, ``dmax_action``."""
+
+    collect = OnPolicyRollout()  # how the loop trains it: one rollout, one update
 
     def __init__(
         self,
@@ -250,8 +240,9 @@ class DTRPO:
         action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
         return action, trpo.diag_gaussian_log_prob(mean, log_std, action)
 
-    def act(self, params, carry, obs, first, key, explore: bool = True, **_) -> tuple:
-        """``[N, A]`` actions: a Gaussian sample, or its mean with ``explore=False``."""
+    def act(self, params, carry, obs, first, key, explore: bool = True, delay: None = None):
+        """``([N, A] actions, carry)``: a Gaussian sample, or its mean with ``explore=False``
+        (``delay``: no estimate, :meth:`delay_input`'s ``None``)."""
         if explore:
             return self.sample(params, obs, key)[0], carry
         mean, _, _ = self._heads(params, self.feature(params, self._fields(obs)))

@@ -21,15 +21,15 @@ computed at ``obs_t`` (by the actor or by the last training pass).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
 from delayjax.dreamer.categorical import kl_loss_probs, unimix
+from delayjax.dreamer.collect import WorldModelStream
 from delayjax.dreamer.config import DreamerConfig
 from delayjax.dreamer.heads import (
     CNN_MULTS,
@@ -130,6 +130,7 @@ class Dreamer:
     config: DreamerConfig
     obs_shape: tuple[int, ...]
     action_size: int
+    collect: ClassVar[WorldModelStream] = WorldModelStream()  # how the loop trains it
 
     def __post_init__(self) -> None:
         if self.action_size < 1:
@@ -240,11 +241,13 @@ class Dreamer:
         is_first: jax.Array,
         key: jax.Array,
         explore: bool = True,
+        delay: None = None,
     ) -> tuple[jax.Array, ActState]:
         """One policy step for ``N`` environments: ``obs [N, ...]``, ``is_first`` bool ``[N]``.
 
         Returns ``(action [N, A], carry)``; ``carry.latent`` is the posterior at ``obs`` (what
         the replay stores). ``explore`` samples the policy; otherwise its mean is taken.
+        ``delay`` is :meth:`delay_input`'s (nothing: the undelayed agent has no estimate).
         """
         k_obs, k_act = jax.random.split(key)
         token = self.modules["enc"].apply(params["enc"], obs)
@@ -521,11 +524,6 @@ def _entropy(p: jax.Array) -> jax.Array:
     return -(p * jnp.log(p)).sum((-2, -1))
 
 
-def param_count(params: Params) -> int:
-    """Number of scalar parameters in a pytree."""
-    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
-
-
 __all__ = [
     "RECORD_KEYS",
     "ActState",
@@ -533,5 +531,4 @@ __all__ = [
     "Losses",
     "TrainState",
     "WorldModelTerms",
-    "param_count",
 ]

@@ -53,7 +53,7 @@ executor's report for step ``k``), ``prev_age`` (``e_{k-1}``, the report that ca
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -74,6 +74,7 @@ from delayjax.dreamer.beliefs import (
     take_age,
 )
 from delayjax.dreamer.categorical import unimix
+from delayjax.dreamer.collect import DelayedStream
 from delayjax.dreamer.rssm import RSSMState
 from delayjax.expected import (
     EXPECTED_MODELS,
@@ -180,6 +181,7 @@ class DelayedDreamer(Dreamer):
     prior: str = "closed_loop"
     expected_state: str = "mean"
     merge_spread: float | None = None
+    collect: ClassVar[DelayedStream] = DelayedStream()
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -237,6 +239,12 @@ class DelayedDreamer(Dreamer):
     def belief(self) -> str:
         """The world model's execution belief in training."""
         return self.train_actions or TRAIN_BELIEF[self.method]
+
+    @property
+    def uses_age_chain(self) -> bool:
+        """Whether the agent models the executed action's age chain (in training or acting):
+        ``latent``, ``expected``, or a training belief other than ``issued``."""
+        return self.method in ("latent", "expected") or self.belief != "issued"
 
     @property
     def imagine_belief(self) -> str:

@@ -14,18 +14,20 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from delayjax.dreamer.agent import Dreamer, TrainState
 from delayjax.dreamer.beliefs import age_window, mean_step, most_likely_paths, take_age
 from delayjax.dreamer.categorical import categorical_kl, unimix
 from delayjax.dreamer.gradvar import microbatch_grad_variance
 from delayjax.dreamer.rssm import RSSMState
 from delayjax.expected import expected_latent
+
+if TYPE_CHECKING:  # the agent's collect strategy imports this module
+    from delayjax.dreamer.agent import Dreamer, TrainState
 
 WORLD_MODEL = ("enc", "rssm", "dec", "rew", "con")
 
