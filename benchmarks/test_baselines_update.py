@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+from delayjax import methods
 from delayjax import replay as rb
 from delayjax.delays import DelayConfig
-from experiments import build
 
 OBS_KIND = os.environ.get("DELAYJAX_BENCH_OBS", "proprio")
 PRESET = os.environ.get("DELAYJAX_BENCH_PRESET", "default")
@@ -33,16 +33,10 @@ OBS = (64, 64, 3) if OBS_KIND == "pixels" else (24,)
 ACTIONS, NUM_ENVS, UPDATES = 6, 16, 4
 
 
-class _Env:
-    observation_shape, action_size = OBS, ACTIONS
-
-
 def _agent(method: str):
-    args = argparse.Namespace(
-        method=method, obs=OBS_KIND, preset="debug" if PRESET == "debug" else None
-    )
+    options = methods.AgentOptions(obs=OBS_KIND, preset="debug" if PRESET == "debug" else None)
     delay = DelayConfig(obs_delay=[1 / (DMAX_O + 1)] * (DMAX_O + 1), action_delay=DMAX_A)
-    return build.make_agent(args, delay, _Env())[0]
+    return methods.make_agent(method, OBS, ACTIONS, delay, options)
 
 
 def _random(spec: dict, shape: tuple[int, ...], key: jax.Array) -> dict:

@@ -45,7 +45,7 @@ def mjx_ray_frame(m: mujoco.MjModel, scene: render.Scene):
     mx = mjx.put_model(m)
 
     def frame(d):
-        origin, _, rays = render._camera(scene, d)
+        origin, _, rays = render.camera(scene, d)
         ray = lambda v: mjx.ray(mx, d, origin, v, geomgroup=(1, 1, 1, 0, 0, 0))[0]  # noqa: E731
         return jax.vmap(ray)(rays)
 

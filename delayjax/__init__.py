@@ -1,6 +1,6 @@
 """delayjax: world-model reinforcement learning under random observation and action delays."""
 
-from delayjax import baselines, checkpoint, delays, dreamer, envs, replay, training
+from delayjax import baselines, checkpoint, delays, dreamer, envs, methods, replay, training
 from delayjax.agent import Agent, param_count
 from delayjax.delays import DelayConfig, DelayedEnv
 from delayjax.expected import Merged, expected_latent, expected_latent_plan
@@ -24,6 +24,7 @@ __all__ = [
     "envs",
     "expected_latent",
     "expected_latent_plan",
+    "methods",
     "param_count",
     "replay",
     "training",

@@ -4,18 +4,16 @@ the checked flags (``experiments.flags``)."""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
+from typing import Any
 
 import jax
 
-from delayjax import delays, envs
-from delayjax.baselines import DCAC, DTRPO, MemorylessSAC, SACConfig, TRPOConfig
-from delayjax.delays import DelayConfig, DelayedEnv
-from delayjax.dreamer import DelayedDreamer, Dreamer, preset
-from delayjax.training import Loop, LoopConfig, delayed_envs, windows_and_block
-from experiments.flags import MODEL_FREE, sac_batch_size
+from delayjax import delays, envs, methods
+from delayjax.delays import DelayConfig
+from delayjax.training import Loop, LoopConfig, windows_and_block
+from experiments.flags import RunSpec
 
 #: Jitted chunks (progress-bar updates) per report, at most.
 TICKS_PER_REPORT = 10
@@ -31,8 +29,8 @@ def _replay_budget() -> int | None:
     return None if limit is None else limit // 2
 
 
-def _envs(args: argparse.Namespace, delay: DelayConfig, num_envs: int):
-    """The batched training (or evaluation) environment of the method."""
+def _envs(args: RunSpec, delay: DelayConfig, num_envs: int):
+    """The batched task and the training (or evaluation) environment of the method."""
     env = envs.make(
         args.task,
         obs=args.obs,
@@ -40,9 +38,7 @@ def _envs(args: argparse.Namespace, delay: DelayConfig, num_envs: int):
         action_repeat=args.action_repeat,
         physics=args.physics,
     )
-    if args.method == "oracle":
-        return env, env
-    return env, delayed_envs(DelayedEnv(env.env, delay), num_envs)
+    return env, methods.training_env(args.method, env, delay)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +65,7 @@ class Plan:
         return (chunk + 1) % self.chunks_per_report == 0 or chunk + 1 == self.chunks
 
 
-def make_plan(args: argparse.Namespace, env_steps_per_block: int) -> Plan:
+def make_plan(args: RunSpec, env_steps_per_block: int) -> Plan:
     """The :class:`Plan` of ``--frames`` and ``--report-every`` (whole blocks of whole env
     steps, see ``delayjax.training.loop``)."""
     frames_per_env_step = args.num_envs * args.action_repeat
@@ -86,63 +82,45 @@ def make_plan(args: argparse.Namespace, env_steps_per_block: int) -> Plan:
     )
 
 
-def sac_config(args: argparse.Namespace, delay: DelayConfig) -> SACConfig:
-    """The model-free baselines' settings: DrQ's networks (1024 hidden units) from pixels,
-    rlrd's (256) from proprio, tiny ones for ``--preset debug``; DCAC's windows span the
-    action buffer (``n = dmax_o + dmax_a``, beyond which ``n*`` cannot reach)."""
-    window = delay.buffer_size + 1 if args.method == "dcac" else 2
-    batch = sac_batch_size(args)
-    if args.preset == "debug":
-        return SACConfig(batch_size=batch, window=window, hidden=(32, 32), features=16, depth=8)
-    hidden = (1024, 1024) if args.obs == "pixels" else (256, 256)
-    return SACConfig(batch_size=batch, window=window, hidden=hidden)
+def agent_options(args: RunSpec) -> methods.AgentOptions:
+    """The agent settings among the checked flags."""
+    return methods.AgentOptions(
+        obs=args.obs,
+        preset=args.preset,
+        precision=args.precision,
+        K=args.K,
+        model=args.execution_model,
+        prior=args.prior,
+        expected_state=args.expected_state,
+        train_actions=args.train_actions,
+        true_pmf=args.true_pmf,
+    )
 
 
-def trpo_config(args: argparse.Namespace) -> TRPOConfig:
-    """D-TRPO's settings (the paper code's), tiny ones for ``--preset debug``."""
-    if args.preset == "debug":
-        small = dict(hidden=(32, 32), features=16, depth=8, belief_width=16, flow_blocks=2)
-        return TRPOConfig(rollout=32, value_steps=5, belief_steps=5, **small)
-    return TRPOConfig()
+def make_agent(args: RunSpec, delay: DelayConfig, env) -> tuple[object, str]:
+    """The agent of ``args.method`` (``delayjax.methods.make_agent``) and its preset's name."""
+    options = agent_options(args)
+    agent = methods.make_agent(args.method, env.observation_shape, env.action_size, delay, options)
+    if methods.get(args.method).family == "model_free":
+        return agent, "debug" if args.preset == "debug" else "default"
+    return agent, options.preset_name
 
 
-def make_agent(args: argparse.Namespace, delay: DelayConfig, env) -> tuple[object, str]:
-    """The agent of ``args.method`` and its preset's name."""
-    if args.method in MODEL_FREE:
-        name = "debug" if args.preset == "debug" else "default"
-        shapes = (env.observation_shape, env.action_size)
-        if args.method == "memoryless":
-            return MemorylessSAC(sac_config(args, delay), *shapes), name
-        dmax = (delay.dmax_obs, delay.dmax_action)
-        if args.method == "dcac":
-            return DCAC(sac_config(args, delay), *shapes, *dmax), name
-        return DTRPO(trpo_config(args), *shapes, *dmax), name
-    name = args.preset or ("size12m" if args.obs == "pixels" else "size1m")
-    overrides = {} if args.precision is None else {"compute_dtype": args.precision}
-    config = preset(name, **overrides)
-    if args.method == "oracle":
-        agent = Dreamer(config, env.observation_shape, env.action_size)
-    else:
-        agent = DelayedDreamer(
-            config,
-            env.observation_shape,
-            env.action_size,
-            method=args.method,
-            dmax_obs=delay.dmax_obs,
-            dmax_action=delay.dmax_action,
-            K=args.K,
-            model=args.execution_model,
-            prior=args.prior,
-            expected_state=args.expected_state,
-            train_actions=args.train_actions,
-            true_pmf=delay.action_delay if args.true_pmf else None,
-            pred_steps=max(1, min(delay.dmax_obs, config.batch_length)),
-        )
-    return agent, name
+@dataclasses.dataclass(frozen=True)
+class RunParts:
+    """What a run needs besides its loop: the DreamerV3 or model-free ``preset``'s name, the
+    batched undelayed task ``env``, the ``plan``, the evaluation environment (``None``: no
+    evaluation) and the agent steps an evaluation episode takes."""
+
+    preset: str
+    env: Any
+    plan: Plan
+    eval_env: Any
+    eval_steps: int
 
 
-def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
-    """The loop for the parsed arguments and a dict describing the run."""
+def build(args: RunSpec, delay: DelayConfig) -> tuple[Loop, RunParts]:
+    """The loop of the checked flags and the rest of the run (:class:`RunParts`)."""
     env, train_env = _envs(args, delay, args.num_envs)
     agent, name = make_agent(args, delay, env)
     probe = LoopConfig(num_envs=args.num_envs, train_ratio=args.train_ratio)
@@ -162,11 +140,10 @@ def build(args: argparse.Namespace, delay: DelayConfig) -> tuple[Loop, dict]:
     if args.eval_every:
         eval_env = _envs(args, delay, args.eval_episodes)[1]
     eval_steps = env.env.agent_steps_per_episode + delay.dmax_obs + 2
-    info = dict(preset=name, env=env, plan=plan, eval_env=eval_env, eval_steps=eval_steps)
-    return loop, info
+    return loop, RunParts(name, env, plan, eval_env, eval_steps)
 
 
-def delay_config(args: argparse.Namespace) -> DelayConfig:
+def delay_config(args: RunSpec) -> DelayConfig:
     return DelayConfig(
         obs_delay=delays.parse(args.obs_delay),
         action_delay=delays.parse(args.action_delay),

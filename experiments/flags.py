@@ -11,11 +11,13 @@ heavy; ``tests/test_cli.py`` keeps each equal to its source.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import math
 import os
 import pathlib
+from dataclasses import dataclass
 
 #: ``delayjax.envs.TASKS``.
 TASKS = (
@@ -75,6 +77,53 @@ RUN_DEFAULTS = {"recipe": (1_000_000, 16, 512.0), "debug": (2000, 4, 32.0)}
 
 #: Where run directories go by default (``runs/<task>-<method>-<date>-<time>``).
 RUNS_ROOT = "runs"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of ``experiments.train``: every flag (the parser's destinations), checked, with
+    the preset's defaults filled in. Built once, by :func:`parse_args`; never changed in
+    place (``replace`` gives a copy with other values)."""
+
+    task: str
+    obs_delay: str
+    action_delay: str
+    delay_mode: str
+    obs: str
+    physics: str | None
+    action_repeat: int
+    method: str
+    K: int
+    execution_model: str
+    prior: str
+    expected_state: str
+    train_actions: str | None
+    true_pmf: bool
+    eval_every: int
+    eval_episodes: int
+    random_baseline: bool
+    preset: str | None
+    frames: int
+    num_envs: int
+    train_ratio: float
+    seeds: int
+    seed: int
+    precision: str | None
+    report_every: int | None
+    logdir: str | None
+    no_logdir: bool
+    resume: str | None
+    from_step: int | None
+    checkpoint_every: int
+    keep_checkpoints: int
+    checkpoint_replay: bool
+    progress: str
+    compilation_cache: str | None
+    verbose: bool
+    dry_run: bool
+
+    def replace(self, **changes) -> RunSpec:
+        return dataclasses.replace(self, **changes)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -335,9 +384,10 @@ def _check_pmf(p: list[float]) -> int:
     return len(p) - 1
 
 
-def check_args(args: argparse.Namespace) -> None:
-    """Fills the preset-dependent defaults into ``args`` and checks every flag that needs no
-    library code. Raises ``ValueError`` naming the flag."""
+def check_args(parsed: argparse.Namespace) -> RunSpec:
+    """The :class:`RunSpec` of parsed flags: the preset-dependent defaults filled in and every
+    flag that needs no library code checked. Raises ``ValueError`` naming the flag."""
+    args = parsed
     frames, num_envs, ratio = RUN_DEFAULTS["debug" if args.preset == "debug" else "recipe"]
     if args.method in MODEL_FREE:
         if args.precision == "bfloat16":
@@ -347,9 +397,15 @@ def check_args(args: argparse.Namespace) -> None:
         ratio = 1.0  # dtrpo: unused
         if args.method != "dtrpo":  # SAC: an update per policy step
             ratio = float(sac_batch_size(args))
-    args.frames = frames if args.frames is None else args.frames
-    args.num_envs = num_envs if args.num_envs is None else args.num_envs
-    args.train_ratio = ratio if args.train_ratio is None else args.train_ratio
+    known = {f.name for f in dataclasses.fields(RunSpec)}  # a saved run's stale keys drop out
+    args = RunSpec(
+        **{
+            **{k: v for k, v in vars(parsed).items() if k in known},
+            "frames": frames if args.frames is None else args.frames,
+            "num_envs": num_envs if args.num_envs is None else args.num_envs,
+            "train_ratio": ratio if args.train_ratio is None else args.train_ratio,
+        }
+    )
     for name in ("frames", "num_envs", "seeds", "eval_episodes", "K", "keep_checkpoints"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -374,9 +430,10 @@ def check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--no-logdir saves nothing, so it cannot go with {given}")
     if args.from_step is not None and args.resume is None:
         raise ValueError("--from-step N needs --resume DIR (the run whose checkpoint N to use)")
+    return args
 
 
-def check_delay_mode(args: argparse.Namespace) -> None:
+def check_delay_mode(args: RunSpec) -> None:
     """Refuses ``--delay-mode per_episode`` for an agent that models the executed action's age
     chain (``latent``, ``expected``, or a delayed method trained with a belief other than
     ``issued``): that chain, the Eq. 9 estimate and the most likely path assume a fresh action
@@ -418,7 +475,7 @@ def given_flags(argv: list[str] | None) -> set[str]:
     return {k for k, v in vars(parser.parse_args(argv)).items() if v is not unset}
 
 
-def run_config(args: argparse.Namespace) -> dict:
+def run_config(args: RunSpec | argparse.Namespace) -> dict:
     """The flags that define the computation (saved with checkpoints, compared on resume)."""
     return {k: v for k, v in sorted(vars(args).items()) if k not in RUN_ONLY_FLAGS}
 
@@ -427,14 +484,13 @@ class ResumeError(ValueError):
     """``--resume DIR`` names no run directory, or one whose config cannot be read."""
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+def parse_args(argv: list[str] | None = None) -> RunSpec:
     """The checked flags. With ``--resume DIR``: the run's saved flags (``DIR/config.json``),
     run-only flags as given; a computational flag given with another value is an error naming
     it. Raises ``ValueError``; argparse exits on unknown flags or choices."""
     args = build_parser().parse_args(argv)
     if args.resume is None:
-        check_args(args)
-        return args
+        return check_args(args)
     run = pathlib.Path(args.resume)
     if args.logdir is not None and pathlib.Path(args.logdir).resolve() != run.resolve():
         raise ValueError(
@@ -455,7 +511,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     merged.update({k: getattr(args, k) for k in given if k not in RUN_ONLY_FLAGS})
     resumed = argparse.Namespace(**merged)
     resumed.logdir = args.resume
-    check_args(resumed)
+    resumed = check_args(resumed)
     now, absent = run_config(resumed), "<absent>"
     diff = [
         f"{k}: {saved.get(k, absent)!r} -> {now.get(k, absent)!r}"

@@ -11,7 +11,6 @@ signal quits at once.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -29,14 +28,14 @@ from delayjax.agent import param_count
 from delayjax.baselines import SACConfig, TRPOConfig
 from delayjax.checkpoint import CheckpointError, DamagedCheckpointError
 from experiments import rundir, scores
-from experiments.build import Plan, build, delay_config
-from experiments.flags import MODEL_FREE, run_config
+from experiments.build import Plan, RunParts, build, delay_config
+from experiments.flags import MODEL_FREE, RunSpec, run_config
 from experiments.progress import Progress, format_duration
 from experiments.rows import SHOWN_LOSSES, Interval, non_finite, report_row, summary_line
 from experiments.runtime import CompileClock
 
 
-def main(args: argparse.Namespace, argv: list[str] | None) -> int:
+def main(args: RunSpec, argv: list[str] | None) -> int:
     """Builds, describes and (unless ``--dry-run``) runs the job of the checked ``args``."""
     try:
         config = delay_config(args)
@@ -50,9 +49,9 @@ def main(args: argparse.Namespace, argv: list[str] | None) -> int:
     return run(loop, args, info, argv)
 
 
-def describe(loop, args: argparse.Namespace, info: dict, config) -> None:
+def describe(loop, args: RunSpec, info: RunParts, config) -> None:
     """The plan, printed before anything is allocated."""
-    env, agent, plan = info["env"], loop.agent, info["plan"]
+    env, agent, plan = info.env, loop.agent, info.plan
     exact = delays.executed_age_marginal(config.action_delay, "exact")
     print(
         f"delayjax {__version__}: task {args.task}, observation delay 0..{config.dmax_obs}, "
@@ -68,7 +67,7 @@ def describe(loop, args: argparse.Namespace, info: dict, config) -> None:
     c = agent.config
     family = "model-free" if args.method in MODEL_FREE else "DreamerV3"
     print(
-        f"agent: {family}, method {args.method}{_method_text(args)}, preset {info['preset']}, "
+        f"agent: {family}, method {args.method}{_method_text(args)}, preset {info.preset}, "
         f"{param_count(params):,} parameters, {getattr(c, 'compute_dtype', 'float32')} "
         f"compute, batch {_batch_text(c)}, {_ratio_text(args, loop)}, seeds {args.seeds}."
     )
@@ -82,7 +81,7 @@ def describe(loop, args: argparse.Namespace, info: dict, config) -> None:
     )
 
 
-def _ratio_text(args: argparse.Namespace, loop) -> str:
+def _ratio_text(args: RunSpec, loop) -> str:
     per = f"{loop.updates} updates per {loop.env_steps} env steps"
     return per if args.method == "dtrpo" else f"train ratio {args.train_ratio:g} ({per})"
 
@@ -95,7 +94,7 @@ def _batch_text(c) -> str:
     return f"{c.batch_size}x{c.batch_length}"
 
 
-def _method_text(args: argparse.Namespace) -> str:
+def _method_text(args: RunSpec) -> str:
     if args.method == "oracle":
         return " (no delays applied)"
     if args.method in MODEL_FREE:
@@ -111,7 +110,7 @@ def _method_text(args: argparse.Namespace) -> str:
     return f" ({extra}{pmf} delay pmf{train})"
 
 
-def full_config(args: argparse.Namespace, loop, argv: list[str] | None) -> dict:
+def full_config(args: RunSpec, loop, argv: list[str] | None) -> dict:
     """What ``config.json`` holds: every flag, the agent's and loop's configs, and where."""
     return dict(
         flags=dict(sorted(vars(args).items())),
@@ -188,11 +187,11 @@ class Stop:
             signal.signal(s, handler)
 
 
-def run(loop, args: argparse.Namespace, info: dict, argv: list[str] | None) -> int:
+def run(loop, args: RunSpec, info: RunParts, argv: list[str] | None) -> int:
     """Trains ``loop`` as ``args`` say; the exit code (0 done, 1 non-finite loss, 2 a bad run
     directory or checkpoint, 130 interrupted)."""
     start = time.perf_counter()
-    plan: Plan = info["plan"]
+    plan: Plan = info.plan
     run_dir = None
     if args.logdir is not None:
         try:
@@ -258,7 +257,7 @@ def run(loop, args: argparse.Namespace, info: dict, argv: list[str] | None) -> i
     return outcome["code"]
 
 
-def _other_steps(err: CheckpointError, args: argparse.Namespace) -> str:
+def _other_steps(err: CheckpointError, args: RunSpec) -> str:
     if isinstance(err, DamagedCheckpointError) and err.others:
         return f". Continue from another: --resume {args.resume} --from-step {err.others[-1]}"
     return ""
@@ -272,7 +271,7 @@ class _Job:
     ) -> None:
         self.loop, self.args, self.info, self.run_dir = loop, args, info, run_dir
         self.status, self.start, self.compile = status, start, clock
-        self.plan: Plan = info["plan"]
+        self.plan: Plan = info.plan
         on = {"on": True, "off": False}.get(args.progress)
         # The bar's clock leaves compilation out, so its rates and ETA are the programs'.
         self.bar = Progress(
@@ -283,7 +282,7 @@ class _Job:
 
     def train(self, state, first: int, interval: Interval, stop: Stop) -> int:
         args, plan, run_dir, status, bar = self.args, self.plan, self.run_dir, self.status, self.bar
-        if self.info["eval_env"] is not None and args.random_baseline:
+        if self.info.eval_env is not None and args.random_baseline:
             self.random = self._random_policy()
             if run_dir is not None:
                 run_dir.write_random(self.random)
@@ -370,7 +369,7 @@ class _Job:
 
     def _random_policy(self) -> np.ndarray:
         """A uniformly random policy's returns on the evaluation env (``[eval_episodes]``)."""
-        env, steps = self.info["eval_env"], self.info["eval_steps"]
+        env, steps = self.info.eval_env, self.info.eval_steps
         self.bar.print(f"measuring a random policy's return ({env.num_envs} episodes)...")
         fun = jax.jit(lambda k: scores.random_returns(env, k, steps))
         ret = np.asarray(jax.device_get(fun(jax.random.key(self.args.seed + 2))), np.float64)
@@ -393,8 +392,8 @@ class _Job:
         evaluation = None
         report = math.ceil((i + 1) / plan.chunks_per_report)
         last = i + 1 == plan.chunks
-        if self.info["eval_env"] is not None and (report % args.eval_every == 0 or last):
-            env, steps = self.info["eval_env"], self.info["eval_steps"]
+        if self.info.eval_env is not None and (report % args.eval_every == 0 or last):
+            env, steps = self.info.eval_env, self.info.eval_steps
             ret = self.loop.evaluate(state, env, jax.random.fold_in(key, 1), steps)
             evaluation = np.asarray(jax.device_get(ret), np.float64)
             self.last_eval = evaluation

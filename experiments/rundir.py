@@ -9,7 +9,6 @@ it and rewrites the TensorBoard events from the rows kept.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import pathlib
@@ -19,7 +18,7 @@ from typing import Any
 import jax
 
 from delayjax.checkpoint import CheckpointError, Checkpoints, DamagedCheckpointError
-from experiments.flags import run_config
+from experiments.flags import RunSpec, run_config
 from experiments.rows import Interval, tensorboard_scalars
 from experiments.tensorboard import EventWriter
 
@@ -31,7 +30,7 @@ class RunDir:
     """The files of one run (see the module docstring); ``frames_per_chunk`` converts the
     checkpoints' steps (chunks) to frames."""
 
-    def __init__(self, args: argparse.Namespace, frames_per_chunk: int) -> None:
+    def __init__(self, args: RunSpec, frames_per_chunk: int) -> None:
         self.dir = pathlib.Path(args.logdir)
         self.frames_per_chunk = frames_per_chunk
         fresh = args.resume is None
@@ -100,7 +99,7 @@ class RunDir:
             self.tb.scalars(tensorboard_scalars(row), step=row["frames"])
         self.tb.flush()
 
-    def save(self, done: int, state: Any, args: argparse.Namespace, interval: Interval | None):
+    def save(self, done: int, state: Any, args: RunSpec, interval: Interval | None):
         """Checkpoint ``done`` (chunks) of ``state``; ``interval``: the totals of a report cut
         in the middle (``None`` at a report)."""
         saved = state if args.checkpoint_replay else state.replace(replay=None)

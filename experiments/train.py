@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0
     if args.logdir is None and not (args.no_logdir or args.dry_run):
-        args.logdir = flags.default_logdir(args)
+        args = args.replace(logdir=flags.default_logdir(args))
     try:
         runtime.quiet_logs(args.verbose)
         runtime.compilation_cache(runtime.cache_dir(args.compilation_cache))

@@ -84,8 +84,8 @@ def record(run_dir: pathlib.Path, steps: int | None = None, seed: int = 0) -> di
     loop, info = build.build(args, build.delay_config(args))
     ck = Checkpoints(pathlib.Path(run_dir) / "checkpoints", create=False)
     state = rundir.restore(ck, loop)[0]
-    steps = info["eval_steps"] if steps is None else steps
-    out = loop.rollout(state, info["eval_env"], jax.random.key(seed), steps)
+    steps = info.eval_steps if steps is None else steps
+    out = loop.rollout(state, info.eval_env, jax.random.key(seed), steps)
     return {k: np.asarray(v)[:, 0] for k, v in jax.device_get(out).items()}
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import io
 import json
@@ -257,10 +258,10 @@ def test_a_nan_loss_stops_the_run_naming_step_loss_and_checkpoint(tmp_path, caps
     monkeypatch.setattr(
         rundir.Checkpoints, "latest_step", property(lambda self: 2 if saved else None)
     )
-    args = flags.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
-    args.checkpoint_every = 1
+    argv = ["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"]
+    args = flags.parse_args([*argv, "--checkpoint-every", "1"])
     plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
-    info = dict(plan=plan, eval_env=None)
+    info = build.RunParts(preset="debug", env=None, plan=plan, eval_env=None, eval_steps=0)
     loop = _FakeLoop([1.0, 2.0, 3.0, float("nan"), 5.0, 6.0])
     monkeypatch.setattr(job, "full_config", lambda *a: {"flags": {}})
     assert job.run(loop, args, info, []) == 1
@@ -290,7 +291,7 @@ def test_ctrl_c_saves_the_last_finished_chunk_and_says_how_to_resume(tmp_path, c
     args = flags.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
     plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
     loop = _InterruptedLoop([1.0] * 6)
-    assert job.run(loop, args, dict(plan=plan, eval_env=None), []) == 130
+    assert job.run(loop, args, build.RunParts("debug", None, plan, None, 0), []) == 130
     err = capsys.readouterr().err
     assert "stopping after the current chunk (" in err and "press Ctrl-C again" in err
     assert f"interrupted: saved frame 168 to {tmp_path / 'checkpoints'}" in err
@@ -377,6 +378,19 @@ def test_flag_choices_are_the_librarys_own():
     assert flags.DELAYED_METHODS == METHODS and flags.SPEC_FORMS == distributions.SPEC_FORMS
     assert flags.MAX_ACTION_REPEAT == envs.dmc.MAX_ACTION_REPEAT
     assert flags.PRIORS == PRIORS and flags.EXPECTED_STATES == EXPECTED_STATES
+
+
+def test_flag_methods_are_the_registrys():
+    from delayjax import methods
+
+    assert flags.METHODS == methods.NAMES
+    assert methods.names("model_free") == flags.MODEL_FREE
+    assert methods.names("delayed") == flags.DELAYED_METHODS
+    assert tuple(m.name for m in methods.METHODS if m.models_chain) == flags.CHAIN_METHODS
+    for method in flags.MODEL_FREE:
+        for preset in (None, *flags.PRESETS):
+            args = argparse.Namespace(method=method, preset=preset)
+            assert flags.sac_batch_size(args) == methods.sac_batch_size(method, preset)
 
 
 _SPEC_PARTS = ["uniform", "constant", "geometric", "pmf", "poisson", "", "3", "-1", "0", "x"]
@@ -554,7 +568,7 @@ def test_a_second_ctrl_c_quits_at_once_without_saving(tmp_path, capsys, monkeypa
     plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
     loop = _StuckLoop([1.0] * 6)
     t0 = time.perf_counter()
-    assert job.run(loop, args, dict(plan=plan, eval_env=None), []) == 130
+    assert job.run(loop, args, build.RunParts("debug", None, plan, None, 0), []) == 130
     assert time.perf_counter() - t0 < 10  # the stuck chunk was not waited for
     loop.release.set()
     err = capsys.readouterr().err
@@ -574,7 +588,7 @@ def test_ctrl_c_with_nothing_to_save_quits_at_once(tmp_path, capsys, monkeypatch
         args = flags.parse_args(["--preset", "debug", "--eval-every", "0", *argv])
         loop = _StuckLoop([1.0] * 6, signals=1)
         loop.calls = 2  # the first chunk is the stuck one: Ctrl-C while it compiles
-        assert job.run(loop, args, dict(plan=plan, eval_env=None), []) == 130
+        assert job.run(loop, args, build.RunParts("debug", None, plan, None, 0), []) == 130
         loop.release.set()
         assert message in capsys.readouterr().err
 
@@ -658,3 +672,14 @@ def test_per_episode_delays_are_refused_for_the_execution_chain(argv, named):
 )
 def test_per_episode_delays_are_kept_for_methods_without_the_chain(argv):
     assert flags.parse_args([*argv, "--delay-mode", "per_episode"]).delay_mode == "per_episode"
+
+
+def test_the_run_spec_holds_every_flag_and_is_frozen():
+    parsed = vars(flags.build_parser().parse_args([]))
+    assert {f.name for f in dataclasses.fields(flags.RunSpec)} == set(parsed)
+    spec = flags.parse_args(["--preset", "debug", "--method", "dcac"])
+    assert (spec.frames, spec.num_envs, spec.train_ratio) == (2000, 4, 16.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        spec.frames = 1
+    other = spec.replace(frames=10)
+    assert (other.frames, spec.frames, other.method) == (10, 2000, "dcac")

@@ -119,7 +119,7 @@ def test_expected_prior_at_K1_is_the_branch_weighted_average_of_priors(seed):
         stoch=jax.nn.one_hot(batch["stoch"][:, 0], CFG.classes),
     )
     rest = jax.tree.map(lambda x: x[:, 1:], batch)
-    tokens = agent._flat_apply("enc", params["enc"], rest["obs"])
+    tokens = agent.apply_flat("enc", params["enc"], rest["obs"])
     post, post_probs, prior = agent.observe(
         params, start, tokens, batch, jax.random.PRNGKey(3), jnp.asarray(pmf, jnp.float32)
     )
@@ -289,7 +289,7 @@ def test_with_a_constant_action_delay_the_expected_filter_is_the_executed_path(K
         jax.random.normal(jax.random.PRNGKey(4), (2, CFG.deter)),
         jax.nn.one_hot(batch["stoch"][:, 0], CFG.classes),
     )
-    tokens = agent._flat_apply("enc", params["enc"], batch["obs"][:, 1:])
+    tokens = agent.apply_flat("enc", params["enc"], batch["obs"][:, 1:])
     post, post_probs, prior = agent.observe(params, start, tokens, batch, key, constant(2))
     executed = batch["action_buffer"][:, :-1, -2]  # a_{k-2} for window step k
     _, want, logits = rssm.observe(
@@ -350,7 +350,7 @@ def test_an_episode_start_inside_a_block_restarts_the_filter(model, K, prior):
     open_noise = _renoise(agent, B, L - 1, 8)
     run = jax.jit(
         lambda b, s, n, o: agent.observe_noise(
-            params, s, agent._flat_apply("enc", params["enc"], b["obs"][:, 1:]), b, pmf, n, o
+            params, s, agent.apply_flat("enc", params["enc"], b["obs"][:, 1:]), b, pmf, n, o
         )
     )
     base = run(batch, start, noise, open_noise)
@@ -430,7 +430,7 @@ def test_the_acting_filter_is_the_training_filter(kwargs):
     for (e, at), value in held_noise.items():
         if (e, at) in where and where[e, at] >= 1:
             noise[e, where[e, at] - 1] = value  # filter step j - 1 produces record j
-    tokens = agent._flat_apply("enc", params["enc"], batch["obs"][:, 1:])
+    tokens = agent.apply_flat("enc", params["enc"], batch["obs"][:, 1:])
     start = agent.rssm.initial(E)
     post, _, _ = agent.observe_noise(params, start, tokens, batch, pmf, jnp.asarray(noise))
     compared = 0
@@ -456,7 +456,7 @@ def _open_case(dmax_a: int, K: int, prior: str, model: str = "exact", seed: int 
         jax.random.normal(jax.random.PRNGKey(4), (B, CFG.deter)),
         jax.nn.one_hot(batch["stoch"][:, 0], CFG.classes),
     )
-    tokens = agent._flat_apply("enc", params["enc"], batch["obs"][:, 1:])
+    tokens = agent.apply_flat("enc", params["enc"], batch["obs"][:, 1:])
     noise, open_noise = _renoise(agent, B, L - 1, 1), _renoise(agent, B, L - 1, 2)
     pmf = jnp.asarray(np.random.default_rng(seed).dirichlet(np.ones(dmax_a + 1)), jnp.float32)
     out = agent.observe_noise(params, start, tokens, batch, pmf, noise, open_noise)

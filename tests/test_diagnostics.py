@@ -28,7 +28,7 @@ def _reference_kl(agent, params, batch, actions, key, predict_with=None):
     start = RSSMState(
         batch["deter"][:, 0], jax.nn.one_hot(batch["stoch"][:, 0], c.classes, dtype=jnp.float32)
     )
-    tokens = agent._flat_apply("enc", params["enc"], batch["obs"][:, 1:])
+    tokens = agent.apply_flat("enc", params["enc"], batch["obs"][:, 1:])
     _, post, logits = rssm.observe(
         params["rssm"], start, tokens, actions, batch["is_first"][:, 1:], key
     )

@@ -21,12 +21,11 @@ computed at ``obs_t`` (by the actor or by the last training pass).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
 import optax
-from flax import struct
 
 from delayjax.dreamer.categorical import kl_loss_probs, unimix
 from delayjax.dreamer.collect import WorldModelStream
@@ -53,6 +52,7 @@ from delayjax.dreamer.returns import (
     return_norm_update,
 )
 from delayjax.dreamer.rssm import RSSM, RSSMState
+from delayjax.dreamer.state import ActState, Losses, TrainState, WorldModelTerms
 from delayjax.dreamer.transforms import symlog, twohot_bins, twohot_decode
 
 Params = Any
@@ -60,64 +60,6 @@ sg = jax.lax.stop_gradient
 
 #: Keys of one replay record (``Dreamer.record``); leaves ``[..., *shape]``.
 RECORD_KEYS = ("obs", "action", "reward", "is_first", "is_last", "is_terminal", "deter", "stoch")
-
-
-@struct.dataclass
-class TrainState:
-    """Everything training updates: ``params`` (dict of the modules' params), the slow critic,
-    the optimiser state, the return normaliser and the update count; ``delay``: the online
-    delay statistics of the delay-aware agent (``None`` for plain DreamerV3)."""
-
-    params: dict
-    slow_critic: Params
-    opt_state: Any
-    retnorm: ReturnNormState
-    updates: jax.Array
-    delay: Any = None
-
-
-@struct.dataclass
-class ActState:
-    """Per-environment acting carry: the posterior ``latent`` ``[N, ...]`` and the previous
-    ``action`` ``[N, A]``."""
-
-    latent: RSSMState
-    action: jax.Array
-
-
-class Losses(NamedTuple):
-    """Scalar loss terms (means over their steps) before scaling."""
-
-    rec: jax.Array
-    rew: jax.Array
-    con: jax.Array
-    dyn: jax.Array
-    rep: jax.Array
-    policy: jax.Array
-    value: jax.Array
-    repval: jax.Array
-
-
-class WorldModelTerms(NamedTuple):
-    """The world model's part of the loss on windows ``[B, 1 + T]`` (``Dreamer.world_model_terms``).
-
-    Attributes:
-      post: posterior states ``[B, T]``. post_probs / prior_probs: ``[B, T, stoch, classes]``
-        (unimix applied). feat: features ``[B, T, F]``. rest: the records of steps ``1..T``.
-      mask: float32 ``[B, T]``, 1 on real records. rec / rew / con: per-step losses ``[B, T]``.
-      kl: ``KLTerms`` per step (``dyn`` and ``rep`` with free bits, ``kl`` without).
-    """
-
-    post: RSSMState
-    post_probs: jax.Array
-    prior_probs: jax.Array
-    feat: jax.Array
-    rest: dict
-    mask: jax.Array
-    rec: jax.Array
-    rew: jax.Array
-    con: jax.Array
-    kl: Any
 
 
 @dataclass(frozen=True)
@@ -331,7 +273,7 @@ class Dreamer:
         """Extra actor/critic input on the replayed steps ``[B, T, X]`` (None here)."""
         return None
 
-    def _flat_apply(self, name: str, params: Params, *xs: jax.Array) -> jax.Array:
+    def apply_flat(self, name: str, params: Params, *xs: jax.Array) -> jax.Array:
         """Applies module ``name`` to ``[B, T, ...]`` inputs, returning ``[B, T, ...]``."""
         lead = xs[0].shape[:2]
         flat = [x.reshape((-1, *x.shape[2:])) for x in xs]
@@ -351,10 +293,10 @@ class Dreamer:
         )
         rest = jax.tree.map(lambda x: x[:, 1:], batch)
         mask = self.step_mask(rest)  # [B, T] 1 where the record is real
-        tokens = self._flat_apply("enc", params["enc"], rest["obs"])
+        tokens = self.apply_flat("enc", params["enc"], rest["obs"])
         post, post_probs, prior_probs = self.observe(params, start, tokens, batch, key, delay)
         kl = kl_loss_probs(post_probs, prior_probs, c.free_nats, 1.0, 1.0)
-        recon = self._flat_apply("dec", params["dec"], post.deter, post.stoch)
+        recon = self.apply_flat("dec", params["dec"], post.deter, post.stoch)
         if is_image(self.obs_shape):
             target = rest["obs"].astype(jnp.float32) / 255.0
             rec = jnp.square(recon - target).sum((-3, -2, -1))
@@ -362,10 +304,10 @@ class Dreamer:
             rec = jnp.square(recon - symlog(rest["obs"])).sum(-1)
         feat = self.features(post)
         rew = -twohot_log_prob(
-            self._flat_apply("rew", params["rew"], feat), rest["reward"], self.bins
+            self.apply_flat("rew", params["rew"], feat), rest["reward"], self.bins
         )
         con_target = (1.0 - rest["is_terminal"].astype(jnp.float32)) * c.discount
-        con_logit = self._flat_apply("con", params["con"], feat)[..., 0]
+        con_logit = self.apply_flat("con", params["con"], feat)[..., 0]
         con = optax.sigmoid_binary_cross_entropy(con_logit, con_target)
         return WorldModelTerms(post, post_probs, prior_probs, feat, rest, mask, rec, rew, con, kl)
 
@@ -399,11 +341,11 @@ class Dreamer:
         traj, actions, iaug = self.imagine(params, starts, rest, k_img, delay)
         ifeat = sg(self.features(traj))
         ihin = self.head_input(ifeat, iaug)
-        irew = twohot_decode(jax.nn.softmax(self._flat_apply("rew", params["rew"], ifeat)), bins)
-        icon = jax.nn.sigmoid(self._flat_apply("con", params["con"], ifeat)[..., 0])
-        ival_logits = self._flat_apply("critic", params["critic"], ihin)
+        irew = twohot_decode(jax.nn.softmax(self.apply_flat("rew", params["rew"], ifeat)), bins)
+        icon = jax.nn.sigmoid(self.apply_flat("con", params["con"], ifeat)[..., 0])
+        ival_logits = self.apply_flat("critic", params["critic"], ihin)
         ival = twohot_decode(jax.nn.softmax(ival_logits), bins)
-        islow = twohot_decode(jax.nn.softmax(self._flat_apply("critic", slow_critic, ihin)), bins)
+        islow = twohot_decode(jax.nn.softmax(self.apply_flat("critic", slow_critic, ihin)), bins)
         weight = sg(jnp.cumprod(icon, 1))  # contdisc: the continue already carries gamma
         ret = jax.vmap(lambda r, cc, v: lambda_return(r, cc, v[:-1], v[-1], c.lam))(
             irew[:, 1:], icon[:, 1:], sg(ival)
@@ -412,7 +354,7 @@ class Dreamer:
         retnorm = return_norm_update(retnorm, ret, c.retnorm_rate, c.retnorm_low, c.retnorm_high)
         scale = return_norm_scale(retnorm, c.retnorm_limit)
         adv = (ret - sg(ival[:, :-1])) / scale
-        mean, std = self._flat_apply("actor", params["actor"], ihin)
+        mean, std = self.apply_flat("actor", params["actor"], ihin)
         logpi = normal_log_prob(sg(actions), mean, std)[:, :-1]
         ent = normal_entropy(std)[:, :-1]
         policy = weight[:, :-1] * -(logpi * sg(adv) + c.actent * ent)
@@ -423,8 +365,8 @@ class Dreamer:
 
         # Replay critic: the real sequence, bootstrapped by the imagined returns.
         rfeat = self.head_input(sg(feat), self.replay_aug(rest))
-        rval_logits = self._flat_apply("critic", params["critic"], rfeat)
-        rslow = twohot_decode(jax.nn.softmax(self._flat_apply("critic", slow_critic, rfeat)), bins)
+        rval_logits = self.apply_flat("critic", params["critic"], rfeat)
+        rslow = twohot_decode(jax.nn.softmax(self.apply_flat("critic", slow_critic, rfeat)), bins)
         boot = ret[:, 0].reshape(B, T)
         rret = jax.vmap(
             lambda r, last_, term, b: replay_lambda_return(r, last_, term, b, c.lam, c.discount)

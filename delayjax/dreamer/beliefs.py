@@ -11,13 +11,28 @@ a belief about ``e_k`` is a law conditioned on the last report. Beliefs:
   ``paper``; a transition then averages the branches (Eq. 2).
 * ``executed``: the reported age itself, known in hindsight in the replay (training only).
 
+Each belief is a small frozen strategy object (:data:`BELIEF` maps the names to them) with the
+same three methods, which is all the delay-aware agent asks of it:
+
+* ``path(pmf, report, horizon, model)``: the ages ``e_k .. e_{k+horizon-1}`` it assumes after
+  each report ``e_{k-1}`` (int ``[n]``), ``[n, horizon]``; ``None`` for ``expected``, which
+  follows no single path (the branch tree of ``delayjax.expected_latent``);
+* ``laws(pmf, report, horizon, model)``: the law of each of those ages ``[n, horizon,
+  dmax_a + 1]`` (one-hot for a path);
+* ``reported(ages, reported, observed)``: ``ages`` with the reports known at the observed steps
+  put in (only ``executed`` uses them).
+
+``imagined`` is the belief imagination follows (``executed`` imagines with ``expected``: no
+hindsight about steps not yet taken).
+
 Actions of the ages ``dmax_a..0`` at a step are an *age window* ``[..., dmax_a + 1, A]``, oldest
 first: age ``e`` is entry ``dmax_a - e``.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -52,6 +67,79 @@ def most_likely_paths(pmf: jax.Array, report: jax.Array, horizon: int, model: st
     ``e_{k-1}`` (int ``[n]``), ``[n, horizon]`` (``collapsed`` follows the ``exact`` chain)."""
     chain = "paper" if model == "paper" else "exact"
     return jax.vmap(lambda r: most_likely_ages(pmf, horizon, model=chain, init_age=r))(report)
+
+
+@dataclass(frozen=True)
+class Issued:
+    """``e_k = 0``: the issued action is taken as executed."""
+
+    name: ClassVar[str] = "issued"
+    tree: ClassVar[bool] = False
+
+    @property
+    def imagined(self) -> Issued:
+        return self
+
+    def path(self, pmf: jax.Array, report: jax.Array, horizon: int, model: str) -> jax.Array:
+        return jnp.zeros((jnp.shape(report)[0], horizon), jnp.int32)
+
+    def laws(self, pmf: jax.Array, report: jax.Array, horizon: int, model: str) -> jax.Array:
+        return jax.nn.one_hot(self.path(pmf, report, horizon, model), pmf.shape[-1])
+
+    def reported(
+        self, ages: jax.Array, reported: jax.Array, observed: jax.Array | None = None
+    ) -> jax.Array:
+        """``ages``: this belief does not use the reports (``observed``: bool, where they are
+        known; ``None``: everywhere)."""
+        return ages
+
+
+@dataclass(frozen=True)
+class Mode(Issued):
+    """The most likely ages from the report (:func:`most_likely_paths`)."""
+
+    name: ClassVar[str] = "mode"
+
+    def path(self, pmf: jax.Array, report: jax.Array, horizon: int, model: str) -> jax.Array:
+        return most_likely_paths(pmf, report, horizon, model)
+
+
+@dataclass(frozen=True)
+class Expected(Issued):
+    """The whole law of the age (:func:`law_table`); a transition averages the branches."""
+
+    name: ClassVar[str] = "expected"
+    tree: ClassVar[bool] = True
+
+    def path(self, pmf: jax.Array, report: jax.Array, horizon: int, model: str) -> None:
+        return None
+
+    def laws(self, pmf: jax.Array, report: jax.Array, horizon: int, model: str) -> jax.Array:
+        return law_table(pmf, report, horizon, model)
+
+
+@dataclass(frozen=True)
+class Executed(Mode):
+    """The reported age where it is known (every replayed step, in hindsight; the newest step
+    of a decision); elsewhere the most likely path. Imagines with ``expected``."""
+
+    name: ClassVar[str] = "executed"
+
+    @property
+    def imagined(self) -> Expected:
+        return Expected()
+
+    def reported(
+        self, ages: jax.Array, reported: jax.Array, observed: jax.Array | None = None
+    ) -> jax.Array:
+        reported = jnp.asarray(reported, jnp.int32)
+        if observed is None:
+            return jnp.broadcast_to(reported, jnp.shape(ages))
+        return jnp.where(observed, reported, ages)
+
+
+#: The beliefs by name (``BELIEFS``, in that order).
+BELIEF = {b.name: b for b in (Issued(), Mode(), Expected(), Executed())}
 
 
 def mean_step(rssm: RSSM, params: Any):
@@ -106,7 +194,12 @@ def expected_transition(
 
 
 __all__ = [
+    "BELIEF",
     "BELIEFS",
+    "Executed",
+    "Expected",
+    "Issued",
+    "Mode",
     "age_window",
     "expected_transition",
     "law_table",

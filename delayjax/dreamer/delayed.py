@@ -53,28 +53,37 @@ executor's report for step ``k``), ``prev_age`` (``e_{k-1}``, the report that ca
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, NamedTuple
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
 from delayjax._checks import nonnegative_int, positive_int
 from delayjax.delays import stats as delay_stats
 from delayjax.delays.distributions import validate_pmf
-from delayjax.delays.wrapper import AgentObservation, StepRecord
+from delayjax.delays.wrapper import StepRecord
 from delayjax.dreamer.agent import Dreamer, TrainState
 from delayjax.dreamer.beliefs import (
+    BELIEF,
     BELIEFS,
+    Issued,
     age_window,
     expected_transition,
-    law_table,
-    mean_step,
-    most_likely_paths,
     take_age,
+)
+from delayjax.dreamer.branches import (
+    Branch,
+    OpenInput,
+    StepInput,
+    expand,
+    gumbel_noise,
+    path_actions,
+    stream_fields,
+    swap_tree,
 )
 from delayjax.dreamer.categorical import unimix
 from delayjax.dreamer.collect import DelayedStream
+from delayjax.dreamer.delayed_act import DelayedActing, DelayedActState
 from delayjax.dreamer.rssm import RSSMState
 from delayjax.expected import (
     EXPECTED_MODELS,
@@ -99,58 +108,8 @@ PRIORS = ("closed_loop", "open_loop", "open_loop_eq3")
 EXPECTED_STATES = ("mean", "sample")
 
 
-class Branch(NamedTuple):
-    """A state of the filter: ``h`` ``[..., deter]``, the ``z`` sample ``[..., stoch, classes]``
-    and the posterior and prior probabilities of ``z`` it was drawn from (unimix applied)."""
-
-    deter: jax.Array
-    stoch: jax.Array
-    post: jax.Array
-    prior: jax.Array
-
-
-class StepInput(NamedTuple):
-    """Per-step inputs of the filter: the observation's tokens ``[..., N]``, whether the step is
-    observed (bool; else ``z`` comes from the prior) and the Gumbel noise of its ``z`` sample
-    ``[..., stoch, classes]``, shared by the step's branches (common random numbers)."""
-
-    token: jax.Array
-    observed: jax.Array
-    noise: jax.Array
-
-
-class OpenInput(NamedTuple):
-    """Per-step inputs of the open-loop prior: the posterior state (``deter``, ``stoch``) the
-    next block starts from and the noise of the branches' imagined ``z``."""
-
-    deter: jax.Array
-    stoch: jax.Array
-    noise: jax.Array
-
-
-@struct.dataclass
-class DelayedActState:
-    """Per-environment acting carry (leaves ``[E, ...]``).
-
-    Attributes:
-      post: posterior latent at the held observation.
-      held_at: int32, episode step of the held observation (``t - age``).
-      report: int32, the executor report that came with it (``e_{held_at - 1}``).
-      history: ``[E, N + 1, A]`` the last ``N + 1`` issued actions as the environment gets
-        them (clipped to [-1, 1]), oldest first (zeros before the episode, as the wrapper's
-        default action).
-      time: int32, the episode step ``t`` of the last decision.
-    """
-
-    post: RSSMState
-    held_at: jax.Array
-    report: jax.Array
-    history: jax.Array
-    time: jax.Array
-
-
 @dataclass(frozen=True)
-class DelayedDreamer(Dreamer):
+class DelayedDreamer(DelayedActing, Dreamer):
     """DreamerV3 for random observation delays ``0..dmax_obs`` and action delays
     ``0..dmax_action`` (see the module docstring for the methods).
 
@@ -225,7 +184,7 @@ class DelayedDreamer(Dreamer):
             expected_latent_plan(
                 self.dmax_action, horizon=self.dmax_obs, K=self.K, model=self.model
             )
-        if self.belief == "expected" and self.K > 1:
+        if self.train_belief.tree and self.K > 1:
             expected_latent_plan(self.dmax_action, horizon=self.K, K=self.K, model=self.model)
 
     # -- sizes and choices --------------------------------------------------------------------
@@ -241,19 +200,33 @@ class DelayedDreamer(Dreamer):
         return self.train_actions or TRAIN_BELIEF[self.method]
 
     @property
+    def train_belief(self) -> Issued:
+        """The training belief's strategy object (:mod:`delayjax.dreamer.beliefs`)."""
+        return BELIEF[self.belief]
+
+    @property
+    def inference_belief(self) -> Issued:
+        """The belief that carries the held posterior to the present (``issued`` for the
+        methods that act on the posterior itself, which only diagnostics carry)."""
+        name = INFER_BELIEF[self.method]
+        return BELIEF["issued" if name == "posterior" else name]
+
+    @property
+    def carries_to_present(self) -> bool:
+        """Whether the actor sees the held posterior carried to the present (``latent``,
+        ``expected``) rather than the posterior itself."""
+        return INFER_BELIEF[self.method] != "posterior"
+
+    @property
     def uses_age_chain(self) -> bool:
         """Whether the agent models the executed action's age chain (in training or acting):
         ``latent``, ``expected``, or a training belief other than ``issued``."""
         return self.method in ("latent", "expected") or self.belief != "issued"
 
     @property
-    def imagine_belief(self) -> str:
-        return "expected" if self.belief == "executed" else self.belief
-
-    @property
     def open_loop(self) -> bool:
         """The world model's KL prior is the paper's open-loop one (``prior`` not closed-loop)."""
-        return self.belief == "expected" and self.prior != "closed_loop"
+        return self.train_belief.tree and self.prior != "closed_loop"
 
     @property
     def augmented(self) -> bool:
@@ -263,7 +236,7 @@ class DelayedDreamer(Dreamer):
     def aug_size(self) -> int:
         return self.buffer_size * self.action_size if self.augmented else 0
 
-    def _aug(self, buffer: jax.Array) -> jax.Array | None:
+    def augment(self, buffer: jax.Array) -> jax.Array | None:
         """``[..., N, A]`` buffer to the flat actor/critic extra input, if augmented."""
         if not self.augmented:
             return None
@@ -319,11 +292,11 @@ class DelayedDreamer(Dreamer):
         return rest["valid"].astype(jnp.float32)
 
     def replay_aug(self, rest: dict) -> jax.Array | None:
-        return self._aug(rest["action_buffer"])
+        return self.augment(rest["action_buffer"])
 
     # -- the world model's filter (training and acting) ----------------------------------------
 
-    def _branch_step(self, p):
+    def branch_step(self, p):
         """``step(branch, action, x) -> branch``: one observed step of one branch (the filter's
         transition, expanded by ``expected_latent``)."""
         rssm, mix = self.rssm, self.config.unimix
@@ -336,7 +309,7 @@ class DelayedDreamer(Dreamer):
 
         return step
 
-    def _prior_step(self, p):
+    def prior_step(self, p):
         """``step(branch, action, x) -> branch``: one imagined step of one branch, ``z`` sampled
         from the prior with ``x.noise`` (Eq. 5-6; the branch's posterior is its prior)."""
         rssm, mix = self.rssm, self.config.unimix
@@ -348,7 +321,7 @@ class DelayedDreamer(Dreamer):
 
         return step
 
-    def _branch_merge(self, b: Branch, w: jax.Array, x: StepInput) -> Branch:
+    def branch_merge(self, b: Branch, w: jax.Array, x: StepInput) -> Branch:
         """The branch-weighted state of a step: ``h̄``, the posterior and prior mixtures, and
         ``z`` sampled from the posterior mixture with the branches' noise (one branch = its z)."""
         wt = w.astype(jnp.float32)
@@ -358,13 +331,13 @@ class DelayedDreamer(Dreamer):
         return Branch(deter, self.rssm.sample_noise(post, x.noise), post, prior)
 
     @property
-    def _adapt(self):
+    def merge_rule(self):
         """The adaptive merge predicate on the branches' ``h`` (``None``: fixed period)."""
         if self.merge_spread is None:
             return None
         return spread_below(self.merge_spread, lambda s: s.deter)
 
-    def _empty_branch(self, state: RSSMState) -> Branch:
+    def empty_branch(self, state: RSSMState) -> Branch:
         probs = jnp.zeros(state.stoch.shape, jnp.float32)
         return Branch(state.deter, state.stoch, probs, probs)
 
@@ -394,25 +367,25 @@ class DelayedDreamer(Dreamer):
         Returns:
           ``Branch`` ``[B, T]``: ``h``, the ``z`` sample, posterior and prior probabilities.
         """
-        start = self._empty_branch(start)
-        step = self._branch_step(p)
+        start = self.empty_branch(start)
+        step = self.branch_step(p)
         if ages is None:  # the reset state is expected_latent's default: zeros
             out, _, _ = expected_latent(
                 step, start, issued, pmf, horizon=resets.shape[1], K=K or self.K,
-                model=self.model, merge=self._branch_merge, inputs=inputs, resets=resets,
-                reports=reports, adapt=self._adapt,
+                model=self.model, merge=self.branch_merge, inputs=inputs, resets=resets,
+                reports=reports, adapt=self.merge_rule,
             )  # fmt: skip
             return out
-        actions = _path_actions(issued, ages, resets, self.dmax_action)
+        actions = path_actions(issued, ages, resets, self.dmax_action)
 
         def body(state: Branch, xs):
             action, x, reset = xs
-            state = jax.tree.map(lambda v: jnp.where(_expand(reset, v), 0, v), state)
+            state = jax.tree.map(lambda v: jnp.where(expand(reset, v), 0, v), state)
             new = jax.vmap(step)(state, action, x)
             return new, new
 
-        _, out = jax.lax.scan(body, start, _swap_tree((actions, inputs, resets)))
-        return _swap_tree(out)
+        _, out = jax.lax.scan(body, start, swap_tree((actions, inputs, resets)))
+        return swap_tree(out)
 
     def window_inputs(self, tokens: jax.Array, batch: dict, noise: jax.Array):
         """:meth:`filter`'s inputs for steps ``1..T`` of a replay window ``batch`` ``[B, 1 + T]``
@@ -432,24 +405,20 @@ class DelayedDreamer(Dreamer):
     def observe(self, params, start, tokens, batch, key, delay):
         """The filter over steps ``1..T`` under the training belief (see the module docstring)."""
         c, B, T = self.config, *tokens.shape[:2]
-        noise = _noise(key, B, T, (c.stoch, c.classes))
+        noise = gumbel_noise(key, B, T, (c.stoch, c.classes))
         open_noise = None
         if self.open_loop:
-            open_noise = _noise(jax.random.fold_in(key, 1), B, T, (c.stoch, c.classes))
+            open_noise = gumbel_noise(jax.random.fold_in(key, 1), B, T, (c.stoch, c.classes))
         return self.observe_noise(params, start, tokens, batch, delay, noise, open_noise)
 
     def observe_noise(self, params, start, tokens, batch, pmf, noise, open_noise=None):
         """:meth:`observe` with its Gumbel noise given ``[B, T, stoch, classes]``: the filter's,
         and the open-loop prior's branches' (only used by that prior)."""
-        belief, (B, T) = self.belief, tokens.shape[:2]
+        belief, (B, T) = self.train_belief, tokens.shape[:2]
         issued, inputs, resets, reports = self.window_inputs(tokens, batch, noise)
-        ages = None
-        if belief == "issued":
-            ages = jnp.zeros((B, T), jnp.int32)
-        elif belief == "executed":
-            ages = batch["executed_age"][:, :-1].astype(jnp.int32)
-        elif belief == "mode":
-            ages = most_likely_paths(pmf, reports.reshape(-1), 1, self.model).reshape(B, T)
+        ages = belief.path(pmf, reports.reshape(-1), 1, self.model)  # each step from its report
+        if ages is not None:  # every replayed step is observed: its report is known
+            ages = belief.reported(ages.reshape(B, T), batch["executed_age"][:, :-1])
         p = params["rssm"]
         K = 1 if self.open_loop else None
         out = self.filter(p, start, issued, inputs, resets, reports, pmf, ages, K=K)
@@ -478,9 +447,9 @@ class DelayedDreamer(Dreamer):
             return Merged(Branch(x.deter, x.stoch, prior, prior), prior)
 
         inputs = OpenInput(post.deter, post.stoch, noise)
-        start = self._empty_branch(start)
+        start = self.empty_branch(start)
         out, _, _ = expected_latent(
-            self._prior_step(p), start, issued, pmf, horizon=T, K=self.K, model=self.model,
+            self.prior_step(p), start, issued, pmf, horizon=T, K=self.K, model=self.model,
             merge=merge, inputs=inputs, resets=resets, reports=reports,
         )  # fmt: skip
         return out.extra
@@ -493,17 +462,11 @@ class DelayedDreamer(Dreamer):
         n = starts.deter.shape[0]
         buffer = rest["action_buffer"].reshape(n, self.buffer_size, self.action_size)
         report = rest["prev_age"].reshape(n)  # e_{k-1}
-        belief = self.imagine_belief
-        if belief == "expected":
-            laws = jnp.swapaxes(law_table(pmf, report, H, self.model), 0, 1)  # [H, n, d+1]
-        elif belief == "mode":
-            paths = most_likely_paths(pmf, report, H, self.model)
-            laws = jax.nn.one_hot(paths.T, dmax_a + 1)
-        else:
-            laws = jnp.broadcast_to(jax.nn.one_hot(0, dmax_a + 1), (H, n, dmax_a + 1))
+        belief = self.train_belief.imagined
+        laws = jnp.swapaxes(belief.laws(pmf, report, H, self.model), 0, 1)  # [H, n, d+1]
 
         def act(state: RSSMState, buf: jax.Array, k: jax.Array) -> jax.Array:
-            mean, std = self.policy(params, state, self._aug(buf))
+            mean, std = self.policy(params, state, self.augment(buf))
             return sg(mean + std * jax.random.normal(k, mean.shape))
 
         def step(carry, inputs):
@@ -512,7 +475,7 @@ class DelayedDreamer(Dreamer):
             k_act, k_step = jax.random.split(k)
             action = act(state, buf, k_act)
             window = age_window(buf, action, dmax_a)
-            if belief == "expected":
+            if belief.tree:
                 deter, prior = expected_transition(rssm, p, state, window, law)
                 state = RSSMState(deter, rssm.sample_probs(prior, k_step))
             else:
@@ -526,279 +489,11 @@ class DelayedDreamer(Dreamer):
             step, (starts, buffer), (laws, keys)
         )
         traj = jax.tree.map(
-            lambda s, x: jnp.concatenate([s[:, None], x], 1), starts, _swap_tree(states)
+            lambda s, x: jnp.concatenate([s[:, None], x], 1), starts, swap_tree(states)
         )
-        actions = jnp.concatenate([_swap_tree(actions), act(last, last_buf, k_last)[:, None]], 1)
-        bufs = jnp.concatenate([_swap_tree(bufs), last_buf[:, None]], 1)  # [n, H + 1, N, A]
-        return traj, actions, self._aug(bufs)
-
-    # -- acting on the delayed environment ----------------------------------------------------
-
-    def act_initial(self, num_envs: int) -> DelayedActState:
-        zero = jnp.zeros((num_envs,), jnp.int32)
-        return DelayedActState(
-            post=self.rssm.initial(num_envs),
-            held_at=zero,
-            report=zero,
-            history=jnp.zeros((num_envs, self.buffer_size + 1, self.action_size)),
-            time=zero,
-        )
-
-    def _since(self, history: jax.Array, t: jax.Array, tau: jax.Array, n: int) -> jax.Array:
-        """``[E, n, A]`` issued actions ``a_tau .. a_{tau+n-1}`` from the history at decision
-        ``t`` (zeros past the newest)."""
-        padded = jnp.concatenate([history, jnp.zeros_like(history[:, :1]).repeat(n, 1)], 1)
-        start = tau - t + self.buffer_size + 1  # index of a_tau; >= 0 for tau >= t - N - 1
-        return jax.vmap(lambda h, s: jax.lax.dynamic_slice_in_dim(h, s, n, 0))(padded, start)
-
-    def _filter(self, p, carry, history, t, obs, token, first, key, pmf, true_ages=None):
-        """The posterior at the newly held observation: :meth:`filter` from the last one over
-        the ``gap`` steps since (the skipped observations unobserved), merged at the start.
-        ``true_ages``: see :meth:`perceive`."""
-        c, d, G = self.config, self.dmax_action, self.dmax_obs + 1
-        E = first.shape[0]
-        held = t - obs.age
-        gap = jnp.where(first, 1, held - carry.held_at)
-        i = jnp.arange(G)
-        issued = self._since(history, t, carry.held_at - d, d + G)
-        resets = first[:, None] & (i == 0)
-        report = jnp.where(first, 0, carry.report)
-        reports = jnp.where(i == 0, report[:, None], -1)
-        observed = i[None] == gap[:, None] - 1
-        tokens = jnp.broadcast_to(token[:, None], (E, G, token.shape[-1]))
-        inputs = StepInput(tokens, observed, _noise(key, E, G, (c.stoch, c.classes)))
-        ages = None
-        if true_ages is not None:
-            ages = self._true_path(true_ages, t, carry.held_at, G)
-        elif self.belief != "expected":
-            ages = jnp.zeros((E, G), jnp.int32)
-            if self.belief != "issued":  # the most likely path over exactly the gap's steps
-                paths = jnp.stack(
-                    [
-                        jnp.pad(most_likely_paths(pmf, report, n, self.model), ((0, 0), (0, G - n)))
-                        for n in range(1, G + 1)
-                    ],
-                    1,
-                )  # [E, G (gap), G]
-                ages = jnp.take_along_axis(paths, (jnp.clip(gap, 1, G) - 1)[:, None, None], 1)[:, 0]
-            if self.belief == "executed":  # the age of the newest step came with the observation
-                ages = jnp.where(observed, obs.executed_age[:, None], ages)
-        out = self.filter(p, carry.post, issued, inputs, resets, reports, pmf, ages)
-        idx = jnp.maximum(gap - 1, 0)
-        pick = lambda v: jnp.take_along_axis(v, idx.reshape((-1,) + (1,) * (v.ndim - 1)), 1)[:, 0]  # noqa: E731
-        new = RSSMState(pick(out.deter), pick(out.stoch))
-        post = jax.tree.map(lambda a, b: _where(gap > 0, a, b), new, carry.post)
-        return post, held
-
-    def _true_path(self, true_ages, t, start, n) -> jax.Array:
-        """``[E, n]`` ages of steps ``start .. start + n - 1`` from ``true_ages`` ``[E, G]``, the
-        ages ``e_{t-G} .. e_{t-1}`` (``G = dmax_o + 1``; see :meth:`perceive`)."""
-        G = self.dmax_obs + 1
-        at = jnp.clip(start[:, None] + jnp.arange(n)[None] - (t[:, None] - G), 0, G - 1)
-        return jnp.take_along_axis(true_ages.astype(jnp.int32), at, 1)
-
-    def _current(self, p, post, history, t, held, age, report, key, pmf, true_ages=None,
-                 laws=False):  # fmt: skip
-        """The state the actor sees at step ``t`` from the posterior at ``held = t - age``."""
-        H, d = self.dmax_obs, self.dmax_action
-        if (INFER_BELIEF[self.method] == "posterior" and true_ages is None) or H == 0:
-            return post
-        ages = None if true_ages is None else self._true_path(true_ages, t, held, H)
-        issued = self._since(history, t, held - d, d + H)
-        states = self.predict(p, post, issued, report, key, pmf, H, ages, laws)
-        level = jnp.clip(age - 1, 0, H - 1)
-        picked = jax.tree.map(
-            lambda x: jnp.take_along_axis(x, level.reshape((-1,) + (1,) * (x.ndim - 1)), 1)[:, 0],
-            states,
-        )
-        picked = RSSMState(
-            picked.deter.astype(post.deter.dtype), picked.stoch.astype(post.stoch.dtype)
-        )
-        return jax.tree.map(lambda a, b: _where(age > 0, a, b), picked, post)
-
-    def predict(
-        self, p, post, issued, report, key, pmf, horizon, ages=None, laws=False
-    ) -> RSSMState:
-        """The states ``[E, horizon]`` after each of ``horizon`` steps from ``post`` ``[E]`` under
-        the method's inference belief: ``issued`` ``[E, dmax_a + horizon, A]`` (step ``i``
-        executes ``issued[i + dmax_a - e_i]``), ``report`` ``[E]`` the age ``e_{-1}`` before the
-        first step, ``p`` the RSSM's parameters.
-
-        Path beliefs step one branch (``z`` sampled): ``dreamer``/``extended`` the issued
-        actions (age 0), ``latent`` the most likely path, and ``ages`` ``[E, horizon]`` a given
-        path (the ``executed`` upper bound); with ``laws``, ``z`` is carried as its law
-        (the prior probabilities, ``mean_step``) instead. ``expected``: the expected latent
-        (:meth:`_expected_now`)."""
-        d, belief = self.dmax_action, INFER_BELIEF[self.method]
-        if ages is None and belief == "expected":
-            return self._expected_now(p, post, issued, report, key, pmf, horizon)
-        if ages is None and belief == "mode":
-            ages = most_likely_paths(pmf, report, horizon, self.model)
-        elif ages is None:
-            ages = jnp.zeros((post.deter.shape[0], horizon), jnp.int32)
-
-        law_step = jax.vmap(mean_step(self.rssm, p))
-
-        def step(state, inputs):
-            i, k = inputs
-            window = jax.lax.dynamic_slice_in_dim(issued, i, d + 1, 1)
-            action = take_age(window, ages[:, i])
-            if laws:
-                state = law_step(state, action)
-            else:
-                state, _ = self.rssm.img_step(p, state, action, k)
-            return state, state
-
-        if laws:
-            post = RSSMState(post.deter, post.stoch.astype(jnp.float32))
-
-        keys = jax.random.split(key, horizon)
-        _, states = jax.lax.scan(step, post, (jnp.arange(horizon), keys))
-        return _swap_tree(states)
-
-    def _expected_now(self, p, post, issued, report, key, pmf, horizon=None) -> RSSMState:
-        """The expected latent ``[E, H]`` after each of ``H`` steps (default ``dmax_o``) from
-        the held posterior (paper Sec. 4.2): ``z`` the merged law (``mean``) or its one-hot
-        sample with straight-through gradients (``sample``)."""
-        H = self.dmax_obs if horizon is None else horizon
-        start = RSSMState(post.deter, post.stoch.astype(jnp.float32))
-        kw = dict(horizon=H, K=self.K, model=self.model, init_age=report, for_gradients=False)
-        kw.update(adapt=self._adapt)
-        if self.expected_state == "mean":
-            states, _, _ = expected_latent(mean_step(self.rssm, p), start, issued, pmf, **kw)
-            return states
-
-        # Unobserved filter steps imagined with the prior: the GRU and the actor see the sample
-        # of the merged law, which the merge draws with the step's noise.
-        E, c = start.deter.shape[0], self.config
-        unobserved = StepInput(
-            jnp.zeros((E, H, 0)), jnp.zeros((E, H), bool), _noise(key, E, H, (c.stoch, c.classes))
-        )
-        states, _, _ = expected_latent(
-            self._prior_step(p), self._empty_branch(start), issued, pmf,
-            merge=self._branch_merge, inputs=unobserved, **kw,
-        )  # fmt: skip
-        return RSSMState(states.deter, states.stoch)
-
-    def perceive(
-        self,
-        params: dict,
-        carry: DelayedActState,
-        obs: AgentObservation,
-        is_first: jax.Array,
-        key: jax.Array,
-        delay: jax.Array,
-        true_ages: jax.Array | None = None,
-        laws: bool = False,
-    ) -> tuple[RSSMState, DelayedActState]:
-        """The agent's belief about the present step ``t`` of ``E`` delayed environments, from
-        what it knows at decision time (``obs`` the wrapper's ``AgentObservation`` ``[E]``,
-        ``is_first`` bool ``[E]``, ``delay`` the action-delay pmf): the posterior at the newly
-        held observation carried to ``t`` by the method's inference belief.
-
-        ``true_ages``: int ``[E, dmax_o + 1]``, the true executed ages ``e_{t-1-dmax_o} ..
-        e_{t-1}`` (ground truth, for the ``executed`` upper bound of ``experiments.fidelity``):
-        the filter and the step to the present then follow the true execution path.
-        ``laws``: path beliefs carry ``z`` to the present as its law, not a sample (see
-        :meth:`predict`; ``expected`` follows ``expected_state``).
-
-        Returns ``(state at t [E], carry)``; the carry's action history does not yet hold
-        ``a_t`` (:meth:`act` appends it, :meth:`issue` for a given action).
-        """
-        p = params["rssm"]
-        k_filter, k_now, _ = jax.random.split(key, 3)  # the third is act's
-        t = jnp.where(is_first, 0, carry.time + 1)
-        history = jnp.where(is_first[:, None, None], 0.0, carry.history)
-        token = self.modules["enc"].apply(params["enc"], obs.latest)
-        post, held = self._filter(
-            p, carry, history, t, obs, token, is_first, k_filter, delay, true_ages
-        )
-        state = self._current(
-            p, post, history, t, held, obs.age, obs.executed_age, k_now, delay, true_ages, laws
-        )
-        new = DelayedActState(
-            post=post, held_at=held, report=obs.executed_age.astype(jnp.int32),
-            history=history, time=t,
-        )  # fmt: skip
-        return state, new
-
-    @staticmethod
-    def issue(carry: DelayedActState, action: jax.Array) -> DelayedActState:
-        """The carry after issuing ``action`` ``[E, A]`` (clipped to [-1, 1], as the environment
-        gets it) from the carry of :meth:`perceive`."""
-        history = jnp.concatenate([carry.history[:, 1:], jnp.clip(action, -1, 1)[:, None]], 1)
-        return carry.replace(history=history)
-
-    def act(
-        self,
-        params: dict,
-        carry: DelayedActState,
-        obs: AgentObservation,
-        is_first: jax.Array,
-        key: jax.Array,
-        explore: bool = True,
-        delay: jax.Array | None = None,
-    ) -> tuple[jax.Array, DelayedActState]:
-        """One decision for ``E`` delayed environments: ``obs`` is the wrapper's
-        ``AgentObservation`` ``[E]``, ``is_first`` bool ``[E]``, ``delay`` the action-delay pmf.
-
-        Returns ``(action [E, A], carry)``.
-        """
-        if delay is None:
-            raise ValueError("DelayedDreamer.act needs delay=the action-delay pmf")
-        state, carry = self.perceive(params, carry, obs, is_first, key, delay)
-        k_act = jax.random.split(key, 3)[2]
-        mean, std = self.policy(params, state, self._aug(carry.history[:, 1:]))
-        action = mean + std * jax.random.normal(k_act, mean.shape) if explore else mean
-        return action, self.issue(carry, action)
-
-
-def stream_fields(record: StepRecord) -> dict:
-    """The replay fields of the wrapper's released records, without the latent."""
-    return dict(
-        obs=record.obs,
-        action=record.action.astype(jnp.float32),
-        reward=record.reward.astype(jnp.float32),
-        is_first=record.first,
-        is_last=record.last,
-        is_terminal=record.terminal,
-        valid=record.valid,
-        executed_age=record.executed_age.astype(jnp.int32),
-        prev_age=record.prev_executed_age.astype(jnp.int32),
-        action_buffer=record.action_buffer.astype(jnp.float32),
-    )
-
-
-def _expand(cond: jax.Array, like: jax.Array) -> jax.Array:
-    return cond.reshape(cond.shape + (1,) * (like.ndim - cond.ndim))
-
-
-def _where(cond: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
-    return jnp.where(_expand(cond, a), a, b)
-
-
-def _swap_tree(tree):
-    """``[B, T, ...] <-> [T, B, ...]`` on every leaf."""
-    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), tree)
-
-
-def _noise(key: jax.Array, B: int, T: int, shape: tuple[int, ...]) -> jax.Array:
-    """Gumbel noise ``[B, T, *shape]``: step ``t`` draws ``gumbel(split(key, T)[t], [B, ...])``,
-    the draws of ``RSSM.observe`` with the same key."""
-    keys = jax.random.split(key, T)
-    noise = jax.vmap(lambda k: jax.random.gumbel(k, (B, *shape), jnp.float32))(keys)
-    return jnp.swapaxes(noise, 0, 1)
-
-
-def _path_actions(issued: jax.Array, ages: jax.Array, resets: jax.Array, dmax_a: int) -> jax.Array:
-    """The executed actions ``[B, T, A]`` of a path: ``issued[k + dmax_a - e_k]``, zeros for
-    actions issued before the episode's start (the default action)."""
-    T = ages.shape[1]
-    k = jnp.arange(T)
-    idx = k + dmax_a - ages
-    last_reset = jax.lax.cummax(jnp.where(resets, k, -(2**30)), axis=1)
-    acts = jnp.take_along_axis(issued, jnp.clip(idx, 0, issued.shape[1] - 1)[..., None], 1)
-    return jnp.where((idx <= last_reset + dmax_a)[..., None], 0.0, acts)
+        actions = jnp.concatenate([swap_tree(actions), act(last, last_buf, k_last)[:, None]], 1)
+        bufs = jnp.concatenate([swap_tree(bufs), last_buf[:, None]], 1)  # [n, H + 1, N, A]
+        return traj, actions, self.augment(bufs)
 
 
 __all__ = [

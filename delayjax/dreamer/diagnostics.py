@@ -73,7 +73,7 @@ def prediction_errors(
         jax.nn.one_hot(batch["stoch"][:, 0], c.classes, dtype=c.compute_dtype),
     )
     rest = jax.tree.map(lambda x: x[:, 1:], batch)
-    tokens = agent._flat_apply("enc", params["enc"], rest["obs"])
+    tokens = agent.apply_flat("enc", params["enc"], rest["obs"])
     windows = age_window(batch["action_buffer"][:, :-1], batch["action"][:, :-1], dmax_a)
     executed = take_age(windows, batch["executed_age"][:, :-1])
     _, post, logits = rssm.observe(p, start, tokens, executed, rest["is_first"], key)

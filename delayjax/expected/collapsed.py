@@ -1,0 +1,65 @@
+"""The ``collapsed`` model (ours): one branch per current executed age, rebuilt every step from
+the age transitions (an interacting-multiple-model filter)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from delayjax.delays import execution
+from delayjax.expected.branches import (
+    NO_RESET,
+    Steps,
+    call_with,
+    executed_actions,
+    tree_broadcast,
+    tree_take,
+    tree_where,
+)
+from delayjax.expected.merge import split_merged
+from delayjax.expected.plan import BranchPlan, collapsed_pairs
+
+
+def collapse(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: Steps, reset_state):
+    """``collapsed``: one branch per current age, rebuilt every step from the reachable
+    transitions ``a -> b`` (``b <= a + 1``). A restart (step 0, a reset, or every ``K`` steps at
+    a known report) starts every branch from one state. Returns the outputs ``[T, ...]``."""
+    d, K = plan.dmax, plan.K
+    trans = execution.executed_age_transition(pmf)
+    src, dst = collapsed_pairs(d)
+    onto = jnp.asarray(dst[None, :] == np.arange(d + 1)[:, None])  # [d + 1, pairs]
+    uniform = onto / onto.sum(1, keepdims=True)
+    point = jax.nn.one_hot(0, d + 1, dtype=law0.dtype)
+
+    def one_step(carry, inp: Steps):
+        branches, q, merged, since, last_reset = carry
+        known = inp.report >= 0
+        restart = (inp.t == 0) | inp.reset | (known & (since >= K))
+        source = tree_where(inp.reset, reset_state, tree_where(inp.t == 0, state, merged))
+        before = jnp.where(known, jax.nn.one_hot(jnp.maximum(inp.report, 0), d + 1, dtype=q.dtype),
+                           jnp.where(inp.t == 0, law0, q))  # fmt: skip
+        branches = tree_where(restart, tree_broadcast(source, d + 1), branches)
+        q = jnp.where(restart, before, q)
+        last_reset = jnp.where(inp.reset, inp.t, last_reset)
+        w = q[src] * trans[src, dst]  # joint P(e_{t-1} = a, e_t = b) per pair
+        q_new = jnp.where(inp.reset, point, jnp.zeros_like(q).at[dst].add(w))
+        acts = executed_actions(issued, inp.t, dst, last_reset, d)
+        cand = jax.vmap(lambda s, a: call_with(step, inp.x, s, a))(tree_take(branches, src), acts)
+        cond = jnp.where(onto, w[None, :], 0.0)
+        mass = cond.sum(axis=1, keepdims=True)
+        # Ages of zero probability get uniform weights over their pairs (their states are unused).
+        cond = jnp.where(mass > 0, cond / jnp.where(mass > 0, mass, 1.0), uniform.astype(w.dtype))
+        new = jax.vmap(lambda c: split_merged(call_with(merge, inp.x, cand, c))[0])(cond)
+        out = call_with(merge, inp.x, new, q_new)
+        since = jnp.where(restart, 1, since + 1)
+        return (new, q_new, split_merged(out)[0], since, last_reset), out
+
+    carry = (
+        tree_broadcast(state, d + 1),
+        law0,
+        state,
+        jnp.zeros((), jnp.int32),
+        jnp.asarray(NO_RESET, jnp.int32),
+    )
+    return jax.lax.scan(one_step, carry, steps)[1]
