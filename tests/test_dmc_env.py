@@ -66,13 +66,13 @@ def single():
 def test_episode_ends_after_exactly_1000_control_steps(episode):
     first, s, _ = episode
     first = host(first)
-    assert first.first.all() and not first.done.any() and (first.step == 0).all()
+    assert first.first.all() and not first.done.any() and (first.inner.step == 0).all()
     last = AGENT_STEPS - 1  # index of the step that ends the episode
     assert not s.done[:last].any()
     assert s.done[last].all() and s.truncated[last].all()
-    np.testing.assert_array_equal(s.step[last], 1000)
+    np.testing.assert_array_equal(s.inner.step[last], 1000)
     control_steps = np.minimum(REPEAT * np.arange(1, last + 2), 1000)
-    np.testing.assert_array_equal(s.step[: last + 1, 0], control_steps)
+    np.testing.assert_array_equal(s.inner.step[: last + 1, 0], control_steps)
 
 
 def test_next_step_starts_a_new_episode_and_ignores_its_action(batched, episode):
@@ -80,7 +80,7 @@ def test_next_step_starts_a_new_episode_and_ignores_its_action(batched, episode)
     end = AGENT_STEPS - 1
     new = jax.tree.map(lambda x: x[end + 1], s)
     assert new.first.all() and not new.done.any() and not new.truncated.any()
-    np.testing.assert_array_equal(new.step, 0)
+    np.testing.assert_array_equal(new.inner.step, 0)
     np.testing.assert_array_equal(new.reward, 0)
     assert not np.allclose(new.obs, s.obs[end]), "a fresh initial state, not the last one"
     # The same done state stepped with other actions restarts identically.
@@ -88,12 +88,12 @@ def test_next_step_starts_a_new_episode_and_ignores_its_action(batched, episode)
     again = host(batched.step(done_state, -jnp.asarray(actions[end + 1])))
     np.testing.assert_array_equal(again.obs, new.obs)
     # The episode after continues normally.
-    assert not s.first[end + 2].any() and (s.step[end + 2] == REPEAT).all()
+    assert not s.first[end + 2].any() and (s.inner.step[end + 2] == REPEAT).all()
 
 
 def env0(state):
-    """Environment 0 of a batched host state, on device."""
-    return jax.tree.map(lambda x: jnp.asarray(x[0]), state)
+    """Environment 0's ``DMCState`` of a batched host state, on device."""
+    return jax.tree.map(lambda x: jnp.asarray(x[0]), state.inner)
 
 
 def test_reward_is_the_sum_over_the_repeat_of_control_step_rewards(episode, single):
@@ -108,7 +108,7 @@ def test_reward_is_the_sum_over_the_repeat_of_control_step_rewards(episode, sing
             rewards.append(float(state.reward))
         np.testing.assert_allclose(s.reward[t, 0], sum(rewards), rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(s.obs[t, 0], np.asarray(state.obs), rtol=1e-5, atol=1e-6)
-        assert int(state.step) == int(s.step[t, 0])
+        assert int(state.step) == int(s.inner.step[t, 0])
     assert bool(state.done) and int(state.step) == 1000
     assert float(step(state, actions[0, 0]).reward) == 0.0, "nothing after the time limit"
     assert s.reward.dtype == np.float32 and s.done.dtype == bool
@@ -121,8 +121,8 @@ def test_default_physics_follows_dm_control(episode):
     dm = suite.load("cartpole", "balance", task_kwargs={"random": 0})
     dm.reset()
     with dm.physics.reset_context():
-        dm.physics.data.qpos[:] = np.asarray(first.data.qpos[0])
-        dm.physics.data.qvel[:] = np.asarray(first.data.qvel[0])
+        dm.physics.data.qpos[:] = np.asarray(first.inner.data.qpos[0])
+        dm.physics.data.qvel[:] = np.asarray(first.inner.data.qvel[0])
     for t in range(30):
         reward = sum(dm.step(actions[t, 0]).reward for _ in range(REPEAT))
         obs = np.concatenate([np.ravel(v) for v in dm.task.get_observation(dm.physics).values()])
@@ -151,7 +151,9 @@ def test_batch_envs_are_independent_and_seeds_reproducible(batched, episode):
     assert not np.allclose(other.obs, first.obs)
     assert first.obs.shape == (N_ENVS, 5) and first.obs.dtype == np.float32
     assert batched.observation_shape == (5,) and batched.action_size == 1
-    assert batched.num_envs == N_ENVS
+    assert batched.observation_spec == jax.ShapeDtypeStruct((5,), jnp.float32)
+    assert batched.num_envs == N_ENVS and isinstance(batched.env, DMCEnv)
+    assert batched.physics == "fast"
 
 
 def test_out_of_range_actions_are_clipped(batched, episode):

@@ -104,7 +104,8 @@ def private_crossings(module: str, tree: ast.Module) -> list[str]:
             source = _resolve(module, node)
             for alias in node.names:
                 target = f"{source}.{alias.name}"
-                if _private(alias.name) and target not in SOURCES:
+                ours = source.split(".")[0] in PACKAGES
+                if ours and _private(alias.name) and target not in SOURCES:
                     bad.append(f"{module}: from {source} import {alias.name}")
                 if target in SOURCES:
                     aliases[alias.asname or alias.name] = target

@@ -3,7 +3,6 @@ DeepMind Control tasks on MJX (``make``, ``DMCEnv``) and their on-device rendere
 
 from delayjax.envs import _mjx, raycast, render  # noqa: F401  (_mjx first: quiet mjx import)
 from delayjax.envs.dmc import (
-    BatchedDMCEnv,
     DMCConfig,
     DMCEnv,
     DMCState,
@@ -12,16 +11,15 @@ from delayjax.envs.dmc import (
     observation_layout,
 )
 from delayjax.envs.linear import LinearEnv, LinearState
+from delayjax.envs.names import PAPER_TASKS, TASKS, check_task
 from delayjax.envs.protocol import Env
 from delayjax.envs.render import Scene, make_scene, render_ids, render_rgb
 from delayjax.envs.rewards import tolerance
-from delayjax.envs.tasks import PAPER_TASKS, TASKS, check_task
 from delayjax.envs.vector import VectorEnv, VectorState
 
 __all__ = [
     "PAPER_TASKS",
     "TASKS",
-    "BatchedDMCEnv",
     "DMCConfig",
     "DMCEnv",
     "DMCState",

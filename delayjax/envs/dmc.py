@@ -25,12 +25,13 @@ dm_control's key order (``observation_layout(task)``; the dict itself: ``observa
 ``obs="pixels"``: uint8 ``[64, 64, 3]`` from camera 0, rendered in the step by
 ``delayjax.envs.render``.
 
-``make(task, ...)`` batches ``num_envs`` environments on a leading axis and resets them
-automatically inside its jitted ``step``: the step that ends an episode returns its last
-observation with ``done = True``; the next ``step`` ignores its action and returns the first
-state of a new episode (fresh random initial state from the key carried in the state,
-``first = True``, reward 0, ``done = False``), as ``DelayedEnv`` does, so the agent sees every
-observation (DreamerV3's ``is_first`` / ``is_last``).
+``make(task, ...)`` is ``VectorEnv(DMCEnv(...), num_envs, own_keys=True)``: ``num_envs``
+environments on a leading axis (their states ``state.inner``), reset automatically inside its
+jitted ``step``: the step that ends an episode returns its last observation with ``done = True``;
+the next ``step`` ignores its action and returns the first state of a new episode (fresh random
+initial state from the environment's own ``state.key``, ``first = True``, reward 0,
+``done = False``), as ``DelayedEnv`` does, so the agent sees every observation (DreamerV3's
+``is_first`` / ``is_last``).
 """
 
 from __future__ import annotations
@@ -44,12 +45,12 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from delayjax._checks import is_int, positive_int
+from delayjax._checks import is_int
 from delayjax.envs import cartpole, finger, walker
 from delayjax.envs import physics as sim
-from delayjax.envs.protocol import check_batched_action, tree_where
+from delayjax.envs.names import check_task
 from delayjax.envs.task import Task
-from delayjax.envs.tasks import check_task
+from delayjax.envs.vector import VectorEnv
 
 OBS = ("pixels", "proprio")
 IMAGE_SIZE = 64  # pixels, square
@@ -127,7 +128,8 @@ class DMCConfig:
 
 @struct.dataclass
 class DMCState:
-    """State of one DMC environment (``[num_envs, ...]`` on every leaf for ``make``'s env).
+    """State of one DMC environment (``make``'s env holds them as ``state.inner``, every leaf
+    ``[num_envs, ...]``).
 
     Attributes:
       data: the MJX physics state, position/velocity stages current, target written in.
@@ -138,7 +140,8 @@ class DMCState:
       first: bool ``[]``, this is the episode's first state.
       step: int32 ``[]``, control steps since the episode began (1000 at the time limit).
       target: float32 ``[3]``, the episode's target (world, m; zeros for tasks without one).
-      key: the PRNG key the next episode's initial state is drawn from.
+      key: the PRNG key the next episode's initial state is drawn from (by ``make``'s
+        auto-reset).
     """
 
     data: mjx.Data
@@ -299,56 +302,6 @@ class DMCEnv:
         )
 
 
-class BatchedDMCEnv:
-    """``num_envs`` copies of a ``DMCEnv`` on a leading axis with automatic reset (``make``).
-
-    ``reset(key) -> state`` and ``step(state, action [num_envs, action_size]) -> state`` are
-    jitted; every leaf of ``state`` has the leading ``num_envs`` axis.
-    """
-
-    def __init__(self, env: DMCEnv, num_envs: int) -> None:
-        self.env = env
-        self.num_envs = positive_int(num_envs, "num_envs", numpy=False)
-        self.reset = jax.jit(self._reset)
-        self.step = jax.jit(self._step)
-
-    @property
-    def action_size(self) -> int:
-        return self.env.action_size
-
-    @property
-    def physics(self) -> str:
-        return self.env.physics
-
-    @property
-    def observation_spec(self) -> jax.ShapeDtypeStruct:
-        """Shape and dtype of one environment's observation (``state.obs[i]``)."""
-        return self.env.observation_spec
-
-    @property
-    def observation_shape(self) -> tuple[int, ...]:
-        return self.env.observation_shape
-
-    def observation_dict(self, state: DMCState) -> dict[str, jax.Array]:
-        """dm_control's observation dicts, batched: values ``[num_envs, size]``."""
-        return jax.vmap(self.env.observation_dict)(state)
-
-    def _reset(self, key: jax.Array) -> DMCState:
-        return jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
-
-    def _step(self, state: DMCState, action: jax.Array) -> DMCState:
-        action = jnp.asarray(action)
-        check_batched_action(action, self.num_envs, self.action_size)
-        stepped = jax.vmap(self.env.step)(state, action)
-
-        def restart() -> DMCState:
-            fresh = jax.vmap(self.env.reset)(state.key)
-            return jax.vmap(tree_where)(state.done, fresh, stepped)
-
-        # Initial states (a rejection sampler for finger) are only drawn when an episode ends.
-        return jax.lax.cond(jnp.any(state.done), restart, lambda: stepped)
-
-
 def make(
     task: str,
     *,
@@ -356,8 +309,7 @@ def make(
     num_envs: int = 1,
     action_repeat: int = 2,
     physics: str | None = None,
-) -> BatchedDMCEnv:
+) -> VectorEnv:
     """``num_envs`` environments of ``task``, batched and auto-resetting (module docstring)."""
-    return BatchedDMCEnv(
-        DMCEnv(task, obs=obs, action_repeat=action_repeat, physics=physics), num_envs
-    )
+    env = DMCEnv(task, obs=obs, action_repeat=action_repeat, physics=physics)
+    return VectorEnv(env, num_envs, own_keys=True)

@@ -8,8 +8,9 @@ An environment is an object with two pure functions and a static action size::
 ``state`` is any pytree with at least ``obs`` (a pytree), ``reward`` (float32 ``[]``, the reward of
 the step just taken) and ``done`` (bool ``[]``, the episode is over). An optional bool ``truncated``
 says that ``done`` came from a time limit rather than a terminal state (DMC episodes always end
-this way). Environments act on one instance; batch them with ``jax.vmap``. Environments wrapped
-by ``DelayedEnv`` must not reset themselves: the wrapper owns episode boundaries.
+this way). Environments act on one instance; batch them with ``VectorEnv`` (or ``jax.vmap``).
+Environments wrapped by ``DelayedEnv`` must not reset themselves: the wrapper owns episode
+boundaries.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Names of the DeepMind Control tasks delayjax targets (their MJX ports: ``delayjax.envs.dmc``)."""
+"""Names of the DeepMind Control tasks delayjax targets and ``check_task``; the ``Task`` objects
+themselves: ``delayjax.envs.dmc.get_task`` (their base class: ``delayjax.envs.task``)."""
 
 from __future__ import annotations
 
