@@ -206,7 +206,7 @@ def test_perceive_then_policy_is_act(episodes, method):
     key = jax.random.key(5)
     action, after = agent.act(state.params, carry, view, first, key, delay=pmf)
     belief, mid = agent.perceive(state.params, carry, view, first, key, pmf)
-    mean, std = agent.policy(state.params, belief, agent._aug(mid.history[:, 1:]))
+    mean, std = agent.policy(state.params, belief, agent.augment(mid.history[:, 1:]))
     noise = jax.random.normal(jax.random.split(key, 3)[2], mean.shape)
     assert np.array_equal(np.asarray(action), np.asarray(mean + std * noise))
     issued = agent.issue(mid, action)
