@@ -25,6 +25,11 @@ _CALLEE = re.compile(
 )
 _RNG = re.compile(r"jit\(_(threefry|uniform|gumbel|normal|randint|random_bits)")
 _TRIP = re.compile(r'"known_trip_count":\{"n":"(\d+)"\}')
+#: Bytes per element of the HLO types that are not 4 bytes wide.
+_BYTES = {
+    "pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2,
+    "s64": 8, "u64": 8, "f64": 8,
+}  # fmt: skip
 #: Opcodes that launch no work of their own (``while``/``call``/``conditional`` are counted by
 #: their bodies).
 _FREE = {
@@ -66,10 +71,6 @@ def parse_instruction(line: str) -> Instr | None:
     close = _balanced(rest, len(opcode))
     operands = tuple(re.findall(r"%([\w.\-]+)", rest[len(opcode) : close]))
     return Instr(m.group(1), shape, opcode, operands, rest[close:])
-
-
-_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s64": 8, "u64": 8}
-_BYTES["f64"] = 8
 
 
 def shape_elements(shape: str) -> list[tuple[str, int]]:
@@ -255,8 +256,9 @@ class ProgramCost:
 
     ``xla``: XLA's flat ``cost_analysis`` (loop bodies once). ``total``: the same keys with the
     loops re-counted (an unknown trip count counts once). ``matmul_flops``: the part in ``dot``
-    and ``convolution`` (parsed from the HLO). ``ops``: executed non-trivial top-level
-    instructions (kernels, roughly: a latency proxy). ``loops``: every loop.
+    and ``convolution`` (XLA's cost of each alone, times its executions). ``ops``: executed
+    non-trivial top-level instructions (kernels, roughly: a latency proxy). ``loops``: every
+    loop.
     ``inplace_overcount``: the bytes of ``total`` that updates in place do not move
     (:func:`inplace_overcount`, executed counts).
     """
