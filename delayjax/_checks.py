@@ -64,6 +64,13 @@ def nonnegative_int(
     return int(value)
 
 
+def boolean(value: object, name: str) -> bool:
+    """``value`` unless it is not ``True`` or ``False`` (``ValueError`` naming ``name``)."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return value
+
+
 def concrete(x: object) -> np.ndarray | None:
     """``x`` as numpy if it is a concrete value, ``None`` if it is a tracer.
 

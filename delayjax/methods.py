@@ -90,6 +90,7 @@ class AgentOptions:
       K / model / prior / expected_state / train_actions: the delay-aware agent's settings
         (``delayjax.dreamer.DelayedDreamer``).
       true_pmf: give the delay-aware agent the true action-delay pmf.
+      remat: the delay-aware agent recomputes its delay tree in the backward pass.
       sac_batch: the SAC agents' batch (``None``: :func:`sac_batch_size`).
     """
 
@@ -102,6 +103,7 @@ class AgentOptions:
     expected_state: str = "mean"
     train_actions: str | None = None
     true_pmf: bool = False
+    remat: bool = False
     sac_batch: int | None = None
 
     def __post_init__(self) -> None:
@@ -191,6 +193,7 @@ def make_agent(
         expected_state=options.expected_state,
         train_actions=options.train_actions,
         true_pmf=delay.action_delay if options.true_pmf else None,
+        remat=options.remat,
         pred_steps=max(1, min(delay.dmax_obs, config.batch_length)),
     )
 

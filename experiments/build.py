@@ -94,6 +94,7 @@ def agent_options(args: RunSpec) -> methods.AgentOptions:
         expected_state=args.expected_state,
         train_actions=args.train_actions,
         true_pmf=args.true_pmf,
+        remat=args.remat,
     )
 
 

@@ -165,6 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="give the agent the true action-delay pmf instead of its online estimate (Eq. 9).",
     )
     parser.add_argument(
+        "--remat",
+        action="store_true",
+        help="expected: recompute the delay tree's branches in the backward pass instead of "
+        "keeping them (jax.checkpoint; same update, less memory, a second forward pass).",
+    )
+    parser.add_argument(
         "--eval-every",
         type=int,
         default=10,

@@ -27,6 +27,7 @@ class RunSpec:
     expected_state: str
     train_actions: str | None
     true_pmf: bool
+    remat: bool
     eval_every: int
     eval_episodes: int
     random_baseline: bool

@@ -371,6 +371,42 @@ def test_an_episode_start_inside_a_block_restarts_the_filter(model, K, prior):
         np.testing.assert_allclose(np.asarray(a)[:, s:], np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize(
+    ("model", "K", "prior"),
+    [("exact", 2, "closed_loop"), ("paper", 2, "open_loop")],  # collapsed: test_expected.py
+)
+def test_remat_filter_has_the_same_values_and_gradients(model, K, prior):
+    """``remat=True`` recomputes the delay tree in the backward pass: the filter's outputs and
+    their gradient with respect to the RSSM are those of the kept tree."""
+    kw = dict(method="expected", dmax_obs=1, dmax_action=2, K=K, model=model, prior=prior)
+    agents = [DelayedDreamer(CFG, OBS, 2, remat=r, **kw) for r in (False, True)]
+    state = agents[0].init(jax.random.PRNGKey(2))
+    B, L = 2, 9
+    batch = _episode_batch(agents[0], B, L, 3, seed=6)
+    pmf = jnp.asarray([0.5, 0.3, 0.2])
+    start = agents[0].rssm.initial(B)
+    noise, open_noise = _renoise(agents[0], B, L - 1, 9), _renoise(agents[0], B, L - 1, 10)
+    tokens = agents[0].apply_flat("enc", state.params["enc"], batch["obs"][:, 1:])
+    probe = jax.random.normal(jax.random.PRNGKey(11), (B, L - 1, CFG.stoch, CFG.classes))
+
+    def loss(rssm, agent):
+        params = dict(state.params, rssm=rssm)
+        post, post_p, prior_p = agent.observe_noise(
+            params, start, tokens, batch, pmf, noise, open_noise
+        )
+        return jnp.sum(post_p * probe) + jnp.sum(prior_p**2) + jnp.sum(post.deter**2)
+
+    (v0, g0), (v1, g1) = (
+        jax.jit(jax.value_and_grad(lambda p, a=a: loss(p, a)))(state.params["rssm"]) for a in agents
+    )
+    np.testing.assert_allclose(v1, v0, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    assert max(float(jnp.abs(g).max()) for g in jax.tree.leaves(g0)) > 1e-3
+    with pytest.raises(ValueError, match="remat must be True or False"):
+        DelayedDreamer(CFG, OBS, 2, remat=1, **kw)
+
+
 ACT_CASES = [
     dict(method="dreamer"),
     dict(method="extended"),

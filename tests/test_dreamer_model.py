@@ -256,6 +256,28 @@ def test_block_linear_equals_dense_block_diagonal():
     np.testing.assert_allclose(np.asarray(layer.apply(params, x)), want, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_block_linear_shared_input_equals_per_group_concatenation(dtype):
+    """``shared`` appended to every group's input: each block maps ``[x_b, s] @ W_b`` (the
+    recipe's broadcast-and-concatenate, done in float64 by an explicit loop)."""
+    rng = np.random.default_rng(203)
+    g, own, extra, dout = 4, 3, 5, 8
+    x = jnp.asarray(rng.normal(size=(2, 3, g * own)), jnp.float32)
+    s = jnp.asarray(rng.normal(size=(2, 3, extra)), jnp.float32)
+    layer = BlockLinear(dout, g, dtype=jnp.dtype(dtype))
+    params = randomize(layer.init(jax.random.key(1), x, s), 3)
+    k = f64(params["params"]["kernel"])
+    assert k.shape == (g, own + extra, dout // g)
+    xs, ss = f64(x), f64(s)
+    want = np.concatenate(
+        [np.concatenate([xs[..., b * own : (b + 1) * own], ss], -1) @ k[b] for b in range(g)], -1
+    ) + f64(params["params"]["bias"])
+    got = layer.apply(params, x, s)
+    assert got.dtype == jnp.dtype(dtype)
+    tol = 1e-5 if dtype == "float32" else 5e-2
+    np.testing.assert_allclose(f64(got.astype(jnp.float32)), want, rtol=tol, atol=tol)
+
+
 def np_conv_same(x, w, b):
     """Stride-1 'same' NHWC convolution by explicit loops (cross-correlation, zero padding)."""
     n, h, wd, _ = x.shape

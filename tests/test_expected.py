@@ -317,6 +317,52 @@ def test_gradients_match_finite_differences(model):
                 np.testing.assert_allclose(grads[name][idx], fd, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.parametrize("model", ["paper", "exact", "collapsed"])
+@pytest.mark.parametrize("with_resets", [False, True])
+def test_remat_keeps_values_and_gradients(model, with_resets):
+    """``remat=True`` recomputes blocks in the backward pass: the same outputs and gradients
+    (float64), on the static tree, the shifted tree of resets and reports, and ``collapsed``."""
+    with jax.enable_x64(True):
+        d, T = 2, 5
+        pmf, params, s0, issued = setup(17, d, T, "tanh_mlp")
+        params = jax.tree.map(jnp.asarray, params)
+        rng = np.random.default_rng(18)
+        probe = rng.normal(size=(T, S))
+        extra = {}
+        if with_resets:
+            extra = dict(
+                resets=jnp.asarray([False, False, True, False, False]),
+                reports=jnp.asarray([-1, 1, -1, 0, -1], jnp.int32),
+            )
+
+        def loss(p, remat):
+            step, merge = transition(p, "tanh_mlp", jnp)
+            per_step, _, _ = dj.expected_latent(
+                step, s0, issued, pmf, horizon=T, K=2, model=model, merge=merge, init_age=1,
+                remat=remat, **extra,
+            )  # fmt: skip
+            return jnp.sum(per_step["h"] * probe) + jnp.sum(per_step["z"] ** 2)
+
+        plain = jax.jit(jax.value_and_grad(lambda p: loss(p, False)))(params)
+        remat = jax.jit(jax.value_and_grad(lambda p: loss(p, True)))(params)
+        np.testing.assert_allclose(remat[0], plain[0], rtol=1e-12)
+        for name in params:
+            assert np.abs(np.asarray(plain[1][name])).max() > 1e-6  # the probe reaches it
+            np.testing.assert_allclose(remat[1][name], plain[1][name], rtol=1e-10, atol=1e-12)
+
+
+def test_remat_lifts_the_gradient_memory_check_to_the_forward_one():
+    pmf = np.full(5, 0.2)
+    s0 = {"h": jnp.ones((4, 64))}
+    issued = jnp.zeros((4, 4 + 8, 2))
+    kw = dict(horizon=8, K=4, model="exact", memory_limit=800_000)  # 1.26 MB kept, 0.52 MB alive
+    with pytest.raises(ValueError, match="kept for the gradient"):
+        dj.expected_latent(lambda s, a: s, s0, issued, pmf, **kw)
+    dj.expected_latent(lambda s, a: s, s0, issued, pmf, remat=True, **kw)
+    with pytest.raises(ValueError, match="remat must be True or False"):
+        dj.expected_latent(lambda s, a: s, s0, issued, pmf, remat="yes", **kw)
+
+
 def test_memory_limit_fails_early_with_the_count_and_a_smaller_K():
     step = lambda s, a: s + a.sum()  # noqa: E731
     state = jnp.zeros((1024, 512))

@@ -58,7 +58,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from delayjax._checks import nonnegative_int, positive_int
+from delayjax._checks import boolean, nonnegative_int, positive_int
 from delayjax.delays import stats as delay_stats
 from delayjax.delays.distributions import validate_pmf
 from delayjax.delays.wrapper import StepRecord
@@ -126,6 +126,8 @@ class DelayedDreamer(DelayedActing, Dreamer):
       merge_spread: adaptive merge (ours, ``paper``/``exact`` only): the tree also merges at
         any step where the branch-weighted relative spread of ``h`` is below this threshold
         (:func:`delayjax.expected.spread_below`); ``None``: every ``K`` steps only.
+      remat: recompute the training filter's delay tree in the backward pass instead of
+        keeping its branches (``expected_latent(remat=True)``; the same update).
     """
 
     method: str = "expected"
@@ -140,6 +142,7 @@ class DelayedDreamer(DelayedActing, Dreamer):
     prior: str = "closed_loop"
     expected_state: str = "mean"
     merge_spread: float | None = None
+    remat: bool = False
     collect: ClassVar[DelayedStream] = DelayedStream()
 
     def __post_init__(self) -> None:
@@ -177,6 +180,7 @@ class DelayedDreamer(DelayedActing, Dreamer):
                     "merges every step"
                 )
             spread_below(self.merge_spread)  # validates the threshold
+        boolean(self.remat, "remat")
         if self.stats_prior < 0:
             raise ValueError(f"stats_prior must be >= 0, got {self.stats_prior}")
         # Fail now, not deep inside jit, on a tree that cannot be planned.
@@ -373,7 +377,7 @@ class DelayedDreamer(DelayedActing, Dreamer):
             out, _, _ = expected_latent(
                 step, start, issued, pmf, horizon=resets.shape[1], K=K or self.K,
                 model=self.model, merge=self.branch_merge, inputs=inputs, resets=resets,
-                reports=reports, adapt=self.merge_rule,
+                reports=reports, adapt=self.merge_rule, remat=self.remat,
             )  # fmt: skip
             return out
         actions = path_actions(issued, ages, resets, self.dmax_action)
@@ -450,7 +454,7 @@ class DelayedDreamer(DelayedActing, Dreamer):
         start = self.empty_branch(start)
         out, _, _ = expected_latent(
             self.prior_step(p), start, issued, pmf, horizon=T, K=self.K, model=self.model,
-            merge=merge, inputs=inputs, resets=resets, reports=reports,
+            merge=merge, inputs=inputs, resets=resets, reports=reports, remat=self.remat,
         )  # fmt: skip
         return out.extra
 
@@ -465,33 +469,37 @@ class DelayedDreamer(DelayedActing, Dreamer):
         belief = self.train_belief.imagined
         laws = jnp.swapaxes(belief.laws(pmf, report, H, self.model), 0, 1)  # [H, n, d+1]
 
-        def act(state: RSSMState, buf: jax.Array, k: jax.Array) -> jax.Array:
+        def act(state: RSSMState, buf: jax.Array, noise: jax.Array) -> jax.Array:
             mean, std = self.policy(params, state, self.augment(buf))
-            return sg(mean + std * jax.random.normal(k, mean.shape))
+            return sg(mean + std * noise)
 
         def step(carry, inputs):
             state, buf = carry
-            law, k = inputs
-            k_act, k_step = jax.random.split(k)
-            action = act(state, buf, k_act)
+            law, act_noise, z_noise = inputs
+            action = act(state, buf, act_noise)
             window = age_window(buf, action, dmax_a)
             if belief.tree:
                 deter, prior = expected_transition(rssm, p, state, window, law)
-                state = RSSMState(deter, rssm.sample_probs(prior, k_step))
             else:
-                state, _ = rssm.img_step(p, state, take_age(window, jnp.argmax(law, -1)), k_step)
+                a = take_age(window, jnp.argmax(law, -1))
+                deter = rssm.core(p, state.deter, state.stoch, a)
+                prior = unimix(rssm.prior(p, deter), c.unimix)
+            state = RSSMState(deter, rssm.sample_noise(prior, z_noise))
             new_buf = jnp.concatenate([buf, action[:, None]], 1)[:, 1:]
             return (state, new_buf), (state, action, buf)
 
-        k_img, k_last = jax.random.split(key)
-        keys = jax.random.split(k_img, H)
+        k_img, k_last = jax.random.split(key)  # all draws before the scan, the same bits
+        keys = jax.vmap(jax.random.split)(jax.random.split(k_img, H))  # [H, 2]: act, step
+        act_noise = jax.vmap(lambda k: jax.random.normal(k, (n, self.action_size)))(keys[:, 0])
+        z_noise = rssm.step_noise(keys[:, 1], (n,))
         (last, last_buf), (states, actions, bufs) = jax.lax.scan(
-            step, (starts, buffer), (laws, keys)
+            step, (starts, buffer), (laws, act_noise, z_noise)
         )
         traj = jax.tree.map(
             lambda s, x: jnp.concatenate([s[:, None], x], 1), starts, swap_tree(states)
         )
-        actions = jnp.concatenate([swap_tree(actions), act(last, last_buf, k_last)[:, None]], 1)
+        last_action = act(last, last_buf, jax.random.normal(k_last, (n, self.action_size)))
+        actions = jnp.concatenate([swap_tree(actions), last_action[:, None]], 1)
         bufs = jnp.concatenate([swap_tree(bufs), last_buf[:, None]], 1)  # [n, H + 1, N, A]
         return traj, actions, self.augment(bufs)
 

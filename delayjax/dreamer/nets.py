@@ -56,15 +56,31 @@ class BlockLinear(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, shared: jax.Array | None = None) -> jax.Array:
+        """``x`` ``[..., in]`` split into ``blocks`` groups; ``shared`` ``[..., S]`` (optional) is
+        appended to every group's input, so each block maps ``in / blocks + S -> units / blocks``.
+
+        The shared part is one dense product ``shared @ W_shared`` ``[S, units]`` rather than a
+        copy of ``shared`` per group: the same sum, without the ``[..., blocks, in / blocks + S]``
+        input and its group-major transpose (the two products are added in float32)."""
         g = self.blocks
-        shape = (g, x.shape[-1] // g, self.units // g)
+        own = x.shape[-1] // g
+        extra = 0 if shared is None else shared.shape[-1]
+        shape = (g, own + extra, self.units // g)
         # The recipe's fan-in of a block kernel is the whole input width (blocks x in/blocks).
         kernel = self.param("kernel", trunc_normal_in(self.outscale, (0, 1)), shape)
         bias = self.param("bias", nn.initializers.zeros, (self.units,))
-        x = x.astype(self.dtype).reshape((*x.shape[:-1], g, shape[1]))
-        x = jnp.einsum("...gi,gio->...go", x, kernel.astype(self.dtype))
-        return x.reshape((*x.shape[:-2], self.units)) + bias.astype(self.dtype)
+        x = x.astype(self.dtype).reshape((*x.shape[:-1], g, own))
+        k = kernel.astype(self.dtype)
+        if shared is None:
+            x = jnp.einsum("...gi,gio->...go", x, k)
+            return x.reshape((*x.shape[:-2], self.units)) + bias.astype(self.dtype)
+        f32 = jnp.float32
+        y = jnp.einsum("...gi,gio->...go", x, k[:, :own]).astype(f32)
+        y = y.reshape((*y.shape[:-2], self.units))
+        w = k[:, own:].transpose(1, 0, 2).reshape(extra, self.units)
+        y = y + (shared.astype(self.dtype) @ w).astype(f32)
+        return (y + bias.astype(f32)).astype(self.dtype)
 
 
 class Conv(nn.Module):

@@ -78,10 +78,8 @@ class RSSMNet(nn.Module):
         emb = jnp.concatenate(
             [m(x) for m, x in zip(self.embed, (deter, stoch, action), strict=True)], -1
         )
-        grouped = deter.reshape((*deter.shape[:-1], g, -1)).astype(emb.dtype)
-        emb = jnp.broadcast_to(emb[..., None, :], (*emb.shape[:-1], g, emb.shape[-1]))
-        x = jnp.concatenate([grouped, emb], -1).reshape((*deter.shape[:-1], -1))
-        x = jax.nn.silu(self.dynhid_norm(self.dynhid(x)))
+        # every group of h sees the whole embedding (``shared``): [h_g, emb] @ W_g per block
+        x = jax.nn.silu(self.dynhid_norm(self.dynhid(deter.astype(emb.dtype), shared=emb)))
         gates = self.dyngru(x).reshape((*deter.shape[:-1], g, 3, -1))
         reset, cand, update = (gates[..., i, :].reshape(deter.shape) for i in range(3))
         reset = jax.nn.sigmoid(reset.astype(jnp.float32))
@@ -223,11 +221,35 @@ class RSSM:
     ) -> tuple[RSSMState, jax.Array]:
         """Posterior step; ``reset`` (bool ``[B]``) starts an episode from the zero state and
         zero action. Returns ``(s_t, posterior logits)``."""
+        noise = self.noise(key, token.shape[:-1])
+        return self.obs_step_noise(params, state, action, token, reset, noise)
+
+    def obs_step_noise(
+        self,
+        params: Params,
+        state: RSSMState,
+        action: jax.Array,
+        token: jax.Array,
+        reset: jax.Array,
+        noise: jax.Array,
+    ) -> tuple[RSSMState, jax.Array]:
+        """:meth:`obs_step` given its Gumbel noise ``[B, stoch, classes]``."""
         keep = ~jnp.asarray(reset, bool)
         state, action = _mask((state, action), keep)
         deter = self.core(params, state.deter, state.stoch, action)
         logits = self.posterior(params, deter, token)
-        return RSSMState(deter, self.sample(logits, key)), logits
+        return RSSMState(deter, self.sample_noise(unimix(logits, self.unimix), noise)), logits
+
+    def noise(self, key: jax.Array, batch_shape: tuple[int, ...]) -> jax.Array:
+        """The Gumbel noise of :meth:`sample` for a batch: ``[*batch_shape, stoch, classes]``."""
+        return jax.random.gumbel(key, (*batch_shape, self.stoch, self.classes), jnp.float32)
+
+    def step_noise(self, keys: jax.Array, batch_shape: tuple[int, ...]) -> jax.Array:
+        """:meth:`noise` for each key of ``keys`` ``[T]``: ``[T, *batch_shape, stoch, classes]``.
+
+        Drawn before a scan so that its steps hold no RNG work; the same bits as drawing each
+        step's noise inside the scan from its key."""
+        return jax.vmap(lambda k: self.noise(k, batch_shape))(keys)
 
     def observe(
         self,
@@ -245,15 +267,15 @@ class RSSM:
         ``resets`` bool ``[B, T]`` (episode starts).
         Returns ``(last state [B], states [B, T], posterior logits [B, T, stoch, classes])``.
         """
-        keys = jax.random.split(key, tokens.shape[1])
+        noise = self.step_noise(jax.random.split(key, tokens.shape[1]), tokens.shape[:1])
 
         def step(carry: RSSMState, inputs):
-            token, action, reset, k = inputs
-            carry, logits = self.obs_step(params, carry, action, token, reset, k)
+            token, action, reset, n = inputs
+            carry, logits = self.obs_step_noise(params, carry, action, token, reset, n)
             return carry, (carry, logits)
 
         last, (states, logits) = jax.lax.scan(
-            step, state, (*_swap((tokens, prev_actions, resets)), keys)
+            step, state, (*_swap((tokens, prev_actions, resets)), noise)
         )
         return last, _swap(states), _swap(logits)
 
@@ -271,16 +293,19 @@ class RSSM:
         ``[B, length, A]``. Returns ``(last state, states s_1..s_H [B, H], actions
         a_0..a_{H-1} [B, H, A])``.
         """
-        keys = jax.random.split(key, length)
+        keys = jax.vmap(jax.random.split)(jax.random.split(key, length))  # [H, 2]: act, step
+        noise = self.step_noise(keys[:, 1], state.deter.shape[:-1])
         fixed = not callable(policy)
 
         def step(carry: RSSMState, inputs):
-            k = inputs[-1]
-            k_act, k_step = jax.random.split(k)
+            k_act, n = inputs[-2:]
             action = inputs[0] if fixed else policy(carry, k_act)
-            carry, _ = self.img_step(params, carry, action, k_step)
+            deter = self.core(params, carry.deter, carry.stoch, action)
+            logits = self.prior(params, deter)
+            carry = RSSMState(deter, self.sample_noise(unimix(logits, self.unimix), n))
             return carry, (carry, action)
 
-        xs = (jnp.swapaxes(policy, 0, 1), keys) if fixed else (keys,)
+        xs = (keys[:, 0], noise)
+        xs = (jnp.swapaxes(policy, 0, 1), *xs) if fixed else xs
         last, (states, actions) = jax.lax.scan(step, state, xs)
         return last, _swap(states), _swap(actions)

@@ -21,10 +21,12 @@ from delayjax.expected.merge import split_merged
 from delayjax.expected.plan import BranchPlan, collapsed_pairs
 
 
-def collapse(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: Steps, reset_state):
+def collapse(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: Steps, reset_state,
+             remat: bool = False):  # fmt: skip
     """``collapsed``: one branch per current age, rebuilt every step from the reachable
     transitions ``a -> b`` (``b <= a + 1``). A restart (step 0, a reset, or every ``K`` steps at
-    a known report) starts every branch from one state. Returns the outputs ``[T, ...]``."""
+    a known report) starts every branch from one state. ``remat``: each step is recomputed in
+    the backward pass (``jax.checkpoint``). Returns the outputs ``[T, ...]``."""
     d, K = plan.dmax, plan.K
     trans = execution.executed_age_transition(pmf)
     src, dst = collapsed_pairs(d)
@@ -62,4 +64,4 @@ def collapse(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: Ste
         jnp.zeros((), jnp.int32),
         jnp.asarray(NO_RESET, jnp.int32),
     )
-    return jax.lax.scan(one_step, carry, steps)[1]
+    return jax.lax.scan(jax.checkpoint(one_step) if remat else one_step, carry, steps)[1]

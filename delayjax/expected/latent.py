@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from delayjax._checks import concrete
+from delayjax._checks import boolean, concrete
 from delayjax.delays.distributions import validate_pmf
 from delayjax.expected.branches import Step, Steps, age_law_before_start
 from delayjax.expected.collapsed import collapse
@@ -76,6 +76,7 @@ def expected_latent(
     memory_limit: int = DEFAULT_MEMORY_LIMIT,
     for_gradients: bool = True,
     adapt: Adapt | None = None,
+    remat: bool = False,
 ) -> tuple[Any, Any, jax.Array]:
     """The expected state after each of ``horizon`` imagination steps under random execution.
 
@@ -125,6 +126,11 @@ def expected_latent(
         with restart would, except that a known report is not re-read there. It changes the
         result, not the cost: the branch count is that of ``K`` and nothing is saved under
         ``jit``.
+      remat: recompute each block's branches (each step's, for ``collapsed``) in the backward
+        pass instead of keeping them (``jax.checkpoint``): reverse mode then keeps only the
+        states carried between blocks, and ``memory_limit`` applies to those alive at once.
+        Values and gradients are those without it; it trades a second forward pass of the tree
+        for its saved states' bytes.
 
     Returns:
       ``(per_step, last, branch_counts)``: the expected states stacked ``[T, ...]`` (``[B, T, ...]``
@@ -177,7 +183,8 @@ def expected_latent(
     check = plan
     if shifted:  # one more (partly padding) block for the alignment to the first reset
         check = expected_latent_plan(dmax, horizon=horizon + length - 1, K=length, model=model)
-    check_memory(check, _state_bytes(state, batched) * (batch or 1), memory_limit, for_gradients)
+    keep = for_gradients and not boolean(remat, "remat")
+    check_memory(check, _state_bytes(state, batched) * (batch or 1), memory_limit, keep)
     if init_age is not None:
         init_age = _check_init_age(init_age, dmax, batch)
     merge = weighted_mean if merge is None else merge
@@ -192,12 +199,12 @@ def expected_latent(
         rep = jnp.full(horizon, -1, jnp.int32) if rep is None else rep
         if model == "collapsed":
             steps = Steps(t, x, rst, rep)
-            return collapse(step, merge, s, acts, pmf, plan, law0, steps, reset_state)
+            return collapse(step, merge, s, acts, pmf, plan, law0, steps, reset_state, remat)
         if not shifted:
             steps = Steps(t, x, rst, rep)
             static = resets is None
             return expand_tree(
-                step, merge, s, acts, pmf, plan, law0, steps, reset_state, static, adapt
+                step, merge, s, acts, pmf, plan, law0, steps, reset_state, static, adapt, remat
             )
         # Shift so that a block starts at the first reset; padding steps in front (t < 0) and
         # behind (t >= T) are dropped.
@@ -212,7 +219,9 @@ def expected_latent(
             rst[idx] & real,
             jnp.where(real, rep[idx], -1),
         )
-        outs = expand_tree(step, merge, s, acts, pmf, plan, law0, steps, reset_state, False, adapt)
+        outs = expand_tree(
+            step, merge, s, acts, pmf, plan, law0, steps, reset_state, False, adapt, remat
+        )
         return jax.tree.map(lambda v: jax.lax.dynamic_slice_in_dim(v, pad, horizon), outs)
 
     if batched:

@@ -99,12 +99,13 @@ def _adapt_merge(adapt: Adapt, children: Any, probs: jax.Array, merged: Any) -> 
 
 
 def expand_tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: Steps, reset_state,
-                static: bool, adapt: Adapt | None = None) -> Any:  # fmt: skip
+                static: bool, adapt: Adapt | None = None, remat: bool = False) -> Any:  # fmt: skip
     """``paper``/``exact`` over the step grid ``steps`` ``[S]`` in blocks of ``min(K, T)``
     levels. ``static``: no resets (every block's depth is its level). ``adapt``: at every level
     but a block's last, a true ``adapt(children, probs)`` replaces the frontier's states by the
-    step's merged state (ages and probabilities kept). Returns the per-step outputs ``[S, ...]``
-    of ``merge``."""
+    step's merged state (ages and probabilities kept). ``remat``: each block is recomputed in
+    the backward pass (``jax.checkpoint``) rather than its branches kept. Returns the per-step
+    outputs ``[S, ...]`` of ``merge``."""
     d, T = plan.dmax, plan.horizon
     length = min(plan.K, T)
     tables = _depth_tables(plan.model, d, length)
@@ -166,6 +167,8 @@ def expand_tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: 
         law = jnp.zeros(d + 1, frontier[1].dtype).at[frontier[2]].add(frontier[1])
         return (last_state, law, last_reset), jax.tree.map(lambda *v: jnp.stack(v), *outs)
 
+    if remat:
+        block = jax.checkpoint(block)
     S = steps.t.shape[0]
     n_full, tail = divmod(S, length)
     carry = (state, law0, jnp.asarray(NO_RESET, jnp.int32))
