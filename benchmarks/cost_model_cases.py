@@ -81,16 +81,16 @@ def dreamer_update(name: str, obs: tuple[int, ...], updates: int = 1):
     return _update(Dreamer(config, obs, ACTIONS), 16, updates)
 
 
-def delayed_update(method: str, K: int, model: str, cpu: bool = False):
+def delayed_update(method: str, K: int, model: str, cpu: bool = False, remat: bool = False):
     """``test_delayed_update.py``'s update: size12m pixels at the preset's 16x64 bfloat16, or
     (``cpu``) its CPU table's size1m proprio at 8x32 (the preset's bfloat16, as its command
-    runs)."""
+    runs); ``remat``: the tree recomputed in the backward pass."""
     from delayjax.dreamer import DelayedDreamer, preset
 
     config = preset("size1m", batch_size=8, batch_length=32) if cpu else preset("size12m")
     agent = DelayedDreamer(
         config, PROPRIO if cpu else PIXELS, ACTIONS, method=method, dmax_obs=DELAYS[0],
-        dmax_action=DELAYS[1], K=K, model=model, prior="closed_loop",
+        dmax_action=DELAYS[1], K=K, model=model, prior="closed_loop", remat=remat,
     )  # fmt: skip
     return _update(agent, 4, 1)
 
@@ -172,6 +172,13 @@ CASES = [
     _case("delayed-expected-K2-exact", lambda: delayed_update("expected", 2, "exact")),
     _case("delayed-expected-K4-exact", lambda: delayed_update("expected", 4, "exact")),
     _case("delayed-expected-K4-collapsed", lambda: delayed_update("expected", 4, "collapsed")),
+    *(
+        _case(
+            f"delayed-expected-K{K}-{m}-remat",
+            functools.partial(delayed_update, "expected", K, m, remat=True),
+        )
+        for K, m in ((2, "exact"), (4, "exact"), (4, "collapsed"))
+    ),
     *(
         _case(f"delayed-cpu-{m}", functools.partial(delayed_update, *args, cpu=True))
         for m, args in (

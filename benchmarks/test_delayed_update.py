@@ -29,6 +29,7 @@ PRESET = os.environ.get("DELAYJAX_BENCH_PRESET", "size1m")
 DMAX_O, DMAX_A = (int(v) for v in os.environ.get("DELAYJAX_BENCH_DELAYS", "8,4").split(","))
 _BATCH = os.environ.get("DELAYJAX_BENCH_BATCH")
 DTYPE = os.environ.get("DELAYJAX_BENCH_DTYPE")
+REMAT = os.environ.get("DELAYJAX_BENCH_REMAT", "0") == "1"  # expected_latent(remat=True)
 UPDATES = 4
 NUM_ENVS = 4
 OBS = (64, 64, 3) if PRESET == "size12m" else (24,)
@@ -64,6 +65,7 @@ def _agent(method: str, K: int, model: str, prior: str = "closed_loop") -> Delay
         K=K,
         model=model,
         prior=prior,
+        remat=REMAT,
     )
 
 
@@ -132,6 +134,7 @@ def test_delayed_update(benchmark, method, K, model, prior):
         batch=f"{c.batch_size}x{c.batch_length}",
         dtype=c.compute_dtype,
         updates=UPDATES,
+        remat=REMAT,
         compile_s=compile_s,
     )
     benchmark.pedantic(go, rounds=3, warmup_rounds=1)

@@ -51,22 +51,44 @@ def _user_environment() -> dict[str, str]:
     return env
 
 
+def _ci_quick_start(flags: list[str]) -> tuple[pathlib.Path, str] | None:
+    """The run directory and output of the quick start that ``.ci/run`` ran just before the
+    suite (``DELAYJAX_QUICKSTART_RUN``, ``DELAYJAX_QUICKSTART_STDOUT``), if it names them; its
+    saved flags must be those of the README's command."""
+    run, out = (os.environ.get(f"DELAYJAX_QUICKSTART_{k}") for k in ("RUN", "STDOUT"))
+    if not run or not out:
+        return None
+    run = pathlib.Path(run)
+    saved = json.loads((run / "config.json").read_text())["flags"]
+    for flag, value in zip(flags[::2], flags[1::2], strict=True):
+        key = flag.removeprefix("--").replace("-", "_")
+        assert saved[key] == type(saved[key])(value), (key, saved[key], value)
+    return run, pathlib.Path(out).read_text()
+
+
 def test_the_quick_start_ends_clearly_above_a_random_policy(tmp_path):
+    """Runs the README's main job, or, in ``.ci/run``, reads the one it has just run (the same
+    command; two cores need about two minutes for a second run even from the cache)."""
     flags = quick_start()
     assert "--eval-episodes" in flags and "--seeds" not in flags  # one seed, many episodes
-    done = subprocess.run(
-        [sys.executable, "-m", "experiments.train", *flags, "--logdir", str(tmp_path),
-         "--progress", "off"],
-        capture_output=True, text=True, timeout=900, check=False, env=_user_environment(),
-    )  # fmt: skip
-    assert done.returncode == 0, done.stderr[-3000:]
-    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    ci = _ci_quick_start(flags)
+    if ci is None:
+        done = subprocess.run(
+            [sys.executable, "-m", "experiments.train", *flags, "--logdir", str(tmp_path),
+             "--progress", "off"],
+            capture_output=True, text=True, timeout=900, check=False, env=_user_environment(),
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr[-3000:]
+        run, stdout = tmp_path, done.stdout
+    else:
+        run, stdout = ci
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     agent = np.asarray(rows[-1]["eval_return"], np.float64)  # [1 seed] mean over episodes
-    random = np.asarray(json.loads((tmp_path / "random_policy.json").read_text())["returns"])
+    random = np.asarray(json.loads((run / "random_policy.json").read_text())["returns"])
     episodes = int(flags[flags.index("--eval-episodes") + 1])
     assert agent.shape == (1,) and random.shape == (episodes,)
-    assert "random policy: evaluation return" in done.stdout  # the same numbers, announced
-    assert done.stdout.splitlines()[-1].endswith("learning.")
+    assert "random policy: evaluation return" in stdout  # the same numbers, announced
+    assert stdout.strip().splitlines()[-1].endswith("learning.")
 
     # The margin: the agent's mean must exceed the random policy's by three standard errors of
     # the random mean (one-sided, p < 0.002 that a policy no better than random gets there over
