@@ -89,6 +89,8 @@ def test_delayed_method_describes_its_agent_and_replay(capsys):
     out = capsys.readouterr().out
     assert "method expected (K=2, paper model, open_loop prior, sample state, estimated" in out
     assert "action_buffer: float32[12,1]" in out and "valid: bool[]" in out
+    assert flags.parse_args([*argv, "--method", "expected", "--remat"]).remat
+    assert not flags.parse_args([*argv, "--method", "expected"]).remat
     assert train.main([*argv, "--method", "latent", "--true-pmf", "--dry-run"]) == 0
     assert "method latent (true delay pmf)" in capsys.readouterr().out
     assert train.main([*argv, "--method", "oracle", "--dry-run"]) == 0

@@ -55,10 +55,12 @@ def test_each_method_builds_its_agent_and_a_loop_on_its_training_env(name):
 
 def test_options_reach_the_agents():
     options = methods.AgentOptions(
-        obs="proprio", preset="debug", K=2, model="paper", prior="open_loop", true_pmf=True
-    )
+        obs="proprio", preset="debug", K=2, model="paper", prior="open_loop", true_pmf=True,
+        remat=True,
+    )  # fmt: skip
     agent = methods.make_agent("expected", (5,), 2, DELAY, options)
-    assert (agent.K, agent.model, agent.prior) == (2, "paper", "open_loop")
+    assert (agent.K, agent.model, agent.prior, agent.remat) == (2, "paper", "open_loop", True)
+    assert not methods.make_agent("expected", (5,), 2, DELAY, DEBUG).remat
     assert agent.true_pmf == pytest.approx(tuple(DELAY.action_delay))
     assert methods.make_agent("dcac", (5,), 2, DELAY, DEBUG).config.window == DELAY.buffer_size + 1
     assert methods.make_agent("memoryless", (5,), 2, DELAY, DEBUG).config.window == 2
