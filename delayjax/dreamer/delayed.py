@@ -480,11 +480,10 @@ class DelayedDreamer(DelayedActing, Dreamer):
             window = age_window(buf, action, dmax_a)
             if belief.tree:
                 deter, prior = expected_transition(rssm, p, state, window, law)
+                state = RSSMState(deter, rssm.sample_noise(prior, z_noise))
             else:
                 a = take_age(window, jnp.argmax(law, -1))
-                deter = rssm.core(p, state.deter, state.stoch, a)
-                prior = unimix(rssm.prior(p, deter), c.unimix)
-            state = RSSMState(deter, rssm.sample_noise(prior, z_noise))
+                state, _ = rssm.img_step_noise(p, state, a, z_noise)
             new_buf = jnp.concatenate([buf, action[:, None]], 1)[:, 1:]
             return (state, new_buf), (state, action, buf)
 

@@ -206,9 +206,16 @@ class RSSM:
         self, params: Params, state: RSSMState, action: jax.Array, key: jax.Array
     ) -> tuple[RSSMState, jax.Array]:
         """Prior step ``s_{t-1}, a_{t-1} -> s_t``; returns ``(s_t, prior logits)``."""
+        noise = self.noise(key, state.deter.shape[:-1])
+        return self.img_step_noise(params, state, action, noise)
+
+    def img_step_noise(
+        self, params: Params, state: RSSMState, action: jax.Array, noise: jax.Array
+    ) -> tuple[RSSMState, jax.Array]:
+        """:meth:`img_step` given its Gumbel noise ``[B, stoch, classes]``."""
         deter = self.core(params, state.deter, state.stoch, action)
         logits = self.prior(params, deter)
-        return RSSMState(deter, self.sample(logits, key)), logits
+        return RSSMState(deter, self.sample_noise(unimix(logits, self.unimix), noise)), logits
 
     def obs_step(
         self,
@@ -300,9 +307,7 @@ class RSSM:
         def step(carry: RSSMState, inputs):
             k_act, n = inputs[-2:]
             action = inputs[0] if fixed else policy(carry, k_act)
-            deter = self.core(params, carry.deter, carry.stoch, action)
-            logits = self.prior(params, deter)
-            carry = RSSMState(deter, self.sample_noise(unimix(logits, self.unimix), n))
+            carry, _ = self.img_step_noise(params, carry, action, n)
             return carry, (carry, action)
 
         xs = (keys[:, 0], noise)
