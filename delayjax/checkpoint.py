@@ -79,11 +79,15 @@ def _rekey(template: Any, tree: Any) -> Any:
 
 
 def _abstract(like: Any) -> Any:
+    """Shapes and dtypes of ``like`` (keys as their data), with the shardings its leaves have:
+    orbax then restores each array onto them, whatever the device count at saving."""
+
     def one(x):
+        sharding = getattr(x, "sharding", None)
         if _is_key(x):
             data = jax.eval_shape(jax.random.key_data, x)
-            return jax.ShapeDtypeStruct(data.shape, data.dtype)
-        return jax.ShapeDtypeStruct(x.shape, x.dtype)
+            return jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=sharding)
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
 
     return jax.tree.map(one, like)
 

@@ -12,7 +12,7 @@ import jax
 
 from delayjax import delays, envs, methods
 from delayjax.delays import DelayConfig
-from delayjax.training import Loop, LoopConfig, windows_and_block
+from delayjax.training import Loop, LoopConfig, seed_mesh, windows_and_block
 from experiments.flags import RunSpec
 
 #: Jitted chunks (progress-bar updates) per report, at most.
@@ -136,7 +136,9 @@ def build(args: RunSpec, delay: DelayConfig) -> tuple[Loop, RunParts]:
         diag_steps=max(1, min(delay.dmax_obs or 8, windows.trained)),
         diag_micro=max(2, min(4, windows.batch_size)),
     )
-    loop = Loop(agent, train_env, config, seeds=args.seeds)
+    # several seeds spread over the local devices (the most that divide them; one: no mesh)
+    mesh = seed_mesh(args.seeds) if args.seeds > 1 else None
+    loop = Loop(agent, train_env, config, seeds=args.seeds, mesh=mesh)
     eval_env = None
     if args.eval_every:
         eval_env = _envs(args, delay, args.eval_episodes)[1]

@@ -72,7 +72,8 @@ def describe(loop, args: RunSpec, info: RunParts, config) -> None:
         f"compute, batch {_batch_text(c)}, {_ratio_text(args, loop)}, seeds {args.seeds}."
     )
     print(f"{loop.describe_replay()} per seed.")
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}).")
+    spread = "" if loop.mesh is None else f", the seeds spread over {loop.mesh.size} devices"
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}){spread}.")
     print(
         f"plan: {plan.frames:,} frames in {plan.reports} reports of "
         f"{plan.chunks_per_report * plan.frames_per_chunk:,} frames and "

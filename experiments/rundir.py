@@ -137,9 +137,9 @@ def restore(checkpoints: Checkpoints, loop: Any, config: dict | None = None, ste
     meta = checkpoints.meta(step)
     like = jax.eval_shape(loop.init, jax.random.key(0))
     if meta.get("replay", True):
-        return checkpoints.restore(like, config, step=step), step, True, meta
+        return loop.place(checkpoints.restore(like, config, step=step)), step, True, meta
     state = checkpoints.restore(like.replace(replay=None), config, step=step)
-    return state.replace(replay=loop.empty_replay()), step, False, meta
+    return loop.place(state.replace(replay=loop.empty_replay())), step, False, meta
 
 
 def resume(

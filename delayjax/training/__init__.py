@@ -6,9 +6,11 @@ on it, never on each other."""
 from delayjax.training.collect import Collect, Windows, check_delayed_env, delayed_envs
 from delayjax.training.evaluate import episode_returns, policy, rollout
 from delayjax.training.loop import Loop, windows_and_block
+from delayjax.training.sharding import SEED_AXIS, check_seed_mesh, seed_mesh
 from delayjax.training.state import LoopConfig, LoopState, block_shape
 
 __all__ = [
+    "SEED_AXIS",
     "Collect",
     "Loop",
     "LoopConfig",
@@ -16,9 +18,11 @@ __all__ = [
     "Windows",
     "block_shape",
     "check_delayed_env",
+    "check_seed_mesh",
     "delayed_envs",
     "episode_returns",
     "policy",
     "rollout",
+    "seed_mesh",
     "windows_and_block",
 ]

@@ -7,7 +7,7 @@ records and what an update does is the agent family's collect strategy (:mod:`.c
 Updates wait until the replay holds ``train_start`` steps per environment (and at least one
 window). The host calls ``chunk`` repeatedly and only logs; ``seeds > 1`` trains independent
 agents in one program by ``vmap`` over the whole loop state (parameters, environments, replay
-and keys all differ).
+and keys all differ); with a ``mesh`` (:mod:`.sharding`) that seed axis is spread over devices.
 
 Frames (what logs and budgets count) are policy steps times the action repeat.
 """
@@ -19,11 +19,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
 from delayjax import replay as rb
 from delayjax._checks import positive_int
 from delayjax.training import evaluate as ev
 from delayjax.training.collect import Collect, Windows
+from delayjax.training.sharding import check_seed_mesh
 from delayjax.training.state import LoopConfig, LoopState, block_shape
 
 
@@ -35,7 +37,9 @@ class Loop:
     ``metrics`` are means over the chunk of the training metrics (NaN-free zeros before
     training starts, with ``updates_done = 0``), plus ``episodes`` (finished in the chunk),
     ``return_sum`` and ``length_sum`` over them. With ``seeds > 1``, ``init`` takes one key
-    and every leaf of the state and metrics has a leading ``[seeds]`` axis. ``chunk`` donates
+    and every leaf of the state and metrics has a leading ``[seeds]`` axis; ``mesh`` (a one-axis
+    ``seeds`` mesh, :func:`.sharding.seed_mesh`) places that axis on its devices, each holding
+    its seeds' parameters, optimiser, replay and environments. ``chunk`` donates
     its input state.
 
     ``fused``: one jitted program per chunk (the default on accelerators). On XLA's CPU backend
@@ -54,6 +58,7 @@ class Loop:
         fused: bool | None = None,
         *,
         collect: Collect | None = None,
+        mesh: Mesh | None = None,
     ) -> None:
         collect = agent.collect if collect is None else collect
         collect.check(agent, env)
@@ -79,25 +84,34 @@ class Loop:
                 f"({self.describe_replay()}); lower capacity, num_envs or seeds"
             )
         self.fused = jax.default_backend() != "cpu" if fused is None else bool(fused)
+        self.mesh, self.sharding = mesh, None if mesh is None else check_seed_mesh(mesh, seeds)
+        # Outputs that carry the seed axis stay on the mesh; the inputs' placement does the rest.
+        on_mesh = {} if mesh is None else dict(out_shardings=self.sharding)
         batched = self._batched
         if seeds > 1:
-            self.init = jax.jit(lambda key: jax.vmap(self._init_one)(jax.random.split(key, seeds)))
+            split = lambda key: jax.vmap(self._init_one)(jax.random.split(key, seeds))  # noqa: E731
+            self.init = jax.jit(split, **on_mesh)
         else:
             self.init = jax.jit(self._init_one)
         self._diagnose = jax.jit(batched(self._diagnose_one))
         self._compiled: dict = {}  # evaluation and rollout programs by (kind, env, steps)
         if self.fused:
-            self.chunk = jax.jit(batched(self._chunk_one), donate_argnums=0)
+            self.chunk = jax.jit(batched(self._chunk_one), donate_argnums=0, **on_mesh)
         else:
-            self._env_block = jax.jit(batched(self._env_block_one), donate_argnums=0)
+            self._env_block = jax.jit(batched(self._env_block_one), donate_argnums=0, **on_mesh)
             # No lax.cond here: XLA:CPU runs a conditional's branch as slowly as a loop body.
-            self._train_now = jax.jit(batched(self._train_step), donate_argnums=0)
+            self._train_now = jax.jit(batched(self._train_step), donate_argnums=0, **on_mesh)
             self._is_ready = jax.jit(batched(self._ready))
             self._reduce = jax.jit(batched(_reduce))
             self.chunk = self._chunk_host
 
     def _batched(self, fun):
         return jax.vmap(fun) if self.seeds > 1 else fun
+
+    def place(self, state: LoopState) -> LoopState:
+        """``state`` on this loop's devices: its seed axis on the mesh (without one, on the
+        default device), e.g. after a restore or a state built on the host."""
+        return jax.device_put(state, self.sharding)
 
     # -- sizes ------------------------------------------------------------------------------
 
