@@ -3,7 +3,7 @@ uniformly random policy measured in the same run.
 
 Why this task: the quick start trains the undelayed agent (``--method oracle``, the debug
 model) on MJX cartpole_swingup from proprioception for 16,000 frames; a random policy scores
-about 40 there, and the agent about 165 (README). The issue asked for cartpole_balance, but a
+about 40 there, and the agent 124 (README; 165 before a rounding change in the GRU). The issue asked for cartpole_balance, but a
 random policy scores 357 ± 36 there (the pole starts upright) and the debug agent needs far more
 than a test's budget to leave it: 448 ± 81 over 3 seeds after 30,000 frames and 7 minutes on
 this 2-core machine (``benchmarks/results/learning-cpu.md`` has the long curves of both tasks).
@@ -93,7 +93,7 @@ def test_the_quick_start_ends_clearly_above_a_random_policy(tmp_path):
     # The margin: the agent's mean must exceed the random policy's by three standard errors of
     # the random mean (one-sided, p < 0.002 that a policy no better than random gets there over
     # these episodes) and by at least 50 (5% of the task's range), so that a real but negligible
-    # gain does not count as learning. Measured: 165.0 against 39.2.
+    # gain does not count as learning. Measured: 123.8 against 39.2 (165.0 before 501e775).
     sem = random.std(ddof=1) / np.sqrt(random.size)
     margin = max(3 * sem, 50.0)
     assert agent[0] > random.mean() + margin, (agent, random.mean(), random.std(ddof=1))
