@@ -3,8 +3,9 @@ uniformly random policy measured in the same run.
 
 Why this task: the quick start trains the undelayed agent (``--method oracle``, the debug
 model) on MJX cartpole_swingup from proprioception for 16,000 frames; a random policy scores
-about 40 there, and the agent 124 (README; 165 before a rounding change in the GRU). The issue asked for cartpole_balance, but a
-random policy scores 357 ± 36 there (the pole starts upright) and the debug agent needs far more
+about 40 there, and the agent 124 (README; 165 before a rounding change in the GRU). The issue
+asked for cartpole_balance, but a random policy scores 357 ± 36 there (the pole starts upright)
+and the debug agent needs far more
 than a test's budget to leave it: 448 ± 81 over 3 seeds after 30,000 frames and 7 minutes on
 this 2-core machine (``benchmarks/results/learning-cpu.md`` has the long curves of both tasks).
 
