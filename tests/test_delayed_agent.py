@@ -371,10 +371,9 @@ def test_an_episode_start_inside_a_block_restarts_the_filter(model, K, prior):
         np.testing.assert_allclose(np.asarray(a)[:, s:], np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize(
-    ("model", "K", "prior"),
-    [("exact", 2, "closed_loop"), ("paper", 2, "open_loop")],  # collapsed: test_expected.py
-)
+# One case: the tree's remat is tested per model in test_expected.py; here the agent's wiring
+# (the filter and, through prior="open_loop", the open-loop prior's call of the tree).
+@pytest.mark.parametrize(("model", "K", "prior"), [("paper", 2, "open_loop")])
 def test_remat_filter_has_the_same_values_and_gradients(model, K, prior):
     """``remat=True`` recomputes the delay tree in the backward pass: the filter's outputs and
     their gradient with respect to the RSSM are those of the kept tree."""
