@@ -494,7 +494,7 @@ def test_rssm_core_and_logits_match_numpy_block_gru(rssm_setup):
     @jax.jit
     def maps(params, h, z, a, token):
         core = rssm.net.apply(params, h, z, a, method=RSSMNet.core)
-        post = rssm.net.apply(params, h, token, method=RSSMNet.post_logits)
+        post = rssm.posterior(params, h, token)  # through posterior_input and _from
         return core, rssm.prior(params, h), post
 
     got, prior, post = maps(params, f32(h), f32(z), f32(a), f32(token))
@@ -506,6 +506,27 @@ def test_rssm_core_and_logits_match_numpy_block_gru(rssm_setup):
     x = np.concatenate([h, token], -1)
     want_post = np_linear(p["post_out"], np_mlp(p["post_mlp"], x)).reshape(B, 4, 3)
     np.testing.assert_allclose(np.asarray(post), want_post, rtol=1e-5, atol=1e-5)
+
+
+def test_posterior_split_at_the_tokens_is_the_mlp_over_their_concatenation():
+    """``post_input`` (the tokens' product, hoisted out of the filter's scan) then
+    ``post_logits`` is the posterior MLP over ``[h, x]``, for two hidden layers as for one."""
+    net = RSSMNet(deter=32, hidden=16, stoch=4, classes=3, blocks=4, obslayers=2)
+    rng = np.random.default_rng(403)
+    h, z = rng.normal(size=(5, 32)), rng.uniform(size=(5, 4, 3))
+    a, token = rng.normal(size=(5, A_SIZE)), rng.normal(size=(5, TOKEN))
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    params = randomize(net.init(jax.random.key(1), f32(h), f32(z), f32(a), f32(token)), 8)
+    post_in = net.apply(params, f32(token), method=RSSMNet.post_input)
+    got = jax.jit(lambda p, h, x: net.apply(p, h, x, method=RSSMNet.post_logits))(
+        params, f32(h), post_in
+    )
+    p = params["params"]
+    assert len(p["post_mlp"]) == 2
+    x = np.concatenate([h, token], -1)
+    want = np_linear(p["post_out"], np_mlp(p["post_mlp"], x)).reshape(5, 4, 3)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)
+    assert np.abs(want).max() > 0.1
 
 
 def test_rssm_observe_shapes_and_equals_obs_step_loop(rssm_setup):

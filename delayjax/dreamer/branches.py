@@ -23,11 +23,13 @@ class Branch(NamedTuple):
 
 
 class StepInput(NamedTuple):
-    """Per-step inputs of the filter: the observation's tokens ``[..., N]``, whether the step is
-    observed (bool; else ``z`` comes from the prior) and the Gumbel noise of its ``z`` sample
-    ``[..., stoch, classes]``, shared by the step's branches (common random numbers)."""
+    """Per-step inputs of the filter: the observation's part of the posterior's first layer
+    (``RSSM.posterior_input`` of its tokens, ``[..., hidden]``, computed before the filter's
+    scan and shared by the branches), whether the step is observed (bool; else ``z`` comes from
+    the prior) and the Gumbel noise of its ``z`` sample ``[..., stoch, classes]``, shared by
+    the step's branches (common random numbers)."""
 
-    token: jax.Array
+    post_in: jax.Array
     observed: jax.Array
     noise: jax.Array
 

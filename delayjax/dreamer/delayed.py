@@ -308,7 +308,8 @@ class DelayedDreamer(DelayedActing, Dreamer):
         def step(s: Branch, action: jax.Array, x: StepInput) -> Branch:
             deter = rssm.core(p, s.deter[None], s.stoch[None], action[None])[0]
             prior = unimix(rssm.prior(p, deter), mix)
-            post = jnp.where(x.observed, unimix(rssm.posterior(p, deter, x.token), mix), prior)
+            post = unimix(rssm.posterior_from(p, deter, x.post_in), mix)
+            post = jnp.where(x.observed, post, prior)
             return Branch(deter, rssm.sample_noise(post, x.noise), post, prior)
 
         return step
@@ -363,7 +364,7 @@ class DelayedDreamer(DelayedActing, Dreamer):
           p: RSSM parameters. start: the state before step 0 ``[B]``.
           issued: ``[B, dmax_a + T, A]`` issued actions; step ``k`` executes
             ``issued[k + dmax_a - e_k]`` (``expected_latent``'s convention).
-          inputs: ``StepInput`` ``[B, T]``: tokens, whether each step is observed, noise.
+          inputs: ``StepInput`` ``[B, T]``: posterior inputs, whether observed, noise.
           resets: bool ``[B, T]``, the step starts an episode; reports: int ``[B, T]``,
             ``e_{k-1}`` when known, else ``-1``. pmf: the action-delay pmf.
           ages: int ``[B, T]`` executed ages of a path belief; ``None``: the ``expected`` tree,
@@ -391,19 +392,19 @@ class DelayedDreamer(DelayedActing, Dreamer):
         _, out = jax.lax.scan(body, start, swap_tree((actions, inputs, resets)))
         return swap_tree(out)
 
-    def window_inputs(self, tokens: jax.Array, batch: dict, noise: jax.Array):
+    def window_inputs(self, post_in: jax.Array, batch: dict, noise: jax.Array):
         """:meth:`filter`'s inputs for steps ``1..T`` of a replay window ``batch`` ``[B, 1 + T]``
-        (``tokens`` ``[B, T, N]`` of its observations ``1..T``, ``noise`` ``[B, T, stoch,
+        (``post_in`` ``[B, T, hidden]`` of its observations ``1..T``, ``noise`` ``[B, T, stoch,
         classes]``): ``(issued [B, dmax_a + T, A], StepInput [B, T], resets, reports)``.
 
         Step ``k`` goes from record ``k`` to ``k + 1`` and executes ``a_{k - e_k}``; the
         actions before the window come from record 0's buffer, the others from the records;
         ``resets`` are the records' ``is_first`` and ``reports`` their ``prev_age``."""
-        B, T = tokens.shape[:2]
+        B, T = post_in.shape[:2]
         d, N = self.dmax_action, self.buffer_size
         before = batch["action_buffer"][:, 0, N - d :]
         issued = jnp.concatenate([before, batch["action"][:, :-1]], 1)
-        inputs = StepInput(tokens, jnp.ones((B, T), bool), noise)
+        inputs = StepInput(post_in, jnp.ones((B, T), bool), noise)
         return issued, inputs, batch["is_first"][:, 1:], batch["prev_age"][:, :-1].astype(jnp.int32)
 
     def observe(self, params, start, tokens, batch, key, delay):
@@ -418,12 +419,12 @@ class DelayedDreamer(DelayedActing, Dreamer):
     def observe_noise(self, params, start, tokens, batch, pmf, noise, open_noise=None):
         """:meth:`observe` with its Gumbel noise given ``[B, T, stoch, classes]``: the filter's,
         and the open-loop prior's branches' (only used by that prior)."""
-        belief, (B, T) = self.train_belief, tokens.shape[:2]
-        issued, inputs, resets, reports = self.window_inputs(tokens, batch, noise)
+        belief, (B, T), p = self.train_belief, tokens.shape[:2], params["rssm"]
+        post_in = self.rssm.posterior_input(p, tokens)  # every step's in one product
+        issued, inputs, resets, reports = self.window_inputs(post_in, batch, noise)
         ages = belief.path(pmf, reports.reshape(-1), 1, self.model)  # each step from its report
         if ages is not None:  # every replayed step is observed: its report is known
             ages = belief.reported(ages.reshape(B, T), batch["executed_age"][:, :-1])
-        p = params["rssm"]
         K = 1 if self.open_loop else None
         out = self.filter(p, start, issued, inputs, resets, reports, pmf, ages, K=K)
         post = RSSMState(out.deter, out.stoch)

@@ -77,8 +77,9 @@ class DelayedActing:
         report = jnp.where(first, 0, carry.report)
         reports = jnp.where(i == 0, report[:, None], -1)
         observed = i[None] == gap[:, None] - 1
-        tokens = jnp.broadcast_to(token[:, None], (E, G, token.shape[-1]))
-        inputs = StepInput(tokens, observed, gumbel_noise(key, E, G, (c.stoch, c.classes)))
+        post_in = self.rssm.posterior_input(p, token)  # once, before the steps that share it
+        post_in = jnp.broadcast_to(post_in[:, None], (E, G, post_in.shape[-1]))
+        inputs = StepInput(post_in, observed, gumbel_noise(key, E, G, (c.stoch, c.classes)))
         belief, ages = self.train_belief, None
         if true_ages is not None:
             ages = self._true_path(true_ages, t, carry.held_at, G)

@@ -68,7 +68,8 @@ class RSSMNet(nn.Module):
     def __call__(self, deter: jax.Array, stoch: jax.Array, action: jax.Array, token: jax.Array):
         """Touches every parameter (used by ``init``)."""
         deter = self.core(deter, stoch, action)
-        return self.prior_logits(deter), self.post_logits(deter, token)
+        x = self.post_mlp(jnp.concatenate([deter, token.astype(deter.dtype)], -1))
+        return self.prior_logits(deter), self.post_out(x)
 
     def core(self, deter: jax.Array, stoch: jax.Array, action: jax.Array) -> jax.Array:
         """Block GRU ``h_t = f(h_{t-1}, z_{t-1}, a_{t-1})``: ``[B, deter]``."""
@@ -92,9 +93,33 @@ class RSSMNet(nn.Module):
         x = self.prior_out(self.prior_mlp(deter))
         return x.reshape((*x.shape[:-1], self.stoch, self.classes)).astype(jnp.float32)
 
-    def post_logits(self, deter: jax.Array, token: jax.Array) -> jax.Array:
-        """``q(z_t | h_t, x_t)`` logits ``[B, stoch, classes]`` (float32)."""
-        x = self.post_mlp(jnp.concatenate([deter, token.astype(deter.dtype)], -1))
+    def _post_layers(self) -> list[dict]:
+        """The parameters of the posterior MLP's layers (the first a ``DenseNormAct`` over
+        ``[h_t, x_t]``, its kernel ``[deter + N, hidden]``), as ``post_mlp`` created them."""
+        layers = self.post_mlp.variables["params"]
+        return [layers[f"DenseNormAct_{i}"] for i in range(self.obslayers)]
+
+    def post_input(self, token: jax.Array) -> jax.Array:
+        """The observation's part of the posterior's first layer, ``x_t @ W_x`` ``[..., hidden]``
+        (float32). It depends on the observation alone, so a filter computes it for every step
+        in one product before its scan rather than once per step (and per branch) inside it."""
+        kernel = self._post_layers()[0]["Linear_0"]["kernel"][self.deter :]
+        d = self.dtype
+        return jnp.matmul(token.astype(d), kernel.astype(d), preferred_element_type=jnp.float32)
+
+    def post_logits(self, deter: jax.Array, post_in: jax.Array) -> jax.Array:
+        """``q(z_t | h_t, x_t)`` logits ``[B, stoch, classes]`` (float32), given ``x_t``'s part
+        of the first layer (:meth:`post_input`): ``[h_t, x_t] @ W = h_t @ W_h + x_t @ W_x``,
+        the two products added in float32."""
+        d, (first, *rest) = self.dtype, self._post_layers()
+        lin = first["Linear_0"]
+        kernel = lin["kernel"][: self.deter].astype(d)
+        x = jnp.matmul(deter.astype(d), kernel, preferred_element_type=jnp.float32)
+        x = x + post_in + lin["bias"].astype(jnp.float32)
+        norm = RMSNorm(dtype=d, parent=None)  # applied to the given parameters, not a child
+        x = jax.nn.silu(norm.apply({"params": first["RMSNorm_0"]}, x))
+        for layer in rest:
+            x = DenseNormAct(self.hidden, dtype=d, parent=None).apply({"params": layer}, x)
         x = self.post_out(x)
         return x.reshape((*x.shape[:-1], self.stoch, self.classes)).astype(jnp.float32)
 
@@ -199,8 +224,18 @@ class RSSM:
     def prior(self, params: Params, deter: jax.Array) -> jax.Array:
         return self.net.apply(params, deter, method=RSSMNet.prior_logits)
 
+    def posterior_input(self, params: Params, token: jax.Array) -> jax.Array:
+        """The observation's part of the posterior's first layer ``[..., hidden]`` (float32) for
+        tokens ``[..., N]``: the ``post_in`` of :meth:`posterior_from`."""
+        return self.net.apply(params, token, method=RSSMNet.post_input)
+
+    def posterior_from(self, params: Params, deter: jax.Array, post_in: jax.Array) -> jax.Array:
+        """Posterior logits from ``h_t`` and :meth:`posterior_input` of the step's tokens."""
+        return self.net.apply(params, deter, post_in, method=RSSMNet.post_logits)
+
     def posterior(self, params: Params, deter: jax.Array, token: jax.Array) -> jax.Array:
-        return self.net.apply(params, deter, token, method=RSSMNet.post_logits)
+        """Posterior logits ``[..., stoch, classes]`` from ``h_t`` and the tokens ``x_t``."""
+        return self.posterior_from(params, deter, self.posterior_input(params, token))
 
     def img_step(
         self, params: Params, state: RSSMState, action: jax.Array, key: jax.Array
@@ -229,22 +264,24 @@ class RSSM:
         """Posterior step; ``reset`` (bool ``[B]``) starts an episode from the zero state and
         zero action. Returns ``(s_t, posterior logits)``."""
         noise = self.noise(key, token.shape[:-1])
-        return self.obs_step_noise(params, state, action, token, reset, noise)
+        post_in = self.posterior_input(params, token)
+        return self.obs_step_noise(params, state, action, post_in, reset, noise)
 
     def obs_step_noise(
         self,
         params: Params,
         state: RSSMState,
         action: jax.Array,
-        token: jax.Array,
+        post_in: jax.Array,
         reset: jax.Array,
         noise: jax.Array,
     ) -> tuple[RSSMState, jax.Array]:
-        """:meth:`obs_step` given its Gumbel noise ``[B, stoch, classes]``."""
+        """:meth:`obs_step` given its Gumbel noise ``[B, stoch, classes]`` and the tokens' part
+        of the posterior, :meth:`posterior_input` ``[B, hidden]``."""
         keep = ~jnp.asarray(reset, bool)
         state, action = _mask((state, action), keep)
         deter = self.core(params, state.deter, state.stoch, action)
-        logits = self.posterior(params, deter, token)
+        logits = self.posterior_from(params, deter, post_in)
         return RSSMState(deter, self.sample_noise(unimix(logits, self.unimix), noise)), logits
 
     def noise(self, key: jax.Array, batch_shape: tuple[int, ...]) -> jax.Array:
@@ -275,14 +312,15 @@ class RSSM:
         Returns ``(last state [B], states [B, T], posterior logits [B, T, stoch, classes])``.
         """
         noise = self.step_noise(jax.random.split(key, tokens.shape[1]), tokens.shape[:1])
+        post_in = self.posterior_input(params, tokens)  # all steps in one product
 
         def step(carry: RSSMState, inputs):
-            token, action, reset, n = inputs
-            carry, logits = self.obs_step_noise(params, carry, action, token, reset, n)
+            x, action, reset, n = inputs
+            carry, logits = self.obs_step_noise(params, carry, action, x, reset, n)
             return carry, (carry, logits)
 
         last, (states, logits) = jax.lax.scan(
-            step, state, (*_swap((tokens, prev_actions, resets)), noise)
+            step, state, (*_swap((post_in, prev_actions, resets)), noise)
         )
         return last, _swap(states), _swap(logits)
 
