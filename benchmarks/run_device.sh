@@ -3,7 +3,8 @@
 # GPU machine where delayjax's dependencies import (MuJoCo included). Each finished benchmark is
 # appended at once to $OUT/<part>.jsonl (DELAYJAX_BENCH_JSONL, see benchmarks/conftest.py), so a
 # part cut short by its time cap keeps what it measured.
-#   benchmarks/run_device.sh [all|expected|env|render|train|core|delayed|baselines|lease|fidelity]
+#   benchmarks/run_device.sh [all|expected|env|render|train|core|delayed|baselines|lease|fidelity|
+#                             physics]
 #   (OUT: ./bench-out)
 # (all = expected, env, render; train, the DreamerV3 speed benchmark, runs only when named;
 #  core = env and train in one call: the MJX env cases compile in the background while the
@@ -20,6 +21,9 @@
 #  accelerator: 3 tasks x action delays 2, 4, 8, one process per cell side by side, stopped after
 #  DELAYJAX_FIDELITY_S seconds, default 540; results resume in a later call; the report
 #  fidelity-accelerator.md, its figures and the result files in fidelity.tgz)
+#  physics = issue 25 step 3: mjx.step with impl jax against impl warp (MuJoCo Warp), finger and
+#  walker, parity with dm_control and steps/s at 1 to 4096 worlds (benchmarks/physics_impl.py, to
+#  physics_impl.jsonl); needs warp-lang==1.18.0 installed (its 149 MB wheel exceeds what a call carries)
 # Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
 # python benchmarks/report_env.py $OUT/env.jsonl; render rates are in render.jsonl's extra_info.
 set -u
@@ -119,4 +123,8 @@ if [[ $part == fidelity ]]; then
   python3 -m experiments.fidelity --size accelerator --report-only \
     --root runs/fidelity-accelerator --out "$out/fidelity-accelerator.md" | tail -n 1
   tar -czf "$out/fidelity.tgz" runs/fidelity-accelerator "$out"/fidelity-accelerator 2>/dev/null
+fi
+if [[ $part == physics ]]; then
+  XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 560 python3 benchmarks/physics_impl.py \
+    --out "$out/physics_impl.jsonl" 2>&1 | tail -n 20
 fi
