@@ -94,7 +94,8 @@ def test_the_quick_start_ends_clearly_above_a_random_policy(tmp_path):
     # The margin: the agent's mean must exceed the random policy's by three standard errors of
     # the random mean (one-sided, p < 0.002 that a policy no better than random gets there over
     # these episodes) and by at least 50 (5% of the task's range), so that a real but negligible
-    # gain does not count as learning. Measured: 123.8 against 39.2 (165.0 before 501e775).
+    # gain does not count as learning. Measured: 123.6 against 39.2 (123.8 before 6750702,
+    # 165.0 before 501e775).
     sem = random.std(ddof=1) / np.sqrt(random.size)
     margin = max(3 * sem, 50.0)
     assert agent[0] > random.mean() + margin, (agent, random.mean(), random.std(ddof=1))
