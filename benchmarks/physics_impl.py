@@ -90,9 +90,10 @@ def rollout_fn(m, impl: str, n_substeps: int):
     return jax.jit(jax.vmap(one))
 
 
-def parity(task: str, impl: str, n: int, horizon: int, seed: int, physics=None) -> dict:
-    """Max abs qpos error of ``mjx.step`` against dm_control after 1, 10 and ``horizon`` steps."""
-    mj_model, m, n_sub = model(task, impl, physics)
+def parity(task: str, built, impl: str, n: int, horizon: int, seed: int) -> dict:
+    """Max abs qpos error of ``mjx.step`` against dm_control after 1, 10 and ``horizon`` steps
+    (``built``: :func:`model`'s triple)."""
+    mj_model, m, n_sub = built
     qpos, qvel = dm_initial_states(task, n, seed)
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, (n, horizon, mj_model.nu))
@@ -103,9 +104,9 @@ def parity(task: str, impl: str, n: int, horizon: int, seed: int, physics=None) 
     return {f"qpos_err_{k}": float(err[k - 1]) for k in sorted({1, min(10, horizon), horizon})}
 
 
-def speed(task: str, impl: str, batch: int, steps: int, physics=None) -> tuple[float, float]:
+def speed(built, impl: str, batch: int, steps: int) -> tuple[float, float]:
     """Control steps per second of ``batch`` worlds, and the compile seconds."""
-    mj_model, m, n_sub = model(task, impl, physics)
+    mj_model, m, n_sub = built
     qpos = jnp.broadcast_to(jnp.asarray(mj_model.qpos0, jnp.float32), (batch, mj_model.nq))
     qvel = jnp.zeros((batch, mj_model.nv), jnp.float32)
     actions = jax.random.uniform(jax.random.key(0), (batch, steps, mj_model.nu), minval=-1)
@@ -140,9 +141,10 @@ def main(argv: list[str] | None = None) -> int:
     for task in args.tasks:
         for impl in args.impl:
             physics = sim.check_physics(args.physics, dmc.get_task(task).domain)
-            errs = parity(task, impl, args.n, args.horizon, args.seed, physics)
+            built = model(task, impl, physics)  # one model for the parity runs and every batch
+            errs = parity(task, built, impl, args.n, args.horizon, args.seed)
             for batch in args.batch:
-                rate, compile_s = speed(task, impl, batch, args.steps, physics)
+                rate, compile_s = speed(built, impl, batch, args.steps)
                 row = dict(task=task, impl=impl, physics=physics, batch=batch, steps_per_s=rate,
                            compile_s=compile_s, device=str(jax.devices()[0]), **errs)  # fmt: skip
                 print(json.dumps(row), flush=True)
