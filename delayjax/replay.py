@@ -20,6 +20,13 @@ so there are ``filled - L + 1`` valid starts per env. Such a window never crosse
 (its newest step is older than ``write``) and holds no overwritten step, also when its slots
 wrap around the end of the ring. ``sample`` draws the env and the start uniformly over these.
 
+Shards (data parallelism). With ``ReplayConfig.shards = S > 1`` the envs form ``S`` contiguous
+groups of ``num_envs / S``, and each group draws ``batch_size / S`` of the windows from its own
+envs with its own key (batch rows group-major). Laid out with its env axis split over ``S``
+devices (or a divisor of ``S``), the buffer is then sampled and written back without moving a
+window between devices. Each window is still uniform over envs and starts; the batch is
+stratified over the groups.
+
 Episode boundaries are not special: a window may span the end of one episode and the start of
 the next. The stored per-step flags (``is_first``, the continue flag) mark the boundary, and the
 world model resets its state where ``is_first`` is set, as DreamerV3's replay does.
@@ -65,15 +72,22 @@ class ReplayConfig:
         capacity: time steps stored per environment (the ring length).
         num_envs: environments that step together; every ``add`` writes one step for each.
         sequence_length: ``L``, the number of consecutive time steps in a sampled window.
+        shards: groups of envs that sample apart (module docstring); must divide ``num_envs``.
     """
 
     capacity: int
     num_envs: int
     sequence_length: int
+    shards: int = 1
 
     def __post_init__(self):
-        for name in ("capacity", "num_envs", "sequence_length"):
+        for name in ("capacity", "num_envs", "sequence_length", "shards"):
             positive_int(getattr(self, name), f"ReplayConfig.{name}")
+        if self.num_envs % self.shards:
+            raise ValueError(
+                f"ReplayConfig.shards ({self.shards}) must divide num_envs ({self.num_envs}): "
+                "every shard holds the same number of envs"
+            )
         if self.sequence_length > self.capacity:
             raise ValueError(
                 f"ReplayConfig.sequence_length ({self.sequence_length}) must be <= capacity "
@@ -224,8 +238,9 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int, config: ReplayCo
 
     The env is uniform over ``num_envs`` and, independently, the start time ``s`` is uniform over
     the ``filled - L + 1`` valid starts ``write - filled <= s <= write - L`` (module docstring),
-    so a window never holds an overwritten or unwritten step. Jittable with ``batch_size`` and
-    ``config`` static; the gather is one vectorised index per leaf.
+    so a window never holds an overwritten or unwritten step; with ``config.shards > 1``, per
+    shard (module docstring; ``batch_size`` must split over them). Jittable with ``batch_size``
+    and ``config`` static; the gather is one vectorised index per leaf (and shard).
 
     Behaviour before ``L`` steps are stored: if ``state.filled`` is concrete (outside ``jit``)
     this raises ``ValueError``. Under ``jit`` it cannot be checked; the windows then start at the
@@ -251,17 +266,46 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int, config: ReplayCo
             f"replay.sample: {int(filled)} steps stored per env, need sequence_length={L}; "
             "check can_sample(state, config) before sampling"
         )
+    S = config.shards
+    if S == 1:
+        return _draw(state.data, state.write, state.filled, key, batch_size, config)
+    if batch_size % S:
+        raise ValueError(
+            f"replay.sample: batch_size {batch_size} does not split over the replay's {S} "
+            f"shards; use a multiple of {S}"
+        )
+    per = config.num_envs // S
+    draw = lambda data, k: _draw(data, state.write, state.filled, k, batch_size // S, config)  # noqa: E731
+    batch, (env, start) = jax.vmap(draw)(_grouped(state.data, S), jax.random.split(key, S))
+    env = env + per * jnp.arange(S, dtype=jnp.int32)[:, None]  # group-local -> global env
+    return _flat(batch), (env.reshape(-1), start.reshape(-1))
+
+
+def _grouped(tree, shards: int):
+    """Leaves ``[S * n, ...] -> [S, n, ...]``."""
+    return jax.tree.map(lambda x: x.reshape(shards, x.shape[0] // shards, *x.shape[1:]), tree)
+
+
+def _flat(tree):
+    """Leaves ``[S, n, ...] -> [S * n, ...]``."""
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), tree)
+
+
+def _draw(data, write, filled, key, batch_size: int, config: ReplayConfig):
+    """``sample`` over the envs of ``data`` (``[envs, capacity, ...]`` leaves)."""
+    L = config.sequence_length
+    num_envs = jax.tree.leaves(data)[0].shape[0]
     key_env, key_start = jax.random.split(key)
-    env = jax.random.randint(key_env, (batch_size,), 0, config.num_envs, dtype=jnp.int32)
-    num_starts = jnp.maximum(state.filled - L + 1, 1)
+    env = jax.random.randint(key_env, (batch_size,), 0, num_envs, dtype=jnp.int32)
+    num_starts = jnp.maximum(filled - L + 1, 1)
     offset = jax.random.randint(key_start, (batch_size,), 0, num_starts, dtype=jnp.int32)
-    start = state.write - state.filled + offset
+    start = write - filled + offset
     slots = _window_times(start, L) % config.capacity  # [B, L]
-    batch = jax.tree.map(lambda x: x[env[:, None], slots], state.data)
+    batch = jax.tree.map(lambda x: x[env[:, None], slots], data)
     return batch, (env, start)
 
 
-def update(state: ReplayState, indices, values: Mapping[str, Any]) -> ReplayState:
+def update(state: ReplayState, indices, values: Mapping[str, Any], shards: int = 1) -> ReplayState:
     """Write per-step values back into sampled windows (DreamerV3's replay context); jittable.
 
     For each key of ``values``, ``state.data[key]`` (an array or a pytree) gets, at env
@@ -276,6 +320,8 @@ def update(state: ReplayState, indices, values: Mapping[str, Any]) -> ReplayStat
         values: dict from existing data keys to pytrees of the stored structure under that key,
             leaves ``[B, L, *leaf_shape]`` with the stored dtype (checked at trace time). ``L``
             is read from the values (normally ``config.sequence_length``).
+        shards: the ``config.shards`` of the ``sample`` that drew ``indices``: each shard's
+            rows are written into its own envs only (module docstring).
 
     Returns:
         The buffer with the values written; ``write`` and ``filled`` unchanged.
@@ -300,15 +346,34 @@ def update(state: ReplayState, indices, values: Mapping[str, Any]) -> ReplayStat
             f"replay.update: indices have shapes {env.shape}, {start.shape}; values have "
             f"batch size {batch_size}"
         )
-    capacity = jax.tree.leaves(state.data)[0].shape[1]
+    num_envs, capacity = jax.tree.leaves(state.data)[0].shape[:2]
+    positive_int(shards, "shards", numpy=False)
+    if num_envs % shards or batch_size % shards:
+        raise ValueError(
+            f"replay.update: {shards} shards must divide the {num_envs} envs and the batch "
+            f"size {batch_size}"
+        )
     times = _window_times(start, L)  # [B, L]
     stored = (times >= state.write - state.filled) & (times < state.write)
     # Skipped steps get an out-of-range slot, which mode="drop" discards.
     slots = jnp.where(stored, times % capacity, capacity)
+    if shards == 1:
+        write = lambda x, v: _write(x, v, env, slots)  # noqa: E731
+    else:  # each shard's rows into its own envs, by group-local index
+        local = env.reshape(shards, -1) - num_envs // shards * jnp.arange(shards)[:, None]
+        group_slots = slots.reshape(shards, -1, L)
+
+        def write(x, v):
+            x, v = _grouped(x, shards), _grouped(v, shards)
+            return _flat(jax.vmap(_write)(x, v, local, group_slots))
+
     data = dict(state.data)
     for name, value in values.items():
         _check_leaves(f"replay.update[{name!r}]", value, data[name], (batch_size, L), 2)
-        data[name] = jax.tree.map(
-            lambda x, v: x.at[env[:, None], slots].set(v, mode="drop"), data[name], value
-        )
+        data[name] = jax.tree.map(write, data[name], value)
     return state.replace(data=data if type(state.data) is dict else type(state.data)(data))
+
+
+def _write(x: jax.Array, v: jax.Array, env: jax.Array, slots: jax.Array) -> jax.Array:
+    """``x[env[b], slots[b, l]] = v[b, l]``, out-of-range slots dropped."""
+    return x.at[env[:, None], slots].set(v, mode="drop")

@@ -12,7 +12,7 @@ import jax
 
 from delayjax import delays, envs, methods
 from delayjax.delays import DelayConfig
-from delayjax.training import Loop, LoopConfig, seed_mesh, windows_and_block
+from delayjax.training import Loop, LoopConfig, loop_mesh, windows_and_block
 from experiments.flags import RunSpec
 
 #: Jitted chunks (progress-bar updates) per report, at most.
@@ -135,9 +135,11 @@ def build(args: RunSpec, delay: DelayConfig) -> tuple[Loop, RunParts]:
         max_replay_bytes=_replay_budget(),
         diag_steps=max(1, min(delay.dmax_obs or 8, windows.trained)),
         diag_micro=max(2, min(4, windows.batch_size)),
+        data_shards=args.data_parallel,
     )
-    # several seeds spread over the local devices (the most that divide them; one: no mesh)
-    mesh = seed_mesh(args.seeds) if args.seeds > 1 else None
+    # each agent's data over the most local devices that divide --data-parallel, the seeds over
+    # what is left (the most that divide them); one device: no mesh
+    mesh = loop_mesh(args.seeds, args.data_parallel)
     loop = Loop(agent, train_env, config, seeds=args.seeds, mesh=mesh)
     eval_env = None
     if args.eval_every:

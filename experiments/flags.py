@@ -57,21 +57,10 @@ MAX_ACTION_REPEAT = 1000
 #: Flags that do not change the training computation, so they may differ on --resume
 #: (evaluation draws its own keys).
 RUN_ONLY_FLAGS = (
-    "eval_every",
-    "eval_episodes",
-    "random_baseline",
-    "logdir",
-    "no_logdir",
-    "resume",
-    "from_step",
-    "dry_run",
-    "checkpoint_every",
-    "keep_checkpoints",
-    "checkpoint_replay",
-    "progress",
-    "compilation_cache",
-    "verbose",
-)
+    "eval_every", "eval_episodes", "random_baseline", "logdir", "no_logdir", "resume",
+    "from_step", "dry_run", "checkpoint_every", "keep_checkpoints", "checkpoint_replay",
+    "progress", "compilation_cache", "verbose",
+)  # fmt: skip
 
 #: Defaults of --frames, --num-envs, --train-ratio: the recipe's, and a few CPU minutes for debug.
 RUN_DEFAULTS = {"recipe": (1_000_000, 16, 512.0), "debug": (2000, 4, 32.0)}
@@ -215,7 +204,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--preset debug.",
     )
     parser.add_argument(
-        "--seeds", type=int, default=1, help="independent agents trained in one program (vmap)."
+        "--seeds", type=int, default=1, help="independent agents in one program, over the devices."
+    )
+    parser.add_argument(
+        "--data-parallel",
+        type=int,
+        default=1,
+        metavar="N",
+        help="split each agent's envs, replay and batch over N devices; the replay samples in "
+        "N env groups (N divides --num-envs and the batch), the same on fewer devices.",
     )
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the whole run.")
     parser.add_argument(
@@ -366,7 +363,8 @@ def check_args(parsed: argparse.Namespace) -> RunSpec:
             "train_ratio": ratio if args.train_ratio is None else args.train_ratio,
         }
     )
-    for name in ("frames", "num_envs", "seeds", "eval_episodes", "K", "keep_checkpoints"):
+    names = ("frames", "num_envs", "seeds", "data_parallel", "eval_episodes", "K")
+    for name in (*names, "keep_checkpoints"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.report_every is not None and args.report_every < 1:
@@ -382,6 +380,7 @@ def check_args(parsed: argparse.Namespace) -> RunSpec:
         )
     if not args.train_ratio > 0:
         raise ValueError(f"--train-ratio must be > 0, got {args.train_ratio}")
+    check_data_parallel(args)
     for flag in ("obs_delay", "action_delay"):
         check_delay_spec(getattr(args, flag))
     check_delay_mode(args)
@@ -391,6 +390,17 @@ def check_args(parsed: argparse.Namespace) -> RunSpec:
     if args.from_step is not None and args.resume is None:
         raise ValueError("--from-step N needs --resume DIR (the run whose checkpoint N to use)")
     return args
+
+
+def check_data_parallel(args: RunSpec) -> None:
+    """Refuses a ``--data-parallel`` that does not split the envs, or dtrpo's (it trains on
+    the whole rollout, not on sampled windows); the loop checks the batch's share."""
+    n = args.data_parallel
+    if n > 1 and args.method == "dtrpo":
+        raise ValueError("--data-parallel splits sampled windows; dtrpo trains on the whole "
+                         "rollout at once: use --seeds to spread it over devices")  # fmt: skip
+    if args.num_envs % n:
+        raise ValueError(f"--data-parallel {n} must divide --num-envs ({args.num_envs})")
 
 
 def check_delay_mode(args: RunSpec) -> None:

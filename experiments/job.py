@@ -27,6 +27,7 @@ from delayjax import __version__, delays
 from delayjax.agent import param_count
 from delayjax.baselines import SACConfig, TRPOConfig
 from delayjax.checkpoint import CheckpointError, DamagedCheckpointError
+from delayjax.training import DATA_AXIS, SEED_AXIS
 from experiments import rundir, scores
 from experiments.build import Plan, RunParts, build, delay_config
 from experiments.flags import MODEL_FREE, RunSpec, run_config
@@ -72,14 +73,25 @@ def describe(loop, args: RunSpec, info: RunParts, config) -> None:
         f"compute, batch {_batch_text(c)}, {_ratio_text(args, loop)}, seeds {args.seeds}."
     )
     print(f"{loop.describe_replay()} per seed.")
-    spread = "" if loop.mesh is None else f", the seeds spread over {loop.mesh.size} devices"
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}){spread}.")
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}){_spread(loop)}.")
     print(
         f"plan: {plan.frames:,} frames in {plan.reports} reports of "
         f"{plan.chunks_per_report * plan.frames_per_chunk:,} frames and "
         f"{plan.chunks_per_report * loop.updates_per_chunk} updates "
         f"({plan.chunks} chunks of {plan.frames_per_chunk:,} frames)."
     )
+
+
+def _spread(loop) -> str:
+    """How the loop's mesh lays the run out, for the plan's device line ("" on one device)."""
+    if loop.mesh is None:
+        return ""
+    shape = dict(loop.mesh.shape)
+    seeds, data = shape.get(SEED_AXIS, 1), shape.get(DATA_AXIS, 1)
+    if data == 1:
+        return f", the seeds spread over {seeds} devices"
+    text = f", each agent's data split over {data} devices ({loop.config.data_shards} env groups)"
+    return text + (f", the seeds over {seeds} such sets" if seeds > 1 else "")
 
 
 def _ratio_text(args: RunSpec, loop) -> str:

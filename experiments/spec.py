@@ -36,6 +36,7 @@ class RunSpec:
     num_envs: int
     train_ratio: float
     seeds: int
+    data_parallel: int
     seed: int
     precision: str | None
     report_every: int | None

@@ -685,3 +685,17 @@ def test_the_run_spec_holds_every_flag_and_is_frozen():
         spec.frames = 1
     other = spec.replace(frames=10)
     assert (other.frames, spec.frames, other.method) == (10, 2000, "dcac")
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--data-parallel", "3", "--num-envs", "4"], r"--data-parallel 3 must divide --num-envs"),
+        (["--data-parallel", "2", "--method", "dtrpo"], "dtrpo trains on the whole rollout"),
+        (["--data-parallel", "0"], "--data-parallel must be >= 1, got 0"),
+    ],
+)
+def test_a_data_parallel_that_cannot_split_the_run_is_refused(argv, message):
+    with pytest.raises(ValueError, match=message):
+        flags.parse_args(["--preset", "debug", *argv])
+    assert flags.parse_args(["--preset", "debug", "--data-parallel", "2"]).data_parallel == 2

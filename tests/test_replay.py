@@ -251,3 +251,73 @@ def test_update_and_add_contract_errors():
     bad["latent"] = bad["latent"].astype(np.float16)
     with pytest.raises(ValueError, match=r"leaf \['latent'\] is float16\[2, 3\]"):
         add_jit(state, bad)
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    shards=st.sampled_from([2, 3]),
+    per_shard=st.integers(1, 3),
+    extra_adds=st.integers(0, 20),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_sharded_windows_come_from_their_shards_envs_and_match_reference(
+    shards, per_shard, extra_adds, seed
+):
+    num_envs, L, capacity = shards * per_shard, 3, 6
+    config = ReplayConfig(capacity, num_envs, L, shards=shards)
+    state, ref = fill(config, L + extra_adds, seed)
+    rows = 4 * shards
+    batch, (env, start) = sample_jit(state, jax.random.key(seed), rows, config)
+    valid = ref.valid_starts(L)
+    for b in range(rows):
+        e, s = int(env[b]), int(start[b])
+        assert e // per_shard == b // 4  # rows are shard-major, each from its own envs
+        assert s in valid
+        want = ref.window(e, s, L)
+        for key in want:
+            np.testing.assert_array_equal(np.asarray(batch[key][b]), want[key])
+
+
+def test_sharded_sampling_is_uniform_within_each_shard():
+    config = ReplayConfig(capacity=8, num_envs=4, sequence_length=3, shards=2)
+    state, ref = fill(config, 13)
+    n = 24_000
+    _, (env, start) = sample_jit(state, jax.random.key(2), n, config)
+    env, start = np.asarray(env), np.asarray(start)
+    starts = sorted(ref.valid_starts(3))
+    for g in range(2):
+        rows = slice(g * n // 2, (g + 1) * n // 2)
+        cells = [(e, s) for e in (2 * g, 2 * g + 1) for s in starts]
+        pairs = list(zip(env[rows].tolist(), start[rows].tolist(), strict=True))
+        counts = np.array([pairs.count(c) for c in cells])
+        assert counts.sum() == n // 2  # nothing drawn outside the shard's envs or valid starts
+        m, k = len(cells), n // 2
+        assert np.max(np.abs(counts - k / m)) < 5 * np.sqrt(k / m * (1 - 1 / m))
+
+
+def test_sharded_update_writes_what_the_unsharded_one_writes():
+    """The same indices (one sharded sample) written back with ``shards`` and without: the
+    sharded write uses group-local env indices, which must land on the same global envs."""
+    config = ReplayConfig(capacity=9, num_envs=6, sequence_length=2, shards=3)
+    state, _ = fill(config, 14, seed=4)
+    # Windows that do not overlap, so that which of two writes wins is not in question.
+    env = jnp.array([0, 1, 2, 3, 5, 4], jnp.int32)
+    start = jnp.array([6, 9, 11, 8, 12, 10], jnp.int32)
+    values = {"latent": np.random.default_rng(3).uniform(5, 6, (6, 2, 3)).astype(np.float32)}
+    sharded = replay.update(state, (env, start), values, shards=3)
+    plain = replay.update(state, (env, start), values)
+    jax.tree.map(np.testing.assert_array_equal, sharded, plain)
+    assert not np.array_equal(plain.data["latent"], state.data["latent"])
+    with pytest.raises(ValueError, match="4 shards must divide the 6 envs and the batch size 6"):
+        replay.update(state, (env, start), values, shards=4)
+
+
+def test_shard_config_errors():
+    with pytest.raises(ValueError, match=r"shards \(4\) must divide num_envs \(6\)"):
+        ReplayConfig(capacity=4, num_envs=6, sequence_length=2, shards=4)
+    with pytest.raises(ValueError, match="shards must be a positive int"):
+        ReplayConfig(capacity=4, num_envs=6, sequence_length=2, shards=0)
+    config = ReplayConfig(capacity=4, num_envs=6, sequence_length=2, shards=3)
+    state, _ = fill(config, 3)
+    with pytest.raises(ValueError, match="batch_size 4 does not split over the replay's 3 shards"):
+        replay.sample(state, jax.random.key(0), 4, config)

@@ -1,6 +1,8 @@
-"""Seeds across devices (``Loop(mesh=...)``), on the CPU split into 4 devices by
-``--xla_force_host_platform_device_count`` in a child process (the suite's JAX has one device):
-the sharded loop is the vmapped one, each device holding its seeds."""
+"""The loop on a device mesh (``Loop(mesh=...)``), on the CPU split into 4 devices by
+``--xla_force_host_platform_device_count`` in child processes (the suite's JAX has one device):
+seeds across devices are the vmapped seeds, each device holding its seeds; one agent's data
+across devices is the one-device update of the same env groups, with the windows sampled where
+they are stored."""
 
 from __future__ import annotations
 
@@ -13,7 +15,17 @@ import jax
 import numpy as np
 import pytest
 
-from delayjax.training import SEED_AXIS, check_seed_mesh, seed_mesh
+from delayjax.training import (
+    DATA_AXIS,
+    SEED_AXIS,
+    Loop,
+    LoopConfig,
+    check_mesh,
+    check_seed_mesh,
+    data_mesh,
+    loop_mesh,
+    seed_mesh,
+)
 
 CHILD = textwrap.dedent(
     """
@@ -94,6 +106,130 @@ CHILD = textwrap.dedent(
 )
 
 
+DATA_CHILD = textwrap.dedent(
+    """
+    import contextlib, io, sys
+    import jax, numpy as np
+    from delayjax.checkpoint import Checkpoints
+    from delayjax.dreamer import Dreamer, preset
+    from delayjax.envs import LinearEnv, VectorEnv
+    from delayjax.training import Loop, LoopConfig, data_mesh
+    from experiments import train
+
+    assert jax.device_count() == 4, jax.devices()
+    raw = lambda w: (jax.random.key_data(w)  # noqa: E731
+                     if jax.dtypes.issubdtype(w.dtype, jax.dtypes.prng_key) else w)  # fmt: skip
+    said = io.StringIO()
+    with contextlib.redirect_stdout(said):
+        flags = ["--task", "cartpole_balance", "--obs", "proprio", "--preset", "debug"]
+        assert train.main([*flags, "--data-parallel", "4", "--dry-run"]) == 0
+        assert train.main([*flags, "--data-parallel", "2", "--seeds", "2", "--dry-run"]) == 0
+    said = said.getvalue()
+    assert "each agent's data split over 4 devices (4 env groups)." in said, said
+    assert "split over 2 devices (2 env groups), the seeds over 2 such sets." in said, said
+
+    env = LinearEnv(action_size=2, episode_length=12)
+    agent = Dreamer(preset("debug", batch_size=4, batch_length=8), (5,), 2)
+    config = LoopConfig(num_envs=4, train_ratio=32.0, capacity=64, blocks_per_chunk=12,
+                        data_shards=4)  # fmt: skip
+    mesh = data_mesh(4)
+    one = Loop(agent, VectorEnv(env, 4), config, fused=True)  # the same env groups, one device
+    spread = Loop(agent, VectorEnv(env, 4), config, fused=False, mesh=mesh)  # host-driven
+    key = jax.random.key(5)
+    # One update from the same state: the same computation but for the order of the sums.
+    state, _ = one.chunk(one.init(key))  # the replay is ready after one chunk
+    saved = jax.device_get(state)
+    update = jax.jit(lambda s, k: one.collect.update(agent, s, one.replay_config, k))
+    k = jax.random.key(7)
+    ref = jax.device_get(update(state, k))
+    placed = spread.place(saved)
+    got = jax.device_get(update(placed, k))
+    # The step each parameter took agrees to 1e-3 of the leaf's largest step (5e-5 measured);
+    # every other leaf of the training state (optimiser, normalisers) to 1e-3 of its scale.
+    params = (saved.train.params, ref[0].train.params, got[0].train.params)
+    for o, x, y in zip(*map(jax.tree.leaves, params), strict=True):
+        assert np.abs(y - x).max() <= 1e-3 * np.abs(x - o).max(), o.shape
+    for x, y in zip(*(jax.tree.leaves(t[0].train) for t in (ref, got)), strict=True):
+        if np.issubdtype(x.dtype, np.floating):
+            assert np.abs(y - x).max() <= 1e-3 * np.abs(x).max() + 1e-12, x.shape
+    for name in ref[1]:
+        np.testing.assert_allclose(ref[1][name], got[1][name], rtol=1e-4, atol=1e-5)
+    # Where the update's data goes: its gradient is summed across the devices (all-reduce); the
+    # only gather is the return normalisation's percentile over the imagined batch, so no
+    # window moves between devices.
+    text = update.lower(placed, k).compile().as_text()
+    ops = [line for line in text.splitlines() if "replica_groups=" in line]
+    gathers = [line for line in ops if " all-gather(" in line or "all-gather-start(" in line]
+    assert all("quantile" in line for line in gathers), gathers
+    assert any(" all-reduce(" in line and "transpose(jvp(" in line for line in ops)
+    assert not any(op in text for op in ("all-to-all(", "collective-permute(")), text[:2000]
+
+    # Two chunks of the loop: the stream before the first update agrees to the last bits, the
+    # parameters after 48 updates to 1e-3.
+    runs = []
+    for loop in (one, spread):
+        state, metrics = loop.chunk(loop.chunk(loop.init(key))[0])
+        runs.append(jax.device_get((state, metrics)))
+        if loop is spread:
+            split = [x for x in jax.tree.leaves((state.env, state.act, state.replay.data))
+                     if x.ndim and x.shape[0] == 4]  # fmt: skip
+            assert len(split) > 10, len(split)
+            for x in split:  # one env a device
+                assert x.addressable_shards[0].data.shape[0] == 1, x.sharding
+            for x in jax.tree.leaves((state.train, state.key, metrics)):
+                assert x.sharding.is_fully_replicated, x.sharding
+    (x, mx), (y, my) = runs
+    np.testing.assert_allclose(x.replay.data["obs"][:, :9], y.replay.data["obs"][:, :9],
+                               rtol=1e-6, atol=1e-7)  # fmt: skip
+    for u, v in zip(jax.tree.leaves(x.train.params), jax.tree.leaves(y.train.params)):
+        np.testing.assert_allclose(u, v, rtol=1e-3, atol=1e-5)
+    assert mx["updates_done"] == my["updates_done"] > 0
+
+    # A checkpoint of the split state restores onto 4, 2 and 1 devices and resumes on the
+    # same 4 bit-identically.
+    state = spread.chunk(spread.init(key))[0]
+    saved = jax.device_get(state)
+    ck = Checkpoints(sys.argv[1])
+    ck.save(1, state, {"data": 4})
+    straight = jax.device_get(spread.chunk(state))
+    for devices in (4, 2, 1):
+        other = spread if devices == 4 else Loop(
+            agent, VectorEnv(env, 4), config, fused=False,
+            mesh=data_mesh(2, devices=jax.devices()[:2]) if devices == 2 else None)  # fmt: skip
+        back = other.place(ck.restore(jax.eval_shape(other.init, key), {"data": 4}))
+        assert len(back.replay.data["obs"].sharding.device_set) == devices
+        for u, v in zip(jax.tree.leaves(saved), jax.tree.leaves(jax.device_get(back))):
+            np.testing.assert_array_equal(raw(u), raw(v))
+        if devices == 4:
+            resumed = jax.device_get(spread.chunk(back))
+            for u, v in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed)):
+                np.testing.assert_array_equal(raw(u), raw(v))
+    print("ok")
+    """
+)
+
+
+def _child(code: str, *args: str) -> None:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = " ".join(
+        filter(None, [env.get("XLA_FLAGS"), "--xla_force_host_platform_device_count=4"])
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=900, env=env
+    )
+    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-3000:]
+
+
+def test_data_parallel_is_the_one_device_update_and_its_checkpoints_move(tmp_path):
+    """One agent's 4 envs, replay and batch of 4 windows over 4 devices against the same env
+    groups on one device: one update from the same state agrees to float32 rounding (1e-5),
+    its program sums the gradient across devices and gathers no window, and the loop's stream
+    and parameters agree as for sharded seeds. A checkpoint restores onto 4, 2 and 1 devices
+    and resumes on 4 bit-identically. ``experiments.train --data-parallel`` lays the run out
+    as it says."""
+    _child(DATA_CHILD, str(tmp_path / "checkpoints"))
+
+
 def test_sharded_seeds_equal_vmapped_seeds_and_their_checkpoints_move(tmp_path):
     """4 seeds on 4 devices, fused and host-driven, against the same 4 seeds vmapped on one.
 
@@ -105,18 +241,7 @@ def test_sharded_seeds_equal_vmapped_seeds_and_their_checkpoints_move(tmp_path):
     (1e-7 here; the policy already acts through them) and the parameters to 1e-3 after it, as
     for vmapped seeds against separate runs (``test_dreamer_loop.py``).
     """
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = " ".join(
-        filter(None, [env.get("XLA_FLAGS"), "--xla_force_host_platform_device_count=4"])
-    )
-    done = subprocess.run(
-        [sys.executable, "-c", CHILD, str(tmp_path / "checkpoints")],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        env=env,
-    )
-    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-3000:]
+    _child(CHILD, str(tmp_path / "checkpoints"))
 
 
 def test_seed_mesh_takes_the_most_devices_that_divide_the_seeds():
@@ -142,3 +267,47 @@ def test_a_mesh_that_cannot_hold_the_seeds_is_a_clear_error():
         check_seed_mesh(other, 2)
     with pytest.raises(ValueError, match=r"must be a jax\.sharding\.Mesh"):
         check_seed_mesh("seeds", 2)
+
+
+def test_meshes_lay_data_then_seeds():
+    devices = [jax.devices()[0]] * 8  # the mesh's shape is what is checked, not placement
+    mesh = data_mesh(4, devices=devices)
+    assert mesh.axis_names == (DATA_AXIS,) and mesh.size == 4
+    mesh = data_mesh(2, seeds=6, devices=devices)  # 4 sets of 2 left: 3 divides 6
+    assert mesh.axis_names == (SEED_AXIS, DATA_AXIS) and dict(mesh.shape) == {"seeds": 3, "data": 2}
+    assert data_mesh(4, seeds=3, devices=devices).axis_names == (DATA_AXIS,)  # 2 sets: 1 | 3
+    # loop_mesh: the data over the most devices dividing data_shards, the seeds over the rest
+    assert loop_mesh(1, 1, devices) is None
+    assert loop_mesh(4, 1, devices).axis_names == (SEED_AXIS,)
+    assert dict(loop_mesh(1, 16, devices).shape) == {"data": 8}
+    assert dict(loop_mesh(2, 6, devices).shape) == {"data": 6}  # 6 | 6; 1 set left
+    assert dict(loop_mesh(2, 4, devices).shape) == {"seeds": 2, "data": 4}
+    assert loop_mesh(3, 5, devices[:4]).axis_names == (SEED_AXIS,)  # 5 cannot split over 2-4
+    with pytest.raises(ValueError, match="data >= 2, got 1"):
+        data_mesh(1, devices=devices)
+    with pytest.raises(ValueError, match="data=16 needs 16 devices, but 8 are given"):
+        data_mesh(16, devices=devices)
+
+
+def test_a_mesh_that_cannot_hold_the_data_is_a_clear_error():
+    devices = np.asarray(jax.devices()[:1] * 4)
+    data = jax.sharding.Mesh(devices, (DATA_AXIS,))
+    check_mesh(data, 1, 8, 4)
+    check_mesh(data, 1, 8, 8)  # two env groups a device
+    with pytest.raises(ValueError, match=r"data over 4 devices but LoopConfig\.data_shards is 2"):
+        check_mesh(data, 1, 8, 2)
+    with pytest.raises(ValueError, match="6 envs do not split over the mesh's 4 data devices"):
+        check_mesh(data, 1, 6, 4)
+    with pytest.raises(ValueError, match=r"mesh axes must be one of .*got \('data', 'seeds'\)"):
+        check_mesh(jax.sharding.Mesh(devices.reshape(2, 2), (DATA_AXIS, SEED_AXIS)), 2, 4, 2)
+    with pytest.raises(ValueError, match=r"3 seed\(s\) do not split"):
+        check_mesh(jax.sharding.Mesh(devices.reshape(2, 2), (SEED_AXIS, DATA_AXIS)), 3, 4, 2)
+    with pytest.raises(ValueError, match=r"data_shards \(3\) must divide num_envs \(4\)"):
+        LoopConfig(num_envs=4, data_shards=3)
+    from delayjax.dreamer import Dreamer, preset
+    from delayjax.envs import LinearEnv, VectorEnv
+
+    agent = Dreamer(preset("debug", batch_size=2, batch_length=4), (5,), 2)
+    env = VectorEnv(LinearEnv(action_size=2, episode_length=12), 4)
+    with pytest.raises(ValueError, match="data_shards=4 must divide the update's batch of 2"):
+        Loop(agent, env, LoopConfig(num_envs=4, train_ratio=16.0, capacity=64, data_shards=4))

@@ -56,7 +56,8 @@ class WorldModelStream:
             state.replay, k_sample, agent.config.batch_size, replay_config
         )
         new_train, post, metrics = agent.train(state.train, batch, k_train)
-        replay = rb.update(state.replay, (env, start + 1), agent.write_back(post))
+        indices, shards = (env, start + 1), replay_config.shards
+        replay = rb.update(state.replay, indices, agent.write_back(post), shards=shards)
         return state.replace(train=new_train, replay=replay), metrics
 
     def diagnose(self, agent, state, replay_config, key, steps: int, micro: int) -> dict:

@@ -7,7 +7,8 @@ records and what an update does is the agent family's collect strategy (:mod:`.c
 Updates wait until the replay holds ``train_start`` steps per environment (and at least one
 window). The host calls ``chunk`` repeatedly and only logs; ``seeds > 1`` trains independent
 agents in one program by ``vmap`` over the whole loop state (parameters, environments, replay
-and keys all differ); with a ``mesh`` (:mod:`.sharding`) that seed axis is spread over devices.
+and keys all differ); with a ``mesh`` (:mod:`.sharding`) that seed axis is spread over devices,
+and one agent's environments, replay and update batch over a data axis.
 
 Frames (what logs and budgets count) are policy steps times the action repeat.
 """
@@ -25,7 +26,7 @@ from delayjax import replay as rb
 from delayjax._checks import positive_int
 from delayjax.training import evaluate as ev
 from delayjax.training.collect import Collect, Windows
-from delayjax.training.sharding import check_seed_mesh
+from delayjax.training.sharding import check_mesh, seed_sharding, state_sharding
 from delayjax.training.state import LoopConfig, LoopState, block_shape
 
 
@@ -37,10 +38,13 @@ class Loop:
     ``metrics`` are means over the chunk of the training metrics (NaN-free zeros before
     training starts, with ``updates_done = 0``), plus ``episodes`` (finished in the chunk),
     ``return_sum`` and ``length_sum`` over them. With ``seeds > 1``, ``init`` takes one key
-    and every leaf of the state and metrics has a leading ``[seeds]`` axis; ``mesh`` (a one-axis
-    ``seeds`` mesh, :func:`.sharding.seed_mesh`) places that axis on its devices, each holding
-    its seeds' parameters, optimiser, replay and environments. ``chunk`` donates
-    its input state.
+    and every leaf of the state and metrics has a leading ``[seeds]`` axis. ``mesh``
+    (:mod:`.sharding`) places the state on devices: a ``seeds`` axis
+    (:func:`.sharding.seed_mesh`) splits the seeds, each device holding its seeds' parameters,
+    optimiser, replay and environments; a ``data`` axis (:func:`.sharding.data_mesh`, with
+    ``config.data_shards`` a multiple of its size) splits each agent's environments, replay and
+    update batch, with the parameters replicated and the gradient summed across it. ``chunk``
+    donates its input state.
 
     ``fused``: one jitted program per chunk (the default on accelerators). On XLA's CPU backend
     convolution gradients inside a loop run about 9x slower than outside one
@@ -75,7 +79,14 @@ class Loop:
         positive_int(seeds, "seeds", numpy=False)
         self.agent, self.env, self.config, self.seeds = agent, env, config, seeds
         self.collect = collect
-        self.replay_config = rb.ReplayConfig(config.capacity, config.num_envs, self.windows.length)
+        if self.windows.batch_size % config.data_shards:
+            raise ValueError(
+                f"LoopConfig.data_shards={config.data_shards} must divide the update's batch of "
+                f"{self.windows.batch_size} windows (each shard samples its part)"
+            )
+        self.replay_config = rb.ReplayConfig(
+            config.capacity, config.num_envs, self.windows.length, shards=config.data_shards
+        )
         need = self.replay_bytes() * seeds
         if config.max_replay_bytes is not None and need > config.max_replay_bytes:
             raise ValueError(
@@ -84,23 +95,30 @@ class Loop:
                 f"({self.describe_replay()}); lower capacity, num_envs or seeds"
             )
         self.fused = jax.default_backend() != "cpu" if fused is None else bool(fused)
-        self.mesh, self.sharding = mesh, None if mesh is None else check_seed_mesh(mesh, seeds)
-        # Outputs that carry the seed axis stay on the mesh; the inputs' placement does the rest.
-        on_mesh = {} if mesh is None else dict(out_shardings=self.sharding)
-        batched = self._batched
+        self.mesh, self.sharding, metrics = mesh, None, None
+        init = self._init_one
         if seeds > 1:
-            split = lambda key: jax.vmap(self._init_one)(jax.random.split(key, seeds))  # noqa: E731
-            self.init = jax.jit(split, **on_mesh)
-        else:
-            self.init = jax.jit(self._init_one)
+            init = lambda key: jax.vmap(self._init_one)(jax.random.split(key, seeds))  # noqa: E731
+        if mesh is not None:
+            check_mesh(mesh, seeds, config.num_envs, config.data_shards)
+            shapes = jax.eval_shape(init, jax.random.key(0))
+            self.sharding = state_sharding(mesh, shapes, seeds, config.num_envs)
+            metrics = seed_sharding(mesh, seeds)
+        # Outputs stay on the mesh as laid out; the inputs' placement does the rest.
+        on_mesh = lambda *out: {} if mesh is None else dict(out_shardings=out)  # noqa: E731
+        batched = self._batched
+        self.init = jax.jit(init, **({} if mesh is None else dict(out_shardings=self.sharding)))
         self._diagnose = jax.jit(batched(self._diagnose_one))
         self._compiled: dict = {}  # evaluation and rollout programs by (kind, env, steps)
         if self.fused:
-            self.chunk = jax.jit(batched(self._chunk_one), donate_argnums=0, **on_mesh)
+            out = on_mesh(self.sharding, metrics)
+            self.chunk = jax.jit(batched(self._chunk_one), donate_argnums=0, **out)
         else:
-            self._env_block = jax.jit(batched(self._env_block_one), donate_argnums=0, **on_mesh)
+            out = on_mesh(self.sharding, metrics, metrics)
+            self._env_block = jax.jit(batched(self._env_block_one), donate_argnums=0, **out)
             # No lax.cond here: XLA:CPU runs a conditional's branch as slowly as a loop body.
-            self._train_now = jax.jit(batched(self._train_step), donate_argnums=0, **on_mesh)
+            out = on_mesh(self.sharding, metrics)
+            self._train_now = jax.jit(batched(self._train_step), donate_argnums=0, **out)
             self._is_ready = jax.jit(batched(self._ready))
             self._reduce = jax.jit(batched(_reduce))
             self.chunk = self._chunk_host

@@ -39,6 +39,10 @@ class LoopConfig:
       diag_steps / diag_micro: horizon of the d-step prediction error (at most the batch
         length) and the most micro-batches of the gradient variance in ``Loop.diagnose`` (the
         largest count up to it that divides the batch size).
+      data_shards: env groups the replay samples apart (``ReplayConfig.shards``), each drawing
+        its share of an update's windows from its own envs; data parallelism lays one group or
+        more on each device of a mesh's data axis (:mod:`.sharding`). Must divide ``num_envs``
+        and the update's batch size. 1: one uniform draw over all envs.
     """
 
     num_envs: int = 16
@@ -50,9 +54,10 @@ class LoopConfig:
     max_replay_bytes: int | None = None
     diag_steps: int = 8
     diag_micro: int = 4
+    data_shards: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("num_envs", "capacity", "blocks_per_chunk", "max_denominator"):
+        for name in ("num_envs", "capacity", "blocks_per_chunk", "max_denominator", "data_shards"):
             positive_int(getattr(self, name), f"LoopConfig.{name}", numpy=False)
         if not self.train_ratio > 0:
             raise ValueError(f"LoopConfig.train_ratio must be > 0, got {self.train_ratio}")
@@ -60,6 +65,11 @@ class LoopConfig:
             raise ValueError(
                 f"LoopConfig needs diag_steps >= 1 and diag_micro >= 2, got {self.diag_steps}, "
                 f"{self.diag_micro}"
+            )
+        if self.num_envs % self.data_shards:
+            raise ValueError(
+                f"LoopConfig.data_shards ({self.data_shards}) must divide num_envs "
+                f"({self.num_envs}): every shard steps the same number of envs"
             )
         if self.train_start < 0:
             raise ValueError(f"LoopConfig.train_start must be >= 0, got {self.train_start}")
