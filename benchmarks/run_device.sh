@@ -4,7 +4,7 @@
 # appended at once to $OUT/<part>.jsonl (DELAYJAX_BENCH_JSONL, see benchmarks/conftest.py), so a
 # part cut short by its time cap keeps what it measured.
 #   benchmarks/run_device.sh [all|expected|env|render|train|core|delayed|baselines|lease|fidelity|
-#                             physics]
+#                             physics|multi]
 #   (OUT: ./bench-out)
 # (all = expected, env, render; train, the DreamerV3 speed benchmark, runs only when named;
 #  core = env and train in one call: the MJX env cases compile in the background while the
@@ -24,6 +24,9 @@
 #  physics = issue 25 step 3: mjx.step with impl jax against impl warp (MuJoCo Warp), finger and
 #  walker, parity with dm_control and steps/s at 1 to 4096 worlds (benchmarks/physics_impl.py, to
 #  physics_impl.jsonl); needs warp-lang==1.18.0 installed (its 149 MB wheel exceeds what a call carries)
+#  multi = issue 26's table on a host with several GPUs: size12m pixels updates with n seeds on n
+#  GPUs and one agent's batch 16n x 64 over n GPUs, n in 1, 2, 4, 8 (those present)
+#  (benchmarks/test_multi_device.py, to multi.jsonl; then python benchmarks/report_multi.py)
 # Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
 # python benchmarks/report_env.py $OUT/env.jsonl; render rates are in render.jsonl's extra_info.
 set -u
@@ -127,4 +130,9 @@ fi
 if [[ $part == physics ]]; then
   XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 560 python3 benchmarks/physics_impl.py \
     --out "$out/physics_impl.jsonl" 2>&1 | tail -n 20
+fi
+if [[ $part == multi ]]; then
+  DELAYJAX_BENCH_JSONL="$out/multi.jsonl" timeout 560 "${bench[@]}" \
+    benchmarks/test_multi_device.py 2>&1 | tail -3
+  python3 benchmarks/report_multi.py "$out/multi.jsonl" >"$out/multi-gpu.md" && cat "$out/multi-gpu.md"
 fi

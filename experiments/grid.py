@@ -3,10 +3,13 @@
 A grid is tasks x maximum action delays x methods (``expected`` once per merge period K), each
 cell one ``experiments.train`` process with its seeds vmapped, logging to ``ROOT/<cell>``. Cells
 run one after the other, or ``--jobs N`` at once (sharing the accelerator; each cell's output
-then goes to ``ROOT/<cell>.log``). A finished cell (its ``done`` marker) is skipped and an
-interrupted one (checkpoints, no marker) resumed, so the same command continues a grid. Flags
-after ``--`` go to every cell. Every cell gets the grid's ``--frames``, which overrides an agent
-preset's, so a quick CPU check names both: ``--frames 2000 -- --preset debug``.
+then goes to ``ROOT/<cell>.log``), or one per device with ``--devices`` (each cell sees only its
+own: ``--devices-per-cell`` of them), and the hosts of a cluster share the cells with
+``--distributed`` (``jax.distributed``; :mod:`experiments.hosts`). A finished cell (its
+``done`` marker) is skipped and an interrupted one (checkpoints, no marker) resumed, so the
+same command continues a grid. Flags after ``--`` go to every cell. Every cell gets the grid's
+``--frames``, which overrides an agent preset's, so a quick CPU check names both:
+``--frames 2000 -- --preset debug``.
 ``python -m experiments.report ROOT`` then writes the tables and figures.
 
 The ``expected`` method comes in two variants: the paper's as written (``--execution-model
@@ -47,6 +50,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from delayjax.envs import TASKS
+from experiments import hosts
 from experiments.flags import METHODS, given_flags
 
 #: train flags (destinations) that the grid sets per cell.
@@ -205,11 +209,15 @@ def _subprocess(cmd: list[str]) -> int:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _launch(cmd: list[str], log: pathlib.Path) -> subprocess.Popen:
-    """Starts a cell in the background, its output appended to ``log``. Cells that share an
-    accelerator must not each preallocate most of its memory (JAX's default)."""
+def _launch(cmd: list[str], log: pathlib.Path, slot: str | None = None) -> subprocess.Popen:
+    """Starts a cell in the background, its output appended to ``log``, on the devices of
+    ``slot`` alone (``CUDA_VISIBLE_DEVICES``). Cells that share an accelerator (no slot) must
+    not each preallocate most of its memory (JAX's default)."""
     env = dict(os.environ)
-    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    if slot is None:
+        env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    else:
+        env["CUDA_VISIBLE_DEVICES"] = slot
     with open(log, "ab") as out:
         return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
 
@@ -223,14 +231,16 @@ def _run_parallel(
     todo: list[tuple[str, Callable[[], list[str]]]],
     root: pathlib.Path,
     jobs: int,
-    launcher: Callable[[list[str], pathlib.Path], subprocess.Popen],
+    launcher: Callable[..., subprocess.Popen],
     poll_s: float,
     failed: list[str],
+    slots: Sequence[str] = (),
 ) -> bool:
-    """Keeps up to ``jobs`` cells running until all ran; False if Ctrl-C or SIGTERM stopped it
-    (the running cells then save their checkpoints: Ctrl-C reaches them itself, SIGTERM is
-    passed on) ."""
-    pending, running = list(todo), {}
+    """Keeps up to ``jobs`` cells running until all ran, each on a free one of ``slots`` if
+    any are given (then ``jobs`` is their number); False if Ctrl-C or SIGTERM stopped it (the
+    running cells then save their checkpoints: Ctrl-C reaches them itself, SIGTERM is passed
+    on)."""
+    pending, running, free, held = list(todo), {}, list(slots), {}
 
     def forward(signum, frame):
         for process in running.values():
@@ -242,12 +252,19 @@ def _run_parallel(
         while pending or running:
             while pending and len(running) < jobs:
                 name, cmd = pending.pop(0)
-                running[name] = launcher(cmd(), root / f"{name}.log")
-                print(f"== {name}: started (log {root / name}.log)", flush=True)
+                on = ()
+                if slots:
+                    held[name] = free.pop(0)
+                    on = (held[name],)
+                running[name] = launcher(cmd(), root / f"{name}.log", *on)
+                where = f" on devices {held[name]}" if slots else ""
+                print(f"== {name}: started{where} (log {root / name}.log)", flush=True)
             for name, process in list(running.items()):
                 code = process.poll()
                 if code is not None:
                     del running[name]
+                    if name in held:
+                        free.append(held.pop(name))
                     _finished(root, name, code, failed)
                     print(f"== {name}: exit {code}", flush=True)
             time.sleep(poll_s)
@@ -272,15 +289,20 @@ def run_cells(
     runner: Callable[[list[str]], int] = _subprocess,
     dry_run: bool = False,
     jobs: int = 1,
-    launcher: Callable[[list[str], pathlib.Path], subprocess.Popen] = _launch,
+    launcher: Callable[..., subprocess.Popen] = _launch,
     poll_s: float = 5.0,
+    slots: Sequence[str] = (),
 ) -> int:
     """Runs the unfinished cells (``root / cell.name``; a name may hold a folder), ``jobs`` at a
     time (``runner`` runs one cell in the foreground, ``launcher`` starts one in the
-    background); returns 0, 130 on Ctrl-C, or 1 if any cell failed (the others still run)."""
+    background), or one a device slot at a time (``slots``, :func:`hosts.device_slots`; they
+    replace ``jobs``); returns 0, 130 on Ctrl-C, or 1 if any cell failed (the others still
+    run)."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
-    if jobs > 1 and "progress" not in given_flags(list(extra)):
+    jobs = len(slots) or jobs
+    background = jobs > 1 or bool(slots)
+    if background and "progress" not in given_flags(list(extra)):
         extra = [*extra, "--progress", "off"]  # bars of several cells in one log clash
     failed: list[str] = []
     todo = []
@@ -294,7 +316,7 @@ def run_cells(
         if state == "done":
             continue
         (root / cell.name).parent.mkdir(parents=True, exist_ok=True)
-        if jobs > 1:  # the command is made at launch: a cell's state may change until then
+        if background:  # the command is made at launch: a cell's state may change until then
             todo.append((cell.name, lambda cell=cell: command(cell, root, extra)))
             continue
         code = runner(command(cell, root, extra))
@@ -302,7 +324,7 @@ def run_cells(
             print(f"interrupted in {cell.name}; the same command resumes the grid.")
             return 130
         _finished(root, cell.name, code, failed)
-    if todo and not _run_parallel(todo, root, jobs, launcher, poll_s, failed):
+    if todo and not _run_parallel(todo, root, jobs, launcher, poll_s, failed, slots):
         print("interrupted; the same command resumes the grid.")
         return 130
     if failed:
@@ -342,6 +364,28 @@ def build_parser() -> argparse.ArgumentParser:
         help="cells run at once (sharing the accelerator; output to ROOT/<cell>.log).",
     )
     parser.add_argument(
+        "--devices",
+        default=None,
+        help="run cells side by side, one per device slot: a count (4: devices 0-3) or ids "
+        "(0,2,5); each cell sees only its slot's devices (CUDA_VISIBLE_DEVICES). Replaces --jobs.",
+    )
+    parser.add_argument(
+        "--devices-per-cell",
+        type=int,
+        default=1,
+        help="devices a slot holds (its cell spreads its seeds, or --data-parallel, over them).",
+    )
+    parser.add_argument(
+        "--distributed",
+        action="store_true",
+        help="several hosts share the cells (host i of n runs cells i, i+n, ...) through "
+        "jax.distributed.initialize; the options below, or a cluster's environment (SLURM, "
+        "Open MPI) that JAX reads itself. The root must be on a filesystem every host sees.",
+    )
+    parser.add_argument("--coordinator", default=None, help="HOST:PORT of host 0.")
+    parser.add_argument("--num-hosts", type=int, default=None)
+    parser.add_argument("--host-id", type=int, default=None)
+    parser.add_argument(
         "--dry-run", action="store_true", help="list the cells, their state and commands."
     )
     return parser
@@ -377,8 +421,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.jobs < 1:
         print(f"error: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
         return 2
+    try:
+        slots = hosts.device_slots(args.devices, args.devices_per_cell) if args.devices else []
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if slots and args.jobs != 1:
+        print("error: --devices runs one cell per device slot; drop --jobs", file=sys.stderr)
+        return 2
     root = pathlib.Path(args.root or f"runs/{args.preset}")
-    return run_grid(grid, root, extra, dry_run=args.dry_run, jobs=args.jobs)
+    todo = cells(grid)
+    if args.distributed or args.coordinator or args.num_hosts or args.host_id is not None:
+        index, count = hosts.distributed_host(args.coordinator, args.num_hosts, args.host_id)
+        todo = hosts.host_share(todo, index, count)
+        print(f"== host {index} of {count}: {len(todo)} of the grid's cells", flush=True)
+    return run_cells(todo, root, extra, dry_run=args.dry_run, jobs=args.jobs, slots=slots)
 
 
 if __name__ == "__main__":

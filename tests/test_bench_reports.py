@@ -44,3 +44,34 @@ def test_the_ratio_table_appears_only_where_both_models_ran(report, tmp_path, ca
     ratio = out[out.index("Ratio exact / paper") :]
     assert ratio.count("\n| 4 | 2 |") == 1 and "\n| 2 | 4 |" not in ratio
     sys.modules.pop("report_expected", None)
+
+
+def test_the_multi_device_table_scales_each_case_by_its_one_device_row(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(BENCH))
+    report = importlib.import_module("report_multi")
+    rng = np.random.default_rng(3)
+    lines, times = [], {}
+    for kind in ("seeds", "data"):
+        for n in (1, 2, 4):
+            t = times[(kind, n)] = float(rng.uniform(0.1, 1.0))
+            batch = f"{16 * n if kind == 'data' else 16}x64"
+            info = dict(kind=kind, preset="size12m", obs="pixels", devices=n, updates=8,
+                        seeds=n if kind == "seeds" else 1, batch=batch)  # fmt: skip
+            name = f"test_{kind}[size12m-{n}]"
+            lines.append(dict(name=name, fullname=name, extra_info=info, stats={"median": t},
+                              device="gpu", datetime="2026-12-21"))  # fmt: skip
+    path = tmp_path / "multi.jsonl"
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    table = report.rows(__import__("results_io").load([str(path)])[0])
+    assert len(table) == 2 + 6
+    for kind in ("seeds", "data"):
+        row = next(r for r in table if r.startswith(f"| {kind} |") and "| 4 |" in r)
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        t = times[(kind, 4)]
+        assert cells[5] == f"{t / 8 * 1e3:.1f}"
+        seeds, batch = (4, 16) if kind == "seeds" else (1, 64)
+        assert (
+            cells[6] == f"{seeds / (t / 8):,.1f}" and cells[7] == f"{seeds / (t / 8) * batch:,.0f}"
+        )
+        assert cells[8] == f"{times[(kind, 1)] / t:.0%}"
+    sys.modules.pop("report_multi", None)

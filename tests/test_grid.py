@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-from experiments import flags, grid
+from experiments import flags, grid, hosts
 
 _REAL_POPEN = subprocess.Popen
 
@@ -367,9 +367,10 @@ class FakeLauncher:
     def __init__(self, codes=None, polls=None):
         self.codes, self.polls, self.started, self.peak = codes or {}, polls or {}, [], 0
 
-    def __call__(self, cmd, log):
+    def __call__(self, cmd, log, *slot):
         name = pathlib.Path(cmd[-1]).name
         process = FakeProcess(cmd, log, self, self.polls.get(name, 2), self.codes.get(name, 0))
+        process.slot = slot[0] if slot else None
         self.started.append(process)
         return process
 
@@ -399,8 +400,8 @@ def test_sigterm_reaches_every_running_cell_and_stops_the_grid(tmp_path):
     import signal
 
     class Terminating(FakeLauncher):
-        def __call__(self, cmd, log):
-            process = super().__call__(cmd, log)
+        def __call__(self, cmd, log, *slot):
+            process = super().__call__(cmd, log, *slot)
             if len(self.started) == 2:  # the signal arrives while two cells run
                 process.poll = lambda: os.kill(os.getpid(), signal.SIGTERM)
             return process
@@ -537,3 +538,104 @@ def test_unknown_choices_are_argparse_errors(capsys):
     with pytest.raises(SystemExit) as exit_:
         grid.main(["--methods", "ppo", "--dry-run"])
     assert exit_.value.code == 2 and "invalid choice: 'ppo'" in capsys.readouterr().err
+
+
+# -- devices and hosts ---------------------------------------------------------------------------
+
+
+def test_device_slots_split_the_devices_in_order():
+    assert hosts.device_slots("4") == ["0", "1", "2", "3"]
+    assert hosts.device_slots("4", 2) == ["0,1", "2,3"]
+    assert hosts.device_slots("0,2,5,7", 2) == ["0,2", "5,7"]
+    assert hosts.device_slots(" 3 ") == ["0", "1", "2"]
+    for bad, match in [
+        ("four", "a count .* or a comma list of device ids"),
+        ("0,1,1", "distinct device ids"),
+        ("0", "distinct device ids"),
+        ("-1,2", "distinct device ids"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            hosts.device_slots(bad)
+    with pytest.raises(ValueError, match="--devices-per-cell 2 must be >= 1 and divide the 3"):
+        hosts.device_slots("3", 2)
+
+
+class TrackingLauncher(FakeLauncher):
+    """Records the slots of the cells running at each launch."""
+
+    def __call__(self, cmd, log, *slot):
+        busy = [p.slot for p in self.started if p.left > 0]
+        assert slot and slot[0] not in busy, (slot, busy)  # never two cells on one slot
+        return super().__call__(cmd, log, *slot)
+
+
+def test_devices_run_one_cell_per_slot_until_all_ran(tmp_path):
+    launcher = TrackingLauncher(polls={NAMES[0]: 9, NAMES[3]: 5})
+    slots = hosts.device_slots("6", 2)
+    code = grid.run_grid(REDUCED, tmp_path, launcher=launcher, poll_s=0.0, slots=slots)
+    assert code == 0
+    assert sorted(pathlib.Path(p.cmd[-1]).name for p in launcher.started) == sorted(NAMES)
+    assert launcher.peak == 3 and {p.slot for p in launcher.started} == set(slots)
+    assert launcher.started[0].slot == "0,1" and all(
+        "--progress" in p.cmd for p in launcher.started
+    )
+    # One slot: still one cell at a time on it, in the background with its devices.
+    launcher = TrackingLauncher()
+    assert grid.run_grid(REDUCED, tmp_path / "one", launcher=launcher, poll_s=0.0, slots=["3"]) == 0
+    assert launcher.peak == 1 and {p.slot for p in launcher.started} == {"3"}
+
+
+def test_the_default_launcher_gives_a_cell_only_its_slots_devices(monkeypatch, tmp_path):
+    monkeypatch.setattr(grid.subprocess, "Popen", _REAL_POPEN)
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1,2,3")
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
+    log = tmp_path / "cell.log"
+    env = "os.environ"
+    code = (
+        f"import os; print({env}['CUDA_VISIBLE_DEVICES'], 'XLA_PYTHON_CLIENT_PREALLOCATE' in {env})"
+    )
+    assert grid._launch([sys.executable, "-c", code], log, "2,3").wait() == 0
+    assert log.read_text() == "2,3 False\n"  # its own card: preallocating is JAX's to decide
+
+
+def test_devices_flags_are_checked(tmp_path, capsys):
+    assert grid.main(["--devices", "4", "--jobs", "2", "--root", str(tmp_path)]) == 2
+    assert "--devices runs one cell per device slot; drop --jobs" in capsys.readouterr().err
+    assert grid.main(["--devices", "x", "--root", str(tmp_path)]) == 2
+    assert "--devices must be a count" in capsys.readouterr().err
+    assert grid.main(["--devices", "3", "--devices-per-cell", "2", "--dry-run"]) == 2
+
+
+def test_each_host_runs_every_nth_cell():
+    cells = list(range(7))
+    shares = [hosts.host_share(cells, i, 3) for i in range(3)]
+    assert shares == [[0, 3, 6], [1, 4], [2, 5]]
+    with pytest.raises(ValueError, match=r"host index 3 is not in 0\.\.2"):
+        hosts.host_share(cells, 3, 3)
+
+
+def test_two_hosts_share_the_grid_through_jax_distributed(monkeypatch, tmp_path):
+    """Two grid processes meet at a coordinator (``jax.distributed``, on the CPU) and list
+    disjoint halves of the grid, which together are all of it."""
+    import socket
+
+    monkeypatch.setattr(grid.subprocess, "Popen", _REAL_POPEN)
+    with socket.socket() as s:  # a free port for the coordinator
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    args = ["--preset", "reduced", "--root", str(tmp_path), "--dry-run", "--num-hosts", "2"]
+    args += ["--coordinator", f"localhost:{port}"]
+    run = [sys.executable, "-m", "experiments.grid", *args, "--host-id"]
+    procs = [
+        subprocess.Popen([*run, str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=240) for p in procs]
+    listed = []
+    for i, ((out, err), p) in enumerate(zip(outs, procs, strict=True)):
+        assert p.returncode == 0, err[-2000:]
+        assert f"== host {i} of 2: 6 of the grid's cells" in out
+        listed.append(
+            {line.split()[3].rstrip(":") for line in out.splitlines() if "== cell" in line}
+        )
+    assert not listed[0] & listed[1] and listed[0] | listed[1] == set(NAMES)
