@@ -1,5 +1,5 @@
-"""``experiments.train`` end to end: a debug run in a subprocess, and the same run killed half
-way that resumes to a bit-identical state."""
+"""``experiments.train`` end to end: a debug run in a subprocess, and the same run resumed half
+way (from a damaged last checkpoint) to a bit-identical state."""
 
 from __future__ import annotations
 
@@ -80,33 +80,6 @@ def test_a_debug_run_writes_everything_it_promises(straight):
     assert "dynamics/dyn_loss" in events.Tags()["scalars"]
 
 
-def test_resume_after_a_kill_is_bit_identical_to_the_straight_run(straight, tmp_path, capsys):
-    """The run killed after its first report's checkpoint (chunk 10 of 20) resumes to the same
-    parameters, optimiser, replay, environments and keys as the run that went straight on."""
-    logdir = tmp_path / "killed"
-    shutil.copytree(straight[0], logdir)
-    shutil.rmtree(logdir / "checkpoints" / "20")  # what a kill -9 before the end leaves
-    (logdir / "done").unlink()
-    assert train.main(["--resume", str(logdir), *NO_EVAL]) == 0
-    assert "resumed from frame 160 (checkpoint 10)." in capsys.readouterr().out
-
-    args = flags.parse_args(FLAGS)
-    loop, _ = build.build(args, build.delay_config(args))
-    like = jax.eval_shape(loop.init, jax.random.key(0))
-    a = Checkpoints(straight[0] / "checkpoints", create=False).restore(like)
-    b = Checkpoints(logdir / "checkpoints", create=False).restore(like)
-    leaves_a, leaves_b = jax.tree.leaves(_raw(a)), jax.tree.leaves(_raw(b))
-    assert len(leaves_a) == len(leaves_b) > 50
-    for x, y in zip(leaves_a, leaves_b, strict=True):
-        np.testing.assert_array_equal(x, y)
-    rows_a, rows_b = _rows(straight[0]), _rows(logdir)
-    assert [r["frames"] for r in rows_b] == [160, 320]  # the row after the checkpoint replaced
-    for ra, rb in zip(rows_a, rows_b, strict=True):
-        for key in ("loss", "dyn_loss", "updates_done", "grad_var", "pred_kl_d"):
-            assert ra[key] == rb[key], key
-    assert "eval_return" in rows_a[1] and "eval_return" not in rows_b[1]
-
-
 def _raw(state):
     def one(x):
         if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
@@ -130,8 +103,10 @@ def _damaged_copy(straight, tmp_path, step=20):
 
 def test_a_damaged_latest_checkpoint_falls_back_to_the_one_before(straight, tmp_path):
     """In its own process, as a user meets it: one clear warning naming the damaged checkpoint,
-    which is moved aside (kept), and a resume from the one before it that ends in the same
-    state as the straight run; no traceback."""
+    which is moved aside (kept), and a resume from the one before it (what a kill after the
+    first report leaves, too) that ends bit-identical to the straight run, in the parameters,
+    optimiser, replay, environments and keys, and in the metrics of the row it writes again;
+    no traceback."""
     logdir = _damaged_copy(straight, tmp_path)
     done = subprocess.run(
         [sys.executable, "-m", "experiments.train", "--resume", str(logdir), *NO_EVAL],
@@ -152,8 +127,16 @@ def test_a_damaged_latest_checkpoint_falls_back_to_the_one_before(straight, tmp_
     like = jax.eval_shape(loop.init, jax.random.key(0))
     a = Checkpoints(straight[0] / "checkpoints", create=False).restore(like)
     b = Checkpoints(ck, create=False).restore(like)
-    for x, y in zip(jax.tree.leaves(_raw(a)), jax.tree.leaves(_raw(b)), strict=True):
+    leaves_a, leaves_b = jax.tree.leaves(_raw(a)), jax.tree.leaves(_raw(b))
+    assert len(leaves_a) == len(leaves_b) > 50
+    for x, y in zip(leaves_a, leaves_b, strict=True):
         np.testing.assert_array_equal(x, y)
+    rows_a, rows_b = _rows(straight[0]), _rows(logdir)
+    assert [r["frames"] for r in rows_b] == [160, 320]  # the row after the checkpoint replaced
+    for ra, rb in zip(rows_a, rows_b, strict=True):
+        for key in ("loss", "dyn_loss", "updates_done", "grad_var", "pred_kl_d"):
+            assert ra[key] == rb[key], key
+    assert "eval_return" in rows_a[1] and "eval_return" not in rows_b[1]
 
 
 def test_a_named_damaged_checkpoint_is_one_error_offering_the_previous(straight, tmp_path, capsys):
