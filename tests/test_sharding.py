@@ -53,8 +53,10 @@ CHILD = textwrap.dedent(
     env = LinearEnv(action_size=2, episode_length=12)
     agent = Dreamer(preset("debug", batch_size=2, batch_length=8), (5,), 2)
     config = LoopConfig(num_envs=2, train_ratio=16.0, capacity=64, blocks_per_chunk=6)
-    results, loops = [], []  # fused unsharded (the reference), fused sharded, host-driven sharded
-    for fused, mesh in ((True, None), (True, seed_mesh(4)), (False, seed_mesh(4))):
+    # fused unsharded (the reference), fused sharded; the host-driven chunk on a mesh is the
+    # data-parallel test's
+    results, loops = [], []
+    for fused, mesh in ((True, None), (True, seed_mesh(4))):
         loop = Loop(agent, VectorEnv(env, 2), config, seeds=4, fused=fused, mesh=mesh)
         loops.append(loop)
         state = loop.init(jax.random.key(5))
@@ -231,7 +233,7 @@ def test_data_parallel_is_the_one_device_update_and_its_checkpoints_move(tmp_pat
 
 
 def test_sharded_seeds_equal_vmapped_seeds_and_their_checkpoints_move(tmp_path):
-    """4 seeds on 4 devices, fused and host-driven, against the same 4 seeds vmapped on one.
+    """4 seeds on 4 devices against the same 4 seeds vmapped on one (the fused chunk).
 
     Then a checkpoint of the sharded state restores onto 4, 2 and 1 devices with its values,
     and resumes on 4 bit-identically to the run that went on without it.
