@@ -24,9 +24,9 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
+from bench_replay import filled_replay, update_scan
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from delayjax import envs
@@ -47,40 +47,6 @@ def _agent(name: str, batch: int) -> Dreamer:
     env = envs.DMCEnv(TASK, obs=OBS.get(name, "proprio"))
     config = preset(name, compute_dtype=DTYPE, batch_size=batch, batch_length=LENGTH)
     return Dreamer(config, tuple(env.observation_shape), env.action_size)
-
-
-def _filled(agent: Dreamer, config: rb.ReplayConfig, key: jax.Array) -> rb.ReplayState:
-    """A replay of random records, full enough to sample from."""
-    spec = agent.example_record()
-
-    def leaf(k, s):
-        shape = (config.num_envs, config.capacity, *s.shape)
-        if s.dtype == jnp.uint8:
-            high = agent.config.classes if s.shape == (agent.config.stoch,) else 256
-            return jax.random.randint(k, shape, 0, high).astype(jnp.uint8)
-        if s.dtype == jnp.bool_:
-            return jax.random.bernoulli(k, 0.01, shape)
-        return jax.random.normal(k, shape).astype(s.dtype)
-
-    keys = dict(zip(spec, jax.random.split(key, len(spec)), strict=True))
-    full = jnp.int32(config.capacity)
-    return rb.ReplayState({n: leaf(keys[n], s) for n, s in spec.items()}, full, full)
-
-
-def _updates(agent: Dreamer, config: rb.ReplayConfig, batch: int):
-    def run(carry, key):
-        def one(c, k):
-            train, replay = c
-            k_sample, k_train = jax.random.split(k)
-            windows, (env_i, start) = rb.sample(replay, k_sample, batch, config)
-            train, post, metrics = agent.train(train, windows, k_train)
-            indices = (env_i, start + 1)
-            replay = rb.update(replay, indices, agent.write_back(post), shards=config.shards)
-            return (train, replay), metrics["loss"]
-
-        return jax.lax.scan(one, carry, jax.random.split(key, UPDATES))
-
-    return run
 
 
 def _time(benchmark, step, carry, key, **info) -> None:
@@ -114,11 +80,12 @@ def test_seeds_over_devices(benchmark, name, n):
 
     def init(key):
         k_agent, k_replay = jax.random.split(key)
-        return agent.init(k_agent), _filled(agent, config, k_replay)
+        return agent.init(k_agent), filled_replay(agent, config, k_replay)
 
     keys = jax.device_put(jax.random.split(jax.random.key(0), n), split)
     carry = jax.jit(jax.vmap(init), out_shardings=split)(keys)
-    step = jax.jit(jax.vmap(_updates(agent, config, BATCH)), out_shardings=split, donate_argnums=0)
+    run = jax.vmap(update_scan(agent, config, BATCH, UPDATES))
+    step = jax.jit(run, out_shardings=split, donate_argnums=0)
     _time(benchmark, step, carry, keys, kind="seeds", preset=name, obs=OBS.get(name, "proprio"),
           devices=n, seeds=n, batch=f"{BATCH}x{LENGTH}")  # fmt: skip
 
@@ -135,12 +102,12 @@ def test_data_parallel_update(benchmark, name, n):
     )
     k_agent, k_replay = jax.random.split(jax.random.key(0))
     train = jax.jit(agent.init, out_shardings=every)(k_agent)
-    replay = jax.jit(lambda k: _filled(agent, config, k))(k_replay)
+    replay = jax.jit(lambda k: filled_replay(agent, config, k))(k_replay)
     replay = replay.replace(data=jax.device_put(replay.data, by_env))
     replay = replay.replace(write=jax.device_put(replay.write, every))
     replay = replay.replace(filled=jax.device_put(replay.filled, every))
     layout = (jax.tree.map(lambda x: x.sharding, train), jax.tree.map(lambda x: x.sharding, replay))
-    step = jax.jit(_updates(agent, config, BATCH * n), out_shardings=(layout, every),
+    step = jax.jit(update_scan(agent, config, BATCH * n, UPDATES), out_shardings=(layout, every),
                    donate_argnums=0)  # fmt: skip
     info = dict(kind="data", preset=name, obs=OBS.get(name, "proprio"), devices=n, seeds=1)
     _time(

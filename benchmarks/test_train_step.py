@@ -25,6 +25,7 @@ import time
 import jax
 import jax.numpy as jnp
 import pytest
+from bench_replay import filled_replay, update_scan
 
 from delayjax import envs
 from delayjax import replay as rb
@@ -67,26 +68,6 @@ def _info(benchmark, name: str, seeds: int, agent: Dreamer, **extra) -> None:
 REPLAY = rb.ReplayConfig(4 * LENGTH, NUM_ENVS, LENGTH + 1)
 
 
-def _filled_replay(agent: Dreamer, key: jax.Array) -> rb.ReplayState:
-    """A replay of random records, full enough to sample from."""
-    cfg = REPLAY
-    spec = agent.example_record()
-
-    def leaf(k, s):
-        shape = (NUM_ENVS, cfg.capacity, *s.shape)
-        if s.dtype == jnp.uint8:
-            high = agent.config.classes if s.shape == (agent.config.stoch,) else 256
-            return jax.random.randint(k, shape, 0, high).astype(jnp.uint8)
-        if s.dtype == jnp.bool_:
-            return jax.random.bernoulli(k, 0.01, shape)
-        return jax.random.normal(k, shape).astype(s.dtype)
-
-    keys = dict(zip(spec, jax.random.split(key, len(spec)), strict=True))
-    data = {n: leaf(keys[n], s) for n, s in spec.items()}
-    full = jnp.int32(cfg.capacity)
-    return rb.ReplayState(data=data, write=full, filled=full)
-
-
 @pytest.mark.parametrize("seeds", SEEDS)
 @pytest.mark.parametrize("name", PRESETS)
 def test_update_throughput(benchmark, name, seeds):
@@ -95,18 +76,9 @@ def test_update_throughput(benchmark, name, seeds):
 
     def init(key):
         k_agent, k_replay = jax.random.split(key)
-        return agent.init(k_agent), _filled_replay(agent, k_replay)
+        return agent.init(k_agent), filled_replay(agent, REPLAY, k_replay)
 
-    def run(carry, key):
-        def one(c, k):
-            train, replay = c
-            k_sample, k_train = jax.random.split(k)
-            batch, (env_i, start) = rb.sample(replay, k_sample, BATCH, REPLAY)
-            train, post, metrics = agent.train(train, batch, k_train)
-            replay = rb.update(replay, (env_i, start + 1), agent.write_back(post))
-            return (train, replay), metrics["loss"]
-
-        return jax.lax.scan(one, carry, jax.random.split(key, UPDATES))
+    run = update_scan(agent, REPLAY, BATCH, UPDATES)
 
     keys = jax.random.split(jax.random.key(0), seeds)
     if seeds > 1:
