@@ -432,7 +432,16 @@ def main(argv: list[str] | None = None) -> int:
     root = pathlib.Path(args.root or f"runs/{args.preset}")
     todo = cells(grid)
     if args.distributed or args.coordinator or args.num_hosts or args.host_id is not None:
-        index, count = hosts.distributed_host(args.coordinator, args.num_hosts, args.host_id)
+        try:
+            index, count = hosts.distributed_host(args.coordinator, args.num_hosts, args.host_id)
+        except (ValueError, RuntimeError) as err:
+            print(
+                f"error: --distributed: jax.distributed could not start ({err}); give "
+                "--coordinator HOST:PORT --num-hosts N --host-id I, or run under a cluster "
+                "manager JAX knows (SLURM, Open MPI)",
+                file=sys.stderr,
+            )
+            return 2
         todo = hosts.host_share(todo, index, count)
         print(f"== host {index} of {count}: {len(todo)} of the grid's cells", flush=True)
     return run_cells(todo, root, extra, dry_run=args.dry_run, jobs=args.jobs, slots=slots)

@@ -639,3 +639,19 @@ def test_two_hosts_share_the_grid_through_jax_distributed(monkeypatch, tmp_path)
             {line.split()[3].rstrip(":") for line in out.splitlines() if "== cell" in line}
         )
     assert not listed[0] & listed[1] and listed[0] | listed[1] == set(NAMES)
+
+
+def test_distributed_without_a_cluster_or_coordinator_is_a_clear_error(monkeypatch, tmp_path):
+    monkeypatch.setattr(grid.subprocess, "Popen", _REAL_POPEN)
+    import os
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM", "OMPI"))}
+    argv = ["--distributed", "--dry-run", "--root", str(tmp_path)]
+    done = subprocess.run(
+        [sys.executable, "-m", "experiments.grid", *argv],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "error: --distributed: jax.distributed could not start" in done.stderr
+    assert "--coordinator HOST:PORT --num-hosts N --host-id I" in done.stderr
+    assert "Traceback" not in done.stderr
