@@ -103,9 +103,7 @@ def test_data_parallel_update(benchmark, name, n):
     k_agent, k_replay = jax.random.split(jax.random.key(0))
     train = jax.jit(agent.init, out_shardings=every)(k_agent)
     replay = jax.jit(lambda k: filled_replay(agent, config, k))(k_replay)
-    replay = replay.replace(data=jax.device_put(replay.data, by_env))
-    replay = replay.replace(write=jax.device_put(replay.write, every))
-    replay = replay.replace(filled=jax.device_put(replay.filled, every))
+    replay = jax.device_put(replay, replay.replace(data=by_env, write=every, filled=every))
     layout = (jax.tree.map(lambda x: x.sharding, train), jax.tree.map(lambda x: x.sharding, replay))
     step = jax.jit(update_scan(agent, config, BATCH * n, UPDATES), out_shardings=(layout, every),
                    donate_argnums=0)  # fmt: skip

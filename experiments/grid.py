@@ -252,18 +252,15 @@ def _run_parallel(
         while pending or running:
             while pending and len(running) < jobs:
                 name, cmd = pending.pop(0)
-                on = ()
-                if slots:
-                    held[name] = free.pop(0)
-                    on = (held[name],)
-                running[name] = launcher(cmd(), root / f"{name}.log", *on)
+                held[name] = free.pop(0) if slots else None
+                running[name] = launcher(cmd(), root / f"{name}.log", held[name])
                 where = f" on devices {held[name]}" if slots else ""
                 print(f"== {name}: started{where} (log {root / name}.log)", flush=True)
             for name, process in list(running.items()):
                 code = process.poll()
                 if code is not None:
                     del running[name]
-                    if name in held:
+                    if slots:
                         free.append(held.pop(name))
                     _finished(root, name, code, failed)
                     print(f"== {name}: exit {code}", flush=True)
