@@ -29,6 +29,7 @@ from bench_replay import filled_replay, update_scan
 
 from delayjax import envs
 from delayjax import replay as rb
+from delayjax.dreamer import PRESETS as DREAMER_PRESETS
 from delayjax.dreamer import Dreamer, preset
 from delayjax.training import Loop, LoopConfig
 
@@ -38,13 +39,18 @@ def _env_list(name: str, default: str) -> list[str]:
 
 
 PRESETS = _env_list("DELAYJAX_BENCH_PRESETS", "size12m,size1m")
+if unknown := sorted(set(PRESETS) - set(DREAMER_PRESETS)):
+    raise ValueError(
+        f"DELAYJAX_BENCH_PRESETS: unknown {unknown}; choose from {sorted(DREAMER_PRESETS)}"
+    )
 SEEDS = [int(s) for s in _env_list("DELAYJAX_BENCH_SEEDS", "1,5")]
 DTYPE = os.environ.get("DELAYJAX_BENCH_DTYPE", "bfloat16")
 BATCH, LENGTH = (int(v) for v in os.environ.get("DELAYJAX_BENCH_BATCH", "16x64").split("x"))
 UPDATES = 16
 NUM_ENVS = int(os.environ.get("DELAYJAX_BENCH_ENVS", "16"))
 TASK = "walker_walk"
-OBS = {"size12m": "pixels", "size1m": "proprio"}
+#: size12m from pixels (the official measurement's setting); every other preset from proprio.
+OBS = {name: "pixels" if name == "size12m" else "proprio" for name in PRESETS}
 
 
 def _agent(name: str, obs_shape, action_size: int) -> Dreamer:
