@@ -120,6 +120,28 @@ def test_paired_difference_is_scipys_paired_t_interval():
         report.paired([1.0, 2.0], [1.0, 2.0, 3.0])
 
 
+def test_the_share_of_the_gap_is_given_only_for_a_resolved_gap():
+    """A share of the dreamer-to-executed gap is a ratio of two noisy differences: the report
+    gives it where ``executed`` is below ``dreamer`` paired by seed, and says so otherwise."""
+    rng = np.random.default_rng(12)
+    shared = rng.uniform(0.15, 0.25, size=4)  # what the seeds share
+
+    def cell(executed_gain):
+        present = dict(dreamer=shared, latent=shared - 0.01, executed=shared - executed_gain,
+                       **{"expected-exact-K1": shared - 0.02})  # fmt: skip
+        return {k: {"mean": {"present": list(v + rng.normal(size=4) * 1e-3)}}
+                for k, v in present.items()}  # fmt: skip
+
+    resolved = cell(0.04)
+    m = {k: np.mean(v["mean"]["present"]) for k, v in resolved.items()}
+    share = (m["dreamer"] - m["expected-exact-K1"]) / (m["dreamer"] - m["executed"])
+    (line,) = [a for a in report.answers(resolved) if "Gap from" in a]
+    assert line.endswith(f"closed by `expected-exact-K1`: {100 * share:.0f}%.")
+    for unresolved in (cell(0.0), cell(-0.03)):  # executed no better, or worse
+        text = "\n".join(report.answers(unresolved))
+        assert "Gap from" not in text and "is **not measurably better** than `dreamer`" in text
+
+
 def _agent(method="dreamer", delay=None, **kw):
     delay = delay or DelayConfig(obs_delay=uniform(2), action_delay=uniform(2))
     return DelayedDreamer(

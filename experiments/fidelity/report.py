@@ -219,6 +219,21 @@ def _best(cell: dict[str, dict], prefix: str) -> tuple[str, dict] | None:
     return min(cands, key=lambda c: np.mean(c[1]["present"]))
 
 
+def _gap(present: dict, mean: dict[str, float], label: str) -> str:
+    """The share of the gap from ``dreamer`` to ``executed`` that ``label`` closes, given only
+    where ``executed`` is below ``dreamer`` paired by seed (a share of an unresolved gap is noise:
+    a gap of 0.004 once read as 577%)."""
+    e, d = mean["executed"], mean["dreamer"]
+    if paired_sign(present["executed"], present["dreamer"]) < 0:
+        share = (d - mean[label]) / (d - e)
+        return (f"Gap from `dreamer` ({d:.3g}) to `executed` ({e:.3g}) closed by `{label}`: "
+                f"{100 * share:.0f}%.")  # fmt: skip
+    diff = paired_mark(present["executed"], present["dreamer"])
+    return (f"`executed` ({e:.3g}) is **not measurably better** than `dreamer` ({d:.3g}) (paired by "
+            f"seed {diff}): knowing the true execution path does not help this world "
+            "model, so there is no gap for the beliefs to close.")  # fmt: skip
+
+
 def answers(cell: dict[str, dict]) -> list[str]:
     """The issue's questions, answered from the present-state error."""
     present = {label: r["present"] for label, r, _ in rows(cell, ("mean",))}
@@ -238,17 +253,8 @@ def answers(cell: dict[str, dict]) -> list[str]:
         out.append(f"- Best expected variant `{label}`: {mean[label]:.3g}; "
                    + "; ".join(verdict) + ".")  # fmt: skip
         out.append("- " + _paired_verdicts(present, label))
-        if "executed" in mean and mean["executed"] < mean["dreamer"]:
-            gap = mean["dreamer"] - mean["executed"]
-            share = (mean["dreamer"] - mean[label]) / gap
-            out.append(f"- Gap from `dreamer` ({mean['dreamer']:.3g}) to `executed` "
-                       f"({mean['executed']:.3g}) closed by `{label}`: "
-                       f"{100 * share:.0f}%.")  # fmt: skip
-        elif "executed" in mean:
-            out.append(f"- `executed` ({mean['executed']:.3g}) is **not better** than `dreamer` "
-                       f"({mean['dreamer']:.3g}) here: knowing the true execution path does "
-                       "not help this world model, so there is no gap for the beliefs to "
-                       "close.")  # fmt: skip
+        if "executed" in mean:
+            out.append("- " + _gap(present, mean, label))
     for model in ("paper", "exact", "collapsed"):
         by_k = [(k, mean.get(f"expected-{model}-K{k}")) for k in (1, 2, 4)]
         by_k = [(k, v) for k, v in by_k if v is not None]
