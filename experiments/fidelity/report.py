@@ -229,8 +229,8 @@ def _gap(present: dict, mean: dict[str, float], label: str) -> str:
         return (f"Gap from `dreamer` ({d:.3g}) to `executed` ({e:.3g}) closed by `{label}`: "
                 f"{100 * share:.0f}%.")  # fmt: skip
     diff = paired_mark(present["executed"], present["dreamer"])
-    return (f"`executed` ({e:.3g}) is **not measurably better** than `dreamer` ({d:.3g}) (paired by "
-            f"seed {diff}): knowing the true execution path does not help this world "
+    return (f"`executed` ({e:.3g}) is **not measurably better** than `dreamer` ({d:.3g}) "
+            f"(paired by seed {diff}): knowing the true execution path does not help this world "
             "model, so there is no gap for the beliefs to close.")  # fmt: skip
 
 
