@@ -75,3 +75,28 @@ def test_the_multi_device_table_scales_each_case_by_its_one_device_row(monkeypat
         )
         assert cells[8] == f"{times[(kind, 1)] / t:.0%}"
     sys.modules.pop("report_multi", None)
+
+
+def test_the_fidelity_cost_table_divides_by_dreamer_of_the_same_delay(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(BENCH))
+    report = importlib.import_module("report_fidelity_cost")
+    rng = np.random.default_rng(5)
+    lines, times = [], {}
+    for d, names in ((2, ("latent", "dreamer", "expected-exact-K4")), (4, ("latent",))):
+        for name in names:
+            t = times[(d, name)] = float(rng.uniform(0.1, 2.0))
+            info = dict(variant=name, action_delay=d, updates_per_call=5,
+                        transitions=float(rng.uniform(1, 50)))  # fmt: skip
+            full = f"test_fidelity_update[act{d}-{name}]"
+            lines.append(dict(name=full, fullname=full, extra_info=info, stats={"median": t},
+                              device="cpu", datetime="2026-12-21"))  # fmt: skip
+    path = tmp_path / "cost.jsonl"
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    table = report.rows(__import__("results_io").load([str(path)])[0])
+    assert len(table) == 2 + 4
+    cells = {tuple(c.strip() for c in r.strip("|").split("|")[:2]): r for r in table[2:]}
+    row = [c.strip() for c in cells[("U[0, 2]", "expected-exact-K4")].strip("|").split("|")]
+    assert row[2] == f"{times[(2, 'expected-exact-K4')] / 5:.3g}"
+    assert row[3] == f"{times[(2, 'expected-exact-K4')] / times[(2, 'dreamer')]:.2f}"
+    assert cells[("U[0, 4]", "latent")].split("|")[4].strip() == "-"  # no dreamer at U[0, 4]
+    sys.modules.pop("report_fidelity_cost", None)

@@ -149,23 +149,13 @@ def by_age(err: np.ndarray, age: np.ndarray, live: np.ndarray, dmax_obs: int) ->
     return out
 
 
-def run_variant(
-    variant: Variant,
-    agent: DelayedDreamer,
-    train: fdata.Episodes,
-    test: fdata.Episodes,
-    budget: Budget,
-    key: jax.Array,
-    progress=None,
-    readings: tuple[str, ...] | None = None,
-) -> dict:
-    """Trains ``variant`` (all seeds) and returns its metrics as plain lists, per seed
-    (``readings``: the inference readings to evaluate, default ``variant.readings``)."""
+def trainer(agent: DelayedDreamer, train: fdata.Episodes, budget: Budget, key: jax.Array):
+    """``(states, chunk)``: the seed-stacked world-model states ``[S, ...]`` initialised from
+    ``key`` and the jitted ``chunk(states, k) -> (states, metrics)`` of ``budget.chunk`` updates
+    (``lax.scan``); seed ``s`` draws the same windows in every variant."""
     c, S, pmf = agent.config, budget.seeds, agent.delay_input(None)
     lo = agent.dmax_obs
-    k_init, k_data, k_eval = jax.random.split(key, 3)
-    seed_keys = jax.random.split(k_init, S)
-    states = jax.vmap(partial(wmod.world_model_init, agent))(seed_keys)
+    states = jax.vmap(partial(wmod.world_model_init, agent))(jax.random.split(key, S))
 
     def batch_of(k: jax.Array, stream: dict) -> dict:
         b = fdata.windows(stream, k, budget.batch, budget.length, lo)
@@ -182,6 +172,23 @@ def run_variant(
         states, metrics = jax.lax.scan(one_update, states, jax.random.split(k, budget.chunk))
         return states, jax.tree.map(lambda x: x[-1], metrics)
 
+    return states, chunk
+
+
+def run_variant(
+    variant: Variant,
+    agent: DelayedDreamer,
+    train: fdata.Episodes,
+    test: fdata.Episodes,
+    budget: Budget,
+    key: jax.Array,
+    progress=None,
+    readings: tuple[str, ...] | None = None,
+) -> dict:
+    """Trains ``variant`` (all seeds) and returns its metrics as plain lists, per seed
+    (``readings``: the inference readings to evaluate, default ``variant.readings``)."""
+    k_init, k_data, k_eval = jax.random.split(key, 3)
+    states, chunk = trainer(agent, train, budget, k_init)
     n_chunks = -(-budget.updates // budget.chunk)
     times, curve = [], []
     for i in range(n_chunks):
@@ -267,4 +274,4 @@ def evaluate(variant, agent, params, test: fdata.Episodes, budget: Budget, key, 
 
 
 __all__ = ["Budget", "by_age", "evaluate", "obs_scale", "open_loop_errors", "present_errors",
-           "run_variant"]  # fmt: skip
+           "run_variant", "trainer"]  # fmt: skip
