@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import sys
 
-from results_io import header_line, load
+from results_io import print_table
 
 
 def rows(benches: list[dict]) -> list[str]:
@@ -41,10 +41,7 @@ def rows(benches: list[dict]) -> list[str]:
 
 
 def main(paths: list[str]) -> None:
-    benches, header = load(paths)
-    print(header_line(header, benches))
-    print()
-    print("\n".join(rows(benches)))
+    print_table(paths, rows)
 
 
 if __name__ == "__main__":

@@ -34,3 +34,12 @@ def header_line(header: dict, benches: list[dict]) -> str:
     commit = header.get("commit_info", {}).get("id", "?")[:7]
     when = header.get("datetime") or max((b.get("datetime", "?") for b in benches), default="?")
     return f"Machine: {where}; commit {commit}; {when}"
+
+
+def print_table(paths: list[str], rows) -> None:
+    """Prints the header line of ``paths``' results, a blank line and ``rows(benches)``, the
+    table's lines."""
+    benches, header = load(paths)
+    print(header_line(header, benches))
+    print()
+    print("\n".join(rows(benches)))

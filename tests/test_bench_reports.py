@@ -46,6 +46,14 @@ def test_the_ratio_table_appears_only_where_both_models_ran(report, tmp_path, ca
     sys.modules.pop("report_expected", None)
 
 
+def _table(report, path, entries, device):
+    """``report.rows`` of a stream of ``(name, extra_info, median)`` entries written to ``path``."""
+    lines = [dict(name=name, fullname=name, extra_info=info, stats={"median": t}, device=device,
+                  datetime="2026-12-21") for name, info, t in entries]  # fmt: skip
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    return report.rows(__import__("results_io").load([str(path)])[0])
+
+
 def test_the_multi_device_table_scales_each_case_by_its_one_device_row(monkeypatch, tmp_path):
     monkeypatch.syspath_prepend(str(BENCH))
     report = importlib.import_module("report_multi")
@@ -57,12 +65,8 @@ def test_the_multi_device_table_scales_each_case_by_its_one_device_row(monkeypat
             batch = f"{16 * n if kind == 'data' else 16}x64"
             info = dict(kind=kind, preset="size12m", obs="pixels", devices=n, updates=8,
                         seeds=n if kind == "seeds" else 1, batch=batch)  # fmt: skip
-            name = f"test_{kind}[size12m-{n}]"
-            lines.append(dict(name=name, fullname=name, extra_info=info, stats={"median": t},
-                              device="gpu", datetime="2026-12-21"))  # fmt: skip
-    path = tmp_path / "multi.jsonl"
-    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
-    table = report.rows(__import__("results_io").load([str(path)])[0])
+            lines.append((f"test_{kind}[size12m-{n}]", info, t))
+    table = _table(report, tmp_path / "multi.jsonl", lines, "gpu")
     assert len(table) == 2 + 6
     for kind in ("seeds", "data"):
         row = next(r for r in table if r.startswith(f"| {kind} |") and "| 4 |" in r)
@@ -87,12 +91,8 @@ def test_the_fidelity_cost_table_divides_by_dreamer_of_the_same_delay(monkeypatc
             t = times[(d, name)] = float(rng.uniform(0.1, 2.0))
             info = dict(variant=name, action_delay=d, updates_per_call=5,
                         transitions=float(rng.uniform(1, 50)))  # fmt: skip
-            full = f"test_fidelity_update[act{d}-{name}]"
-            lines.append(dict(name=full, fullname=full, extra_info=info, stats={"median": t},
-                              device="cpu", datetime="2026-12-21"))  # fmt: skip
-    path = tmp_path / "cost.jsonl"
-    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
-    table = report.rows(__import__("results_io").load([str(path)])[0])
+            lines.append((f"test_fidelity_update[act{d}-{name}]", info, t))
+    table = _table(report, tmp_path / "cost.jsonl", lines, "cpu")
     assert len(table) == 2 + 4
     cells = {tuple(c.strip() for c in r.strip("|").split("|")[:2]): r for r in table[2:]}
     row = [c.strip() for c in cells[("U[0, 2]", "expected-exact-K4")].strip("|").split("|")]
