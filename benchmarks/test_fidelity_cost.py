@@ -25,11 +25,9 @@ import os
 import jax
 import pytest
 
-from delayjax import envs
-from delayjax.delays import DelayConfig, DelayedEnv, uniform
+from delayjax.delays import DelayConfig, uniform
 from delayjax.dreamer import preset
 from experiments.fidelity import bench, run, variants
-from experiments.fidelity import data as fdata
 
 SIZE = run.SIZES["cpu"]
 DELAYS = [int(d) for d in os.environ.get("DELAYJAX_BENCH_FIDELITY_DELAYS", "4").split(",") if d]
@@ -48,10 +46,8 @@ TRAIN_ENVS, STEPS = 4, 2 * SIZE.budget.length + OBS_DELAY
 def recorded(request):
     d = request.param
     delay = DelayConfig(obs_delay=uniform(OBS_DELAY), action_delay=uniform(d))
-    base = envs.make(TASK, obs=SIZE.obs, num_envs=1).env
-    rec = jax.jit(fdata.record, static_argnums=(0, 1, 3, 4))
-    train = rec(DelayedEnv(base, delay), fdata.Behaviour(), jax.random.key(0), TRAIN_ENVS, STEPS)
-    return d, delay, base, jax.block_until_ready(train)
+    base, rec = run.recorder(TASK, SIZE.obs, delay)
+    return d, delay, base, jax.block_until_ready(rec(jax.random.key(0), TRAIN_ENVS, STEPS))
 
 
 @pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: v.name)

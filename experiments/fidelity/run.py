@@ -194,6 +194,16 @@ def _done(path: Path, want: dict) -> bool:
         return False
 
 
+def recorder(task: str, obs: str, delay: DelayConfig):
+    """``(base, record)``: the task's MJX env and ``record(key, num_envs, steps)``, the
+    :class:`data.Episodes` of its delayed episodes under the behaviour policy (jitted; the
+    env is shared, so equal shapes compile once)."""
+    base = envs.make(task, obs=obs, num_envs=1).env
+    env = DelayedEnv(base, delay)
+    rec = jax.jit(fdata.record, static_argnums=(0, 1, 3, 4))
+    return base, lambda key, num_envs, steps: rec(env, fdata.Behaviour(), key, num_envs, steps)
+
+
 def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
     """Every variant of one ``(task, d)`` cell on one recording."""
     todo_dir = cell_dir(args.root, task, args.obs, args.obs_delay, d)
@@ -214,13 +224,11 @@ def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
         log(f"{task} d={d}: every variant is done")
         return
     delay = DelayConfig(obs_delay=uniform(args.obs_delay), action_delay=uniform(d))
-    base = envs.make(task, obs=args.obs, num_envs=1).env
-    env = DelayedEnv(base, delay)
-    rec = jax.jit(fdata.record, static_argnums=(0, 1, 3, 4))
+    base, rec = recorder(task, args.obs, delay)
     key = jax.random.key(0)
     t0 = time.perf_counter()
-    train = rec(env, fdata.Behaviour(), jax.random.fold_in(key, 0), args.train_envs, args.steps)
-    test = rec(env, fdata.Behaviour(), jax.random.fold_in(key, 1), args.test_envs, args.steps)
+    train = rec(jax.random.fold_in(key, 0), args.train_envs, args.steps)
+    test = rec(jax.random.fold_in(key, 1), args.test_envs, args.steps)
     jax.block_until_ready(test)
     log(f"{task} d={d}: recorded {args.train_envs}+{args.test_envs} x {args.steps} steps "
         f"in {time.perf_counter() - t0:.0f} s")  # fmt: skip
