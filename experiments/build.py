@@ -111,13 +111,15 @@ def make_agent(args: RunSpec, delay: DelayConfig, env) -> tuple[object, str]:
 class RunParts:
     """What a run needs besides its loop: the DreamerV3 or model-free ``preset``'s name, the
     batched undelayed task ``env``, the ``plan``, the evaluation environment (``None``: no
-    evaluation) and the agent steps an evaluation episode takes."""
+    evaluation), the agent steps an evaluation episode takes and those of a task's episode
+    (``episode_steps``, which scale the summary line's running return estimate)."""
 
     preset: str
     env: Any
     plan: Plan
     eval_env: Any
     eval_steps: int
+    episode_steps: int
 
 
 def build(args: RunSpec, delay: DelayConfig) -> tuple[Loop, RunParts]:
@@ -144,8 +146,9 @@ def build(args: RunSpec, delay: DelayConfig) -> tuple[Loop, RunParts]:
     eval_env = None
     if args.eval_every:
         eval_env = _envs(args, delay, args.eval_episodes)[1]
-    eval_steps = env.env.agent_steps_per_episode + delay.dmax_obs + 2
-    return loop, RunParts(name, env, plan, eval_env, eval_steps)
+    episode_steps = env.env.agent_steps_per_episode
+    eval_steps = episode_steps + delay.dmax_obs + 2
+    return loop, RunParts(name, env, plan, eval_env, eval_steps, episode_steps)
 
 
 def delay_config(args: RunSpec) -> DelayConfig:

@@ -28,11 +28,22 @@ from delayjax.agent import param_count
 from delayjax.baselines import SACConfig, TRPOConfig
 from delayjax.checkpoint import CheckpointError, DamagedCheckpointError
 from delayjax.training import DATA_AXIS, SEED_AXIS
-from experiments import rundir, scores
+from experiments import cpu_cost, rundir, scores
 from experiments.build import Plan, RunParts, build, delay_config
 from experiments.flags import MODEL_FREE, RunSpec, run_config
-from experiments.progress import Progress, format_duration
-from experiments.rows import SHOWN_LOSSES, Interval, non_finite, report_row, summary_line
+from experiments.progress import Progress, format_duration, time_left
+from experiments.rows import (
+    SHOWN_LOSSES,
+    Interval,
+    latest_returns,
+    legend,
+    non_finite,
+    report_row,
+    return_fields,
+    running_returns,
+    shown_return,
+    summary_line,
+)
 from experiments.runtime import CompileClock
 
 
@@ -79,6 +90,46 @@ def describe(loop, args: RunSpec, info: RunParts, config) -> None:
         f"{plan.chunks_per_report * plan.frames_per_chunk:,} frames and "
         f"{plan.chunks_per_report * loop.updates_per_chunk} updates "
         f"({plan.chunks} chunks of {plan.frames_per_chunk:,} frames)."
+    )
+    print(evaluation_text(args, plan))
+    lines = cpu_cost.note(
+        jax.default_backend(),
+        info.preset,
+        args.obs,
+        args.method,
+        getattr(c, "compute_dtype", "float32"),
+        _batch_text(c),
+        plan.chunks * loop.updates_per_chunk,
+        args.seeds,
+        plan.frames,
+        args.dry_run,
+    )
+    if lines:
+        print("\n".join(lines))
+
+
+def evaluation_text(args: RunSpec, plan: Plan) -> str:
+    """The plan's line on evaluation: how many episodes, how often (``_Job._report`` runs one
+    at every ``--eval-every``-th report and after the last) and the random policy's baseline."""
+    if not args.eval_every:
+        return "evaluation: none (--eval-every 0), and no random-policy baseline."
+    every, reports = args.eval_every, plan.reports
+    count = reports // every + (reports % every != 0)
+    if every >= reports:
+        when = "after the last report"
+    elif every == 1:
+        when = "after every report"
+    else:
+        frames = every * plan.chunks_per_report * plan.frames_per_chunk
+        when = f"every {every} reports ({frames:,} frames) and after the last"
+    random = (
+        "a random policy's return is measured first"
+        if args.random_baseline
+        else "no random-policy baseline (--no-random-baseline)"
+    )
+    return (
+        f"evaluation: {args.eval_episodes} episodes per seed (mean action) {when}, {count} in "
+        f"all; {random}."
     )
 
 
@@ -200,10 +251,16 @@ class Stop:
             signal.signal(s, handler)
 
 
-def run(loop, args: RunSpec, info: RunParts, argv: list[str] | None) -> int:
+def run(
+    loop,
+    args: RunSpec,
+    info: RunParts,
+    argv: list[str] | None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> int:
     """Trains ``loop`` as ``args`` say; the exit code (0 done, 1 non-finite loss, 2 a bad run
-    directory or checkpoint, 130 interrupted)."""
-    start = time.perf_counter()
+    directory or checkpoint, 130 interrupted). ``clock``: seconds, for every time measured."""
+    start = clock()
     plan: Plan = info.plan
     run_dir = None
     if args.logdir is not None:
@@ -223,7 +280,7 @@ def run(loop, args: RunSpec, info: RunParts, argv: list[str] | None) -> int:
     status = Status(saving=run_dir is not None, since="the start")
     if run_dir is not None:
         status.last_good = run_dir.last_good
-    first, interval = 0, Interval()
+    first, interval, carried = 0, Interval(), None
     if args.resume is not None:
         try:
             say = lambda text: print(text, file=sys.stderr)  # noqa: E731
@@ -234,7 +291,8 @@ def run(loop, args: RunSpec, info: RunParts, argv: list[str] | None) -> int:
             run_dir.close()
             print(f"error: cannot resume: {err}{_other_steps(err, args)}", file=sys.stderr)
             return 2
-        run_dir.rewind(run_dir.frame(first))
+        kept = run_dir.rewind(run_dir.frame(first))
+        carried = kept[-1].get("latest_return") if kept else None
         interval = Interval.from_json(meta.get("interval"))
         note = "" if exact else " with an empty replay (saved without it; not bit-identical)"
         print(f"resumed from frame {run_dir.frame(first):,} (checkpoint {first}){note}.")
@@ -244,13 +302,13 @@ def run(loop, args: RunSpec, info: RunParts, argv: list[str] | None) -> int:
         if run_dir is not None:
             config = full_config(args, loop, argv)
             (run_dir.dir / "config.json").write_text(json.dumps(config, indent=1) + "\n")
-    stop, clock = Stop(status), CompileClock().install()
-    job = _Job(loop, args, info, run_dir, status, start, clock)
+    stop, compile_clock = Stop(status, clock), CompileClock().install()
+    job = _Job(loop, args, info, run_dir, status, start, compile_clock, clock)
     outcome: dict = {}
 
     def work() -> None:
         try:
-            outcome["code"] = job.train(state, first, interval, stop)
+            outcome["code"] = job.train(state, first, interval, stop, carried)
         except BaseException as err:  # re-raised in the main thread
             outcome["error"] = err
 
@@ -261,7 +319,7 @@ def run(loop, args: RunSpec, info: RunParts, argv: list[str] | None) -> int:
             while worker.is_alive() and not stop.quit.is_set():
                 worker.join(0.2)
     finally:
-        clock.remove()
+        compile_clock.remove()
     if stop.quit.is_set() and worker.is_alive():
         job.bar.close()
         return 130  # the worker is a daemon thread: the process leaves without waiting for it
@@ -280,21 +338,35 @@ class _Job:
     """The training thread's side of :func:`run`."""
 
     def __init__(
-        self, loop, args, info, run_dir, status: Status, start: float, clock: CompileClock
+        self,
+        loop,
+        args,
+        info,
+        run_dir,
+        status: Status,
+        start: float,
+        compile_clock: CompileClock,
+        clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.loop, self.args, self.info, self.run_dir = loop, args, info, run_dir
-        self.status, self.start, self.compile = status, start, clock
+        self.status, self.start, self.compile, self.clock = status, start, compile_clock, clock
         self.plan: Plan = info.plan
         on = {"on": True, "off": False}.get(args.progress)
         # The bar's clock leaves compilation out, so its rates and ETA are the programs'.
         self.bar = Progress(
-            self.plan.frames, enabled=on, clock=lambda: time.perf_counter() - self.compile.total
+            self.plan.frames, enabled=on, clock=lambda: self.clock() - self.compile.total
         )
         self.random = None  # the random policy's returns [eval_episodes]
         self.last_eval = None  # the latest evaluation's returns [(seeds,) eval_episodes]
 
-    def train(self, state, first: int, interval: Interval, stop: Stop) -> int:
+    def train(self, state, first: int, interval: Interval, stop: Stop, carried=None) -> int:
+        """Trains from chunk ``first`` with the report's partial totals ``interval``;
+        ``carried``: each seed's latest finished return when resuming (``None``: none)."""
         args, plan, run_dir, status, bar = self.args, self.plan, self.run_dir, self.status, self.bar
+        seeds = args.seeds
+        carried = np.full(seeds, np.nan) if carried is None else np.asarray(carried, np.float64)
+        costs: list[float] = []  # each chunk's seconds with its report's, less compilation
+        legend_shown = False
         if self.info.eval_env is not None and args.random_baseline:
             self.random = self._random_policy()
             if run_dir is not None:
@@ -303,7 +375,7 @@ class _Job:
         bar.update(first * plan.frames_per_chunk, 0, {})
         done, latest = first, {}
         for i in range(first, plan.chunks):
-            t0, c0 = time.perf_counter(), self.compile.total
+            t0, c0 = self.clock(), self.compile.total
             status.chunk_start = t0
             new, m = self.loop.chunk(state)
             m = jax.device_get(m)
@@ -323,7 +395,7 @@ class _Job:
                 return 1
             state, done = new, i + 1
             compiled = self.compile.total - c0
-            seconds = time.perf_counter() - t0
+            seconds = self.clock() - t0
             interval.add(m, plan.frames_per_chunk, seconds, compiled)
             status.chunk_seconds = seconds - compiled
             status.fresh_chunks += 1
@@ -331,12 +403,19 @@ class _Job:
                 latest["loss"] = float(np.mean(m["loss"]))
                 name = next(k for k in SHOWN_LOSSES if f"{k}_loss" in m)
                 latest[name] = float(np.mean(m[f"{name}_loss"]))
+            episodes = jax.device_get((state.episode_return, state.episode_length))
+            running = running_returns(*episodes, self.info.episode_steps)
+            recent = latest_returns(carried, interval)
+            latest["return"] = shown_return(return_fields(recent, running, seeds))
             if plan.is_report(i):
-                row = self._report(state, i, interval, frames, updates)
-                interval = Interval()
-                if row["train_return"] is not None:
-                    latest["return"] = float(np.mean(row["train_return"]))
-                bar.print(summary_line(row, self.loop.config.diag_steps))
+                row = self._report(state, i, interval, frames, updates, recent, running)
+                interval, carried = Interval(), recent
+                cost = self.clock() - t0 - (self.compile.total - c0)
+                left = time_left([*costs, cost], plan.chunks - done)
+                if not legend_shown:
+                    bar.print(legend(self.info.episode_steps))
+                    legend_shown = True
+                bar.print(summary_line(row, self.loop.config.diag_steps, left))
                 if run_dir is not None:
                     run_dir.log(row)
                     reports = math.ceil(done / plan.chunks_per_report)
@@ -344,6 +423,7 @@ class _Job:
                         self._save(done, state, None)
             shown = {k: latest[k] for k in ("return", "loss", *SHOWN_LOSSES) if k in latest}
             bar.update(frames, updates, shown)
+            costs.append(self.clock() - t0 - (self.compile.total - c0))
             if stop.requested and done < plan.chunks:
                 bar.close()
                 if run_dir.checkpoints.latest_step != done:
@@ -356,7 +436,7 @@ class _Job:
                 run_dir.close()
                 return 130
         bar.close()
-        elapsed = time.perf_counter() - self.start
+        elapsed = self.clock() - self.start
         text = f"done: {plan.frames:,} frames in {elapsed:.1f}s"
         text += f" (compilation {self.compile.total:.1f}s)"
         if run_dir is not None:
@@ -394,7 +474,16 @@ class _Job:
         )
         return ret
 
-    def _report(self, state, i: int, interval: Interval, frames: int, updates: int) -> dict:
+    def _report(
+        self,
+        state,
+        i: int,
+        interval: Interval,
+        frames: int,
+        updates: int,
+        recent: np.ndarray,
+        running: np.ndarray,
+    ) -> dict:
         """Diagnostics (once training started), evaluation when due, and the metrics row."""
         args, plan = self.args, self.plan
         key = jax.random.fold_in(jax.random.key(args.seed + 1), i)
@@ -410,6 +499,10 @@ class _Job:
             ret = self.loop.evaluate(state, env, jax.random.fold_in(key, 1), steps)
             evaluation = np.asarray(jax.device_get(ret), np.float64)
             self.last_eval = evaluation
+            if self.run_dir is not None:
+                self.run_dir.write_evaluation(frames, evaluation)
         interval.compile_s += self.compile.total - c0  # the report's programs compile once
-        elapsed = time.perf_counter() - self.start
-        return report_row(interval, frames, updates, elapsed, args.seeds, diag, evaluation)
+        elapsed = self.clock() - self.start
+        return report_row(
+            interval, frames, updates, elapsed, args.seeds, diag, evaluation, recent, running
+        )

@@ -31,11 +31,12 @@ def render(
     fps: float,
     ups: float,
     eta_s: float,
-    fields: dict[str, float],
+    fields: dict[str, float | str],
     width: int = 20,
 ) -> str:
-    """The bar's text: ``[#####...] frames/total  fps  upd/s  ETA  name value ...``; before a
-    rate is known (the first chunk, which compiles), ``ETA compiling``."""
+    """The bar's text: ``[#####...] frames/total  fps  upd/s  ETA  name value ...`` (a text
+    value is shown as it is); before a rate is known (the first chunk, which compiles),
+    ``ETA compiling``."""
     frac = min(1.0, frames / total) if total else 1.0
     filled = int(frac * width)
     bar = "#" * filled + "." * (width - filled)
@@ -46,8 +47,22 @@ def render(
         rate(ups, "upd/s", 2),
         f"ETA {format_duration(eta_s) if math.isfinite(eta_s) else 'compiling'}",
     ]
-    parts += [f"{k} {v:.4g}" for k, v in fields.items() if v is not None and math.isfinite(v)]
+    for k, v in fields.items():
+        if isinstance(v, str):
+            parts.append(f"{k} {v}")
+        elif v is not None and math.isfinite(v):
+            parts.append(f"{k} {v:.4g}")
     return "  ".join(parts)
+
+
+def time_left(chunk_seconds: list[float], chunks_left: int) -> float:
+    """Seconds that ``chunks_left`` more chunks take at the mean of ``chunk_seconds`` (each
+    chunk's seconds with its share of reports, less compilation), leaving out the first chunk
+    once there are others (it runs once: first calls, allocation); NaN before any."""
+    timed = chunk_seconds[1:] or chunk_seconds
+    if not timed:
+        return math.nan
+    return chunks_left * sum(timed) / len(timed)
 
 
 class Progress:
@@ -79,7 +94,7 @@ class Progress:
         fps = (f1 - f0) / (t1 - t0)
         return fps, (u1 - u0) / (t1 - t0), (self.total - f1) / fps
 
-    def update(self, frames: int, updates: int, fields: dict[str, float]) -> str:
+    def update(self, frames: int, updates: int, fields: dict[str, float | str]) -> str:
         """Records a mark and redraws the bar."""
         self._marks.append((self._clock(), frames, updates))
         fps, ups, eta = self.rates()

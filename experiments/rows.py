@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from experiments import schema
+from experiments.progress import format_duration
 
 #: Chunk metrics that are sums over the chunk (the others are means over its updates).
 _SUMS = ("episodes", "return_sum", "length_sum")
@@ -62,6 +63,39 @@ class Interval:
         return out
 
 
+def latest_returns(carried: np.ndarray, interval: Interval) -> np.ndarray:
+    """``[S]``: each seed's mean return of the training episodes finished in ``interval``, or,
+    for a seed where none finished, its ``carried`` value (NaN: none has finished yet)."""
+    if "episodes" not in interval.sums:
+        return carried
+    episodes = interval.sums["episodes"]
+    mean = interval.sums["return_sum"] / np.maximum(episodes, 1.0)
+    return np.where(episodes > 0, mean, carried)
+
+
+def running_returns(
+    episode_return: np.ndarray, episode_length: np.ndarray, steps_per_episode: int
+) -> np.ndarray:
+    """``[S]``: the return so far of the episodes in progress (``[N]`` or ``[S, N]``, the
+    loop state's running totals), each scaled to a whole episode of ``steps_per_episode``
+    agent steps, mean over envs."""
+    ret = np.asarray(episode_return, np.float64)
+    length = np.maximum(np.asarray(episode_length, np.float64), 1.0)
+    return np.atleast_1d((ret / length * steps_per_episode).mean(-1))
+
+
+def return_fields(latest: np.ndarray | None, running: np.ndarray | None, seeds: int) -> dict:
+    """``latest_return`` (``None`` while a seed has finished no episode) and ``running_return``
+    of a metrics row, from ``[S]`` arrays (a field whose array is ``None`` is left out)."""
+    per_seed = lambda x: [float(v) for v in np.broadcast_to(np.asarray(x), (seeds,))]  # noqa: E731
+    out = {}
+    if latest is not None:
+        out["latest_return"] = per_seed(latest) if np.isfinite(latest).all() else None
+    if running is not None:
+        out["running_return"] = per_seed(running)
+    return out
+
+
 def report_row(
     interval: Interval,
     frames: int,
@@ -70,8 +104,12 @@ def report_row(
     seeds: int,
     diag: dict,
     evaluation: np.ndarray | None,
+    latest: np.ndarray | None = None,
+    running: np.ndarray | None = None,
 ) -> dict:
-    """The ``metrics.jsonl`` row of a report (``experiments.schema``)."""
+    """The ``metrics.jsonl`` row of a report (``experiments.schema``); ``latest`` and
+    ``running`` (``[S]``, of :func:`latest_returns` and :func:`running_returns`) give
+    ``latest_return`` (null while a seed has none) and ``running_return``."""
     episodes = interval.sums["episodes"]
     per_seed = lambda x: [float(v) for v in np.broadcast_to(np.asarray(x), (seeds,))]  # noqa: E731
     row = dict(
@@ -88,6 +126,7 @@ def report_row(
         episodes=per_seed(episodes),
         updates_done=per_seed(interval.updates),
     )
+    row.update(return_fields(latest, running, seeds))
     row.update({k: per_seed(v) for k, v in sorted(interval.means().items())})
     row.update({k: per_seed(v) for k, v in sorted(diag.items())})
     if evaluation is not None:
@@ -97,7 +136,7 @@ def report_row(
 
 #: TensorBoard tag groups of the per-seed fields (the rest go under ``train/``).
 _TB_GROUPS = {
-    "return": ("train_return", "eval_return", "episodes"),
+    "return": ("train_return", "latest_return", "running_return", "eval_return", "episodes"),
     "dynamics": ("dyn_loss", "rep_loss", "kl", "pred_kl_1", "pred_kl_d", "pred_h_1", "pred_h_d"),
     "gradients": ("grad_var", "grad_norm"),
 }
@@ -113,9 +152,32 @@ def tensorboard_scalars(row: dict) -> dict[str, float]:
     return out
 
 
-def summary_line(row: dict, diag_steps: int) -> str:
+def shown_return(row: dict) -> str:
+    """The return a summary line and the progress bar show: the mean over seeds of
+    ``latest_return``, or, before every seed has finished an episode, ``~`` and that of
+    ``running_return`` (rows without either: ``train_return``, or ``-``)."""
+    for key, mark in (("latest_return", ""), ("running_return", "~"), ("train_return", "")):
+        if row.get(key) is not None:
+            return f"{mark}{float(np.mean(row[key])):.1f}"
+    return "-"
+
+
+def legend(steps_per_episode: int) -> str:
+    """The line above the first summary line that says what its columns are."""
+    return (
+        "legend: return = mean return of the latest finished training episodes (mean over "
+        "seeds), kept until the next ones end; a ~ before it: no episode has ended yet, so it "
+        "is the return so far of the episodes in progress, scaled to a whole episode "
+        f"({steps_per_episode} agent steps); eval = evaluation return (mean action), where one "
+        "ran; left = time left at the rate measured so far, compilation excluded."
+    )
+
+
+def summary_line(row: dict, diag_steps: int, left_s: float | None = None) -> str:
+    """The report's line: frames, return (:func:`shown_return`), rates, losses, times
+    (``left_s``: seconds left, if known), diagnostics and evaluation."""
     mean = lambda k: float(np.mean(row[k]))  # noqa: E731
-    ret = "       -" if row["train_return"] is None else f"{mean('train_return'):8.1f}"
+    ret = f"{shown_return(row):>8}"
     losses = "loss         -  dyn      -  rec        -"
     if "dyn_loss" in row:
         losses = (
@@ -138,6 +200,8 @@ def summary_line(row: dict, diag_steps: int) -> str:
     )
     if row.get("compile_s", 0.0) >= 0.05:
         text += f" (compile {row['compile_s']:.1f}s)"
+    if left_s is not None:
+        text += f"  left {format_duration(left_s)}"
     if "grad_var" in row:
         text += (
             f"  kl1 {mean('pred_kl_1'):6.3f}  kl{diag_steps} {mean('pred_kl_d'):6.3f}  "

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import numpy as np
 
 from delayjax.checkpoint import CheckpointError, Checkpoints, DamagedCheckpointError
 from experiments.flags import RunSpec, run_config
@@ -24,6 +25,8 @@ from experiments.tensorboard import EventWriter
 
 #: The random policy's returns of a run, next to its metrics.
 RANDOM_FILE = "random_policy.json"
+#: The latest evaluation's returns, ``[seeds, episodes]``, with its frame.
+EVAL_FILE = "evaluation.json"
 
 
 class RunDir:
@@ -48,7 +51,7 @@ class RunDir:
         self.metrics = self.dir / "metrics.jsonl"
         self.tb = None
         if fresh:
-            stale = [self.metrics, self.dir / "done", self.dir / RANDOM_FILE]
+            stale = [self.metrics, self.dir / "done", self.dir / RANDOM_FILE, self.dir / EVAL_FILE]
             for old in [*stale, *self.dir.glob("events.out.tfevents.*")]:
                 old.unlink(missing_ok=True)
 
@@ -61,9 +64,9 @@ class RunDir:
             return f"no checkpoint saved yet in {self.checkpoints.directory}"
         return f"last good checkpoint: {self.checkpoints.path(step)} (frame {self.frame(step):,})"
 
-    def rewind(self, frames: int) -> None:
-        """Keeps the rows up to ``frames`` (a torn last line is dropped), atomically, and
-        writes the TensorBoard events again from them."""
+    def rewind(self, frames: int) -> list[dict]:
+        """Keeps the rows up to ``frames`` (a torn last line is dropped), atomically, writes
+        the TensorBoard events again from them, and returns them."""
         rows = []
         if self.metrics.exists():
             for line in self.metrics.read_text().splitlines():
@@ -79,12 +82,20 @@ class RunDir:
         for old in self.dir.glob("events.out.tfevents.*"):
             old.unlink()
         self._events(rows)
+        return rows
 
     def write_random(self, returns) -> None:
         """``random_policy.json``: the random policy's evaluation returns ``[episodes]``
         (``scores.random_returns``), so that a report can place the run against them."""
         text = json.dumps({"returns": [float(r) for r in returns]})
         (self.dir / RANDOM_FILE).write_text(text + "\n")
+
+    def write_evaluation(self, frames: int, returns) -> None:
+        """``evaluation.json``: the latest evaluation's returns, ``[seeds, episodes]`` (one
+        seed's ``[episodes]`` as one row), and the frame it ran at; the score line's numbers."""
+        rows = np.atleast_2d(np.asarray(returns, np.float64)).tolist()
+        text = json.dumps({"frames": int(frames), "returns": rows})
+        (self.dir / EVAL_FILE).write_text(text + "\n")
 
     def log(self, row: dict) -> None:
         with self.metrics.open("a") as f:

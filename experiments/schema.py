@@ -2,10 +2,12 @@
 
 Every row has the run-level fields of :data:`RUN_FIELDS`; every other field is *per seed*: a
 list with one number per seed (always a list, also for one seed), in the units given below.
-``train_return`` is ``null`` when no training episode finished in the interval; the
-evaluation fields appear only on rows where an evaluation ran; the diagnostics appear once
-training has started. Training metrics are means over the interval's updates; ``episodes`` and
-``updates_done`` count the interval. :func:`validate` checks a row.
+``train_return`` is ``null`` when no training episode finished in the interval and
+``latest_return`` until every seed has finished one (it and ``running_return`` are absent from
+rows written before they existed); the evaluation fields appear only on rows where an
+evaluation ran; the diagnostics appear once training has started. Training metrics are means
+over the interval's updates; ``episodes`` and ``updates_done`` count the interval.
+:func:`validate` checks a row.
 """
 
 from __future__ import annotations
@@ -30,6 +32,10 @@ RUN_FIELDS: dict[str, str] = {
 SEED_FIELDS: dict[str, str] = {
     # returns
     "train_return": "mean return of the training episodes finished in the interval (or null)",
+    "latest_return": "mean return of the seed's latest finished training episodes: the "
+    "interval's, else carried over from earlier reports (null until every seed has finished one)",
+    "running_return": "the episodes in progress at the report: return so far / max(agent steps "
+    "so far, 1) x agent steps per episode, mean over envs (the summary line's ~ estimate)",
     "episodes": "training episodes finished in the interval",
     "eval_return": "mean return of the evaluation episodes (mean action), if one ran",
     # the interval's updates
@@ -85,6 +91,9 @@ SEED_FIELDS: dict[str, str] = {
     "grad_var_ratio": "grad_var / grad_mean_sq (noise-to-signal of the world-model gradient)",
 }
 
+#: Per-seed fields that may be ``null`` (no episode to take a return from).
+NULLABLE = ("train_return", "latest_return")
+
 #: Fields every row has.
 REQUIRED = (*RUN_FIELDS, "train_return", "episodes", "updates_done")
 
@@ -111,7 +120,7 @@ def validate(row: dict, seeds: int) -> None:
             continue
         if k not in SEED_FIELDS:
             raise ValueError(f"metrics row has an undocumented field {k!r}")
-        if v is None and k == "train_return":
+        if v is None and k in NULLABLE:
             continue
         ok = isinstance(v, list) and len(v) == seeds and all(_is_number(x) for x in v)
         if not ok:

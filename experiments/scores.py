@@ -39,25 +39,72 @@ def random_returns(env: Any, key: jax.Array, max_steps: int) -> jax.Array:
     return ret
 
 
+#: The smallest gain over a random policy that counts as learning: 5% of a task's range.
+LEARNING_GAIN = 0.05 * TASK_MAX
+
+
+def learning_margin(agent: np.ndarray, random: np.ndarray) -> float:
+    """How far the agent's mean must lie above the random policy's to count as learning: three
+    standard errors of the difference of the two means (one-sided p < 0.002 for a policy no
+    better than random) and at least :data:`LEARNING_GAIN`, so that a real but negligible gain
+    does not count. ``agent``: ``[seeds, episodes]`` or ``[episodes]``, ``random``:
+    ``[episodes]``.
+
+    The question is whether *these* policies beat random, so the agent's standard error is its
+    evaluation noise: each seed's episode variance over its episodes, the seeds' means averaged
+    (``sqrt(sum_s var_s / n) / S``). How much another run's seeds would differ is the quick
+    start's budget's concern (``benchmarks/results/quickstart.md``), not this line's."""
+    return max(3.0 * _se_difference(agent, random), LEARNING_GAIN)
+
+
+def verdict(agent: np.ndarray, random: np.ndarray) -> str:
+    """``"learning"`` above :func:`learning_margin`; ``"above random, by less than the learning
+    margin"`` above two standard errors of the difference; else ``"not yet above random"``."""
+    agent, random = np.asarray(agent, np.float64), np.asarray(random, np.float64)
+    gain = float(agent.mean() - random.mean())
+    if gain > learning_margin(agent, random):
+        return "learning"
+    if gain > 2.0 * _se_difference(agent, random):
+        return (
+            f"above random, by less than the learning margin ({learning_margin(agent, random):.0f})"
+        )
+    return "not yet above random"
+
+
 def score_line(task: str, agent: np.ndarray, random: np.ndarray, frames: int) -> str:
     """The closing line: the agent's evaluation return (``[seeds, episodes]`` or
-    ``[episodes]``) beside the random policy's (``[episodes]``), and the share of the way from
-    random to :data:`TASK_MAX` it has come."""
+    ``[episodes]``) beside the random policy's (``[episodes]``), the share of the way from
+    random to :data:`TASK_MAX` it has come, and :func:`verdict`."""
     agent, random = np.asarray(agent, np.float64), np.asarray(random, np.float64)
     a, r = float(agent.mean()), float(random.mean())
-    spread = agent.reshape(-1, agent.shape[-1]).mean(-1)  # one mean per seed
-    over = f" ± {spread.std(ddof=1):.1f} over {spread.size} seeds" if spread.size > 1 else ""
+    spread = _seed_means(agent)
+    over = ""
+    if spread.size > 1:
+        low, high = spread.min(), spread.max()
+        over = f" ± {spread.std(ddof=1):.1f} over {spread.size} seeds ({low:.1f} to {high:.1f})"
     share = (a - r) / max(TASK_MAX - r, 1e-9)
-    # Above random by more than two standard errors of the difference of the two means.
-    margin = 2.0 * float(np.hypot(_sem(agent.reshape(-1)), _sem(random.reshape(-1))))
-    verdict = "learning" if a > r + margin + 1.0 else "not yet above random"
     return (
         f"score after {frames:,} frames: evaluation return {a:.1f}{over} against {r:.1f} for a "
         f"random policy on {task} (max {TASK_MAX:.0f}): {share:+.0%} of the way from random to "
-        f"perfect; {verdict}."
+        f"perfect; {verdict(agent, random)}."
     )
 
 
+def _seed_means(agent: np.ndarray) -> np.ndarray:
+    """One mean per seed (``[seeds]``; ``[1]`` for ``[episodes]``)."""
+    return agent.reshape(-1, agent.shape[-1]).mean(-1)
+
+
+def _se_difference(agent: np.ndarray, random: np.ndarray) -> float:
+    """Standard error of ``agent.mean() - random.mean()`` (the two measured independently)."""
+    agent, random = np.asarray(agent, np.float64), np.asarray(random, np.float64)
+    per_seed = agent.reshape(-1, agent.shape[-1])  # [S, n]
+    n = per_seed.shape[1]
+    var = per_seed.var(-1, ddof=1) if n > 1 else np.zeros(per_seed.shape[0])
+    se_agent = float(np.sqrt(var.sum() / n) / per_seed.shape[0])
+    return float(np.hypot(se_agent, _sem(random.reshape(-1))))
+
+
 def _sem(x: np.ndarray) -> float:
-    """Standard error of the mean of episode returns ``[n]`` (0 for one episode)."""
+    """Standard error of the mean of ``[n]`` values (0 for one value)."""
     return float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else 0.0

@@ -236,6 +236,7 @@ class _FakeLoop:
     class _State:
         def __init__(self, n):
             self.train = argparse.Namespace(updates=jnp.asarray(n))
+            self.episode_return, self.episode_length = np.full(2, 5.0), np.full(2, n)
 
     def __init__(self, losses):
         self.losses = list(losses)
@@ -263,7 +264,9 @@ def test_a_nan_loss_stops_the_run_naming_step_loss_and_checkpoint(tmp_path, caps
     argv = ["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"]
     args = flags.parse_args([*argv, "--checkpoint-every", "1"])
     plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
-    info = build.RunParts(preset="debug", env=None, plan=plan, eval_env=None, eval_steps=0)
+    info = build.RunParts(
+        preset="debug", env=None, plan=plan, eval_env=None, eval_steps=0, episode_steps=500
+    )
     loop = _FakeLoop([1.0, 2.0, 3.0, float("nan"), 5.0, 6.0])
     monkeypatch.setattr(job, "full_config", lambda *a: {"flags": {}})
     assert job.run(loop, args, info, []) == 1
@@ -293,7 +296,7 @@ def test_ctrl_c_saves_the_last_finished_chunk_and_says_how_to_resume(tmp_path, c
     args = flags.parse_args(["--preset", "debug", "--logdir", str(tmp_path), "--eval-every", "0"])
     plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
     loop = _InterruptedLoop([1.0] * 6)
-    assert job.run(loop, args, build.RunParts("debug", None, plan, None, 0), []) == 130
+    assert job.run(loop, args, build.RunParts("debug", None, plan, None, 0, 500), []) == 130
     err = capsys.readouterr().err
     assert "stopping after the current chunk (" in err and "press Ctrl-C again" in err
     assert f"interrupted: saved frame 168 to {tmp_path / 'checkpoints'}" in err
@@ -570,7 +573,7 @@ def test_a_second_ctrl_c_quits_at_once_without_saving(tmp_path, capsys, monkeypa
     plan = build.Plan(chunks=6, chunks_per_report=2, blocks_per_chunk=1, frames_per_chunk=56)
     loop = _StuckLoop([1.0] * 6)
     t0 = time.perf_counter()
-    assert job.run(loop, args, build.RunParts("debug", None, plan, None, 0), []) == 130
+    assert job.run(loop, args, build.RunParts("debug", None, plan, None, 0, 500), []) == 130
     assert time.perf_counter() - t0 < 10  # the stuck chunk was not waited for
     loop.release.set()
     err = capsys.readouterr().err
@@ -590,7 +593,7 @@ def test_ctrl_c_with_nothing_to_save_quits_at_once(tmp_path, capsys, monkeypatch
         args = flags.parse_args(["--preset", "debug", "--eval-every", "0", *argv])
         loop = _StuckLoop([1.0] * 6, signals=1)
         loop.calls = 2  # the first chunk is the stuck one: Ctrl-C while it compiles
-        assert job.run(loop, args, build.RunParts("debug", None, plan, None, 0), []) == 130
+        assert job.run(loop, args, build.RunParts("debug", None, plan, None, 0, 500), []) == 130
         loop.release.set()
         assert message in capsys.readouterr().err
 

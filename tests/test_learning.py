@@ -1,17 +1,18 @@
 """DreamerV3 learns a real task: the README's quick start, run as a test, ends clearly above a
-uniformly random policy measured in the same run.
+uniformly random policy measured in the same run, by the score line's own margin.
 
-Why this task: the quick start trains the undelayed agent (``--method oracle``, the debug
-model) on MJX cartpole_swingup from proprioception for 16,000 frames; a random policy scores
-about 40 there, and the agent 124 (README; 165 before a rounding change in the GRU). The issue
-asked for cartpole_balance, but a random policy scores 357 ± 36 there (the pole starts upright)
-and the debug agent needs far more
-than a test's budget to leave it: 448 ± 81 over 3 seeds after 30,000 frames and 7 minutes on
-this 2-core machine (``benchmarks/results/learning-cpu.md`` has the long curves of both tasks).
+Why this configuration (``benchmarks/results/quickstart.md`` has the measurements): the quick
+start trains the undelayed agent (``--method oracle``, the debug model) on MJX
+cartpole_swingup from proprioception, a random policy scoring about 40 there. One seed's run
+moves with the last bits of the arithmetic, and so with the CPU: on a 2-core AMD EPYC (AVX2) the
+old one-seed quick start stayed on the 75 plateau that every seed reaches first and ended at 75.1,
+where an AVX-512 machine reached 123.6. Measured over 8 seeds on two instruction-set paths, a
+seed leaves that plateau between 4k and 14k frames; by 16k frames no seed of the 8 was on it. So
+the quick start trains 2 vmapped seeds for 16k frames and is judged by their mean.
 
 Why the cache: the run is the README's command exactly, at XLA's default optimisation level
 and with the per-user compilation cache (not the suite's), so after ``.ci/run``'s quick start it
-loads its programs instead of compiling them (about 2 minutes instead of 3.6 on two cores).
+loads its programs instead of compiling them.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ import subprocess
 import sys
 
 import numpy as np
+
+from experiments import quickstart
 
 README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
 
@@ -67,11 +70,15 @@ def _ci_quick_start(flags: list[str]) -> tuple[pathlib.Path, str] | None:
     return run, pathlib.Path(out).read_text()
 
 
+def test_the_readme_and_the_cpu_note_name_the_same_quick_start():
+    assert tuple(quick_start()) == quickstart.FLAGS
+
+
 def test_the_quick_start_ends_clearly_above_a_random_policy(tmp_path):
     """Runs the README's main job, or, in ``.ci/run``, reads the one it has just run (the same
     command; two cores need about two minutes for a second run even from the cache)."""
     flags = quick_start()
-    assert "--eval-episodes" in flags and "--seeds" not in flags  # one seed, many episodes
+    assert "--eval-episodes" in flags and "--seeds" in flags  # seeds judged by their mean
     ci = _ci_quick_start(flags)
     if ci is None:
         done = subprocess.run(
@@ -83,19 +90,26 @@ def test_the_quick_start_ends_clearly_above_a_random_policy(tmp_path):
         run, stdout = tmp_path, done.stdout
     else:
         run, stdout = ci
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    agent = np.asarray(rows[-1]["eval_return"], np.float64)  # [1 seed] mean over episodes
-    random = np.asarray(json.loads((run / "random_policy.json").read_text())["returns"])
+    seeds = int(flags[flags.index("--seeds") + 1])
     episodes = int(flags[flags.index("--eval-episodes") + 1])
-    assert agent.shape == (1,) and random.shape == (episodes,)
+    frames = int(flags[flags.index("--frames") + 1])
+    final = json.loads((run / "evaluation.json").read_text())
+    agent = np.asarray(final["returns"], np.float64)  # [seeds, episodes] of the last evaluation
+    random = np.asarray(json.loads((run / "random_policy.json").read_text())["returns"])
+    assert agent.shape == (seeds, episodes) and random.shape == (episodes,)
+    assert final["frames"] >= frames
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    np.testing.assert_allclose(rows[-1]["eval_return"], agent.mean(-1), rtol=1e-9)
     assert "random policy: evaluation return" in stdout  # the same numbers, announced
-    assert stdout.strip().splitlines()[-1].endswith("learning.")
 
-    # The margin: the agent's mean must exceed the random policy's by three standard errors of
-    # the random mean (one-sided, p < 0.002 that a policy no better than random gets there over
-    # these episodes) and by at least 50 (5% of the task's range), so that a real but negligible
-    # gain does not count as learning. Measured: 123.6 against 39.2 (123.8 before 6750702,
-    # 165.0 before 501e775).
-    sem = random.std(ddof=1) / np.sqrt(random.size)
-    margin = max(3 * sem, 50.0)
-    assert agent[0] > random.mean() + margin, (agent, random.mean(), random.std(ddof=1))
+    # The margin, from its definition here (experiments.scores computes the same): the agent's
+    # mean must exceed the random policy's by three standard errors of the difference of the
+    # means (the agent's: its seeds' episode variances; one-sided p < 0.002 for a policy no
+    # better than random) and by at least 50 (5% of the task's range), so that a real but
+    # negligible gain does not count as learning. Measured: benchmarks/results/quickstart.md.
+    var_agent = sum(np.var(row, ddof=1) / row.size for row in agent) / seeds**2
+    se = np.sqrt(var_agent + np.var(random, ddof=1) / random.size)
+    margin = max(3 * se, 50.0)
+    learned = agent.mean() > random.mean() + margin
+    assert stdout.strip().splitlines()[-1].endswith("learning.") == learned  # the line agrees
+    assert learned, (agent.mean(-1), random.mean(), margin)

@@ -34,3 +34,4 @@ def test_ci_runs_the_readme_quick_start_as_written():
     ci = (README.parent / ".ci" / "run").read_text()
     assert main_job + " | tee" in ci and tests == "pytest"
     assert "--frames 16000" in main_job and "^score after 16,0" in ci
+    assert "--seeds 2" in main_job  # the quick start is judged by the mean of its seeds

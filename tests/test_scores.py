@@ -56,7 +56,8 @@ def test_score_line_places_the_agent_between_random_and_perfect():
     random = np.array([350.0, 360.0, 340.0, 370.0])
     line = scores.score_line("cartpole_balance", np.array([[800.0, 820.0], [700.0, 720.0]]),
                              random, 20_000)  # fmt: skip
-    assert line.startswith("score after 20,000 frames: evaluation return 760.0 ± 70.7 over 2 ")
+    want = "score after 20,000 frames: evaluation return 760.0 ± 70.7 over 2 seeds (710.0 to 810.0)"
+    assert line.startswith(want)
     assert "against 355.0 for a random policy on cartpole_balance (max 1000)" in line
     assert "+63% of the way from random to perfect; learning." in line
     same = scores.score_line("walker_walk", random[None] + 1.0, random, 100)
@@ -64,5 +65,34 @@ def test_score_line_places_the_agent_between_random_and_perfect():
     # 30 above random, but the agent's episodes spread widely: not distinguishable yet
     wide = scores.score_line("walker_walk", np.array([300.0, 470.0, 320.0, 450.0]), random, 9)
     assert "+5% of the way" in wide and "not yet above random" in wide
+    # 30 above random and resolved, but below the 50 that counts as learning
     tight = scores.score_line("walker_walk", np.array([384.0, 386.0, 385.0, 385.0]), random, 9)
-    assert "learning" in tight
+    assert tight.endswith("above random, by less than the learning margin (50).")
+
+
+def _reference_margin(agent: np.ndarray, random: np.ndarray) -> float:
+    """The learning margin in float64 from its definition: max(3 s.e. of the difference of the
+    means, 50); the agent's mean is the average of its seeds' means, each with its own episode
+    variance, so its variance is the sum of var_s / n over seeds divided by S^2."""
+    seeds = agent.reshape(-1, agent.shape[-1])
+    var_mean = sum(np.var(row, ddof=1) / row.size for row in seeds) / seeds.shape[0] ** 2
+    se_a = np.sqrt(var_mean)
+    se_r = np.std(random, ddof=1) / np.sqrt(random.size)
+    return max(3.0 * np.sqrt(se_a**2 + se_r**2), 50.0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_verdict_is_learning_exactly_above_the_margin(seed):
+    rng = np.random.default_rng(seed)
+    seeds, episodes = int(rng.integers(1, 5)), int(rng.integers(4, 17))
+    spread = 300.0 if seed % 2 else 30.0  # odd seeds: the 3 s.e. term exceeds the 50
+    random = rng.normal(40.0, spread, episodes)
+    agent = rng.normal(40.0, spread, (seeds, episodes)) + rng.normal(0.0, 40.0, (seeds, 1))
+    agent = agent if seeds > 1 or rng.random() < 0.5 else agent[0]  # [episodes] too
+    margin = _reference_margin(agent, random)
+    assert (margin > 50.0) == (seed % 2 == 1)  # both branches of the max are exercised
+    assert np.isclose(scores.learning_margin(agent, random), margin, rtol=1e-12)
+    gap = agent.mean() - random.mean()
+    for shift in (margin - gap - 0.01, margin - gap + 0.01):  # just below, just above
+        got = scores.verdict(agent + shift, random)
+        assert (got == "learning") == (shift > margin - gap), (got, shift)

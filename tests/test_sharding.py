@@ -53,31 +53,51 @@ CHILD = textwrap.dedent(
     env = LinearEnv(action_size=2, episode_length=12)
     agent = Dreamer(preset("debug", batch_size=2, batch_length=8), (5,), 2)
     config = LoopConfig(num_envs=2, train_ratio=16.0, capacity=64, blocks_per_chunk=6)
-    # fused unsharded (the reference), fused sharded; the host-driven chunk on a mesh is the
+    # fused unsharded (the reference) and fused sharded; the host-driven chunk on a mesh is the
     # data-parallel test's
-    results, loops = [], []
-    for fused, mesh in ((True, None), (True, seed_mesh(4))):
-        loop = Loop(agent, VectorEnv(env, 2), config, seeds=4, fused=fused, mesh=mesh)
-        loops.append(loop)
-        state = loop.init(jax.random.key(5))
-        state, metrics = loop.chunk(state)
-        state, metrics = loop.chunk(state)
-        if mesh is not None:  # every leaf split by seed, one seed a device
-            for x in jax.tree.leaves((state, metrics)):
-                assert len(x.sharding.device_set) == 4, x.sharding
-                assert x.addressable_shards[0].data.shape[0] == 1, x.shape
-        results.append(jax.device_get((state.train.params, state.replay.data, metrics)))
-    base = results[0]
-    for spread in results[1:]:
-        for a, b in zip(jax.tree.leaves(base[1]), jax.tree.leaves(spread[1]), strict=True):
-            assert a.dtype != np.float32 or np.allclose(a, b, rtol=1e-3, atol=1e-5)
-        first = base[1]["obs"][:, :, :9], spread[1]["obs"][:, :, :9]  # before the first update
-        np.testing.assert_allclose(*first, rtol=1e-6, atol=1e-7)
-        np.testing.assert_array_equal(base[1]["is_first"], spread[1]["is_first"])
-        for a, b in zip(jax.tree.leaves(base[0]), jax.tree.leaves(spread[0]), strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
-        np.testing.assert_allclose(base[2]["loss"], spread[2]["loss"], rtol=1e-3)
-        assert base[2]["updates_done"].min() > 0
+    ref, spread = (Loop(agent, VectorEnv(env, 2), config, seeds=4, fused=True, mesh=mesh)
+                   for mesh in (None, seed_mesh(4)))  # fmt: skip
+    loops = [ref, spread]
+    key = jax.random.key(5)
+
+    def floats(tree):
+        return [x for x in jax.tree.leaves(tree) if x.dtype == np.float32]
+
+    def fresh(tree):  # a copy of every buffer: the chunk donates its state
+        return jax.tree.map(lambda v: v.copy(), tree)
+
+    # 1. The first chunk, from the same init: acting only (the replay is not ready), so the
+    # streams differ by the rounding of the policy's batch-1 and batch-4 products alone.
+    (a, ma), (b, mb) = (jax.device_get(loop.chunk(loop.init(key))) for loop in loops)
+    assert ma["updates_done"].max() == mb["updates_done"].max() == 0
+    np.testing.assert_array_equal(a.replay.data["is_first"], b.replay.data["is_first"])
+    for x, y in zip(floats(a.replay.data), floats(b.replay.data), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+    # 2. The next chunk (8 updates and the acting between them) from the same state, the
+    # reference's, in both programs: each parameter's change over the chunk agrees to 1e-2 of
+    # the leaf's largest change, the losses to 1e-3.
+    runs = [jax.device_get(loop.chunk(loop.place(fresh(a)))) for loop in loops]
+    (x, mx), (y, my) = runs
+    assert mx["updates_done"].min() == my["updates_done"].min() > 0
+    ratio = 0.0
+    for o, u, v in zip(*(jax.tree.leaves(t.train.params) for t in (a, x, y)), strict=True):
+        ratio = max(ratio, np.abs(v - u).max() / np.abs(u - o).max())
+    print(f"chunk from the same state: parameter difference / largest change {ratio:.3g}")
+    assert ratio <= 1e-2, ratio
+    np.testing.assert_allclose(mx["loss"], my["loss"], rtol=1e-3)
+    # 3. Further chunks, each program from its own state, as a run goes: once updates and
+    # acting have fed on each other, last-bit differences grow at a rate that depends on the
+    # CPU's kernels, so only what is invariant is compared: every leaf split by seed, one seed
+    # a device, finite, and the same number of updates.
+    state = spread.place(fresh(a))
+    for _ in range(2):
+        state, metrics = spread.chunk(state)
+    for leaf in jax.tree.leaves((state, metrics)):
+        assert len(leaf.sharding.device_set) == 4, leaf.sharding
+        assert leaf.addressable_shards[0].data.shape[0] == 1, leaf.shape
+    for leaf in floats(jax.device_get((state.train, state.replay.data, metrics))):
+        assert np.isfinite(leaf).all()
+    assert int(np.min(metrics["updates_done"])) > 0
 
     # A checkpoint of the sharded state restores onto 4, 2 and 1 devices (orbax's sharded
     # restore) with its values, and resumes bit-identically on the same 4.
@@ -166,11 +186,12 @@ DATA_CHILD = textwrap.dedent(
     assert any(" all-reduce(" in line and "transpose(jvp(" in line for line in ops)
     assert not any(op in text for op in ("all-to-all(", "collective-permute(")), text[:2000]
 
-    # Two chunks of the loop: the stream before the first update agrees to the last bits, the
-    # parameters after 48 updates to 1e-3.
+    # The loop's next chunk (24 updates and the acting between them) from that same state in
+    # both programs: each parameter's change over the chunk agrees to 1e-2 of the leaf's
+    # largest change; the split state stays laid out one env a device.
     runs = []
-    for loop in (one, spread):
-        state, metrics = loop.chunk(loop.chunk(loop.init(key))[0])
+    for loop in (one, spread):  # a copy of every buffer each time: the chunk donates its state
+        state, metrics = loop.chunk(loop.place(jax.tree.map(lambda v: v.copy(), saved)))
         runs.append(jax.device_get((state, metrics)))
         if loop is spread:
             split = [x for x in jax.tree.leaves((state.env, state.act, state.replay.data))
@@ -181,11 +202,12 @@ DATA_CHILD = textwrap.dedent(
             for x in jax.tree.leaves((state.train, state.key, metrics)):
                 assert x.sharding.is_fully_replicated, x.sharding
     (x, mx), (y, my) = runs
-    np.testing.assert_allclose(x.replay.data["obs"][:, :9], y.replay.data["obs"][:, :9],
-                               rtol=1e-6, atol=1e-7)  # fmt: skip
-    for u, v in zip(jax.tree.leaves(x.train.params), jax.tree.leaves(y.train.params)):
-        np.testing.assert_allclose(u, v, rtol=1e-3, atol=1e-5)
     assert mx["updates_done"] == my["updates_done"] > 0
+    ratio = 0.0
+    for o, u, v in zip(*(jax.tree.leaves(t.train.params) for t in (saved, x, y)), strict=True):
+        ratio = max(ratio, np.abs(v - u).max() / np.abs(u - o).max())
+    print(f"chunk from the same state: parameter difference / largest change {ratio:.3g}")
+    assert ratio <= 1e-2, ratio
 
     # A checkpoint of the split state restores onto 4, 2 and 1 devices and resumes on the
     # same 4 bit-identically.
