@@ -100,3 +100,34 @@ def test_the_fidelity_cost_table_divides_by_dreamer_of_the_same_delay(monkeypatc
     assert row[3] == f"{times[(2, 'expected-exact-K4')] / times[(2, 'dreamer')]:.2f}"
     assert cells[("U[0, 4]", "latent")].split("|")[4].strip() == "-"  # no dreamer at U[0, 4]
     sys.modules.pop("report_fidelity_cost", None)
+
+
+def test_the_quickstart_tables_count_plateau_seeds_and_the_learning_margin(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(BENCH))
+    report = importlib.import_module("report_quickstart")
+    rng = np.random.default_rng(38)
+    runs, below, pooled = {}, {}, {}
+    for i in range(3):
+        seeds = int(rng.integers(1, 5))
+        evals = []
+        for frames in (2048, 10240, 16000):
+            per_seed = rng.choice([75.0, 150.0], seeds) + rng.normal(0.0, 3.0, seeds)
+            evals.append([frames, per_seed.round(1).tolist()])
+            bucket = {2048: 2_000, 10240: 10_000, 16000: 16_000}[frames]
+            below[bucket] = below.get(bucket, 0) + int((per_seed < 100).sum())
+            pooled.setdefault(bucket, []).extend(per_seed.round(1).tolist())
+        random_mean = float(rng.uniform(30, 50))
+        runs[f"run{i}"] = dict(machine="m", isa_path="p", jax="0", seeds=seeds, frames=16000,
+                               random_mean=random_mean, elapsed_s=1.0, compile_s=0.5,
+                               eval=evals)  # fmt: skip
+    final = report.final_table(runs)
+    for i, line in enumerate(final[2:]):
+        per_seed = runs[f"run{i}"]["eval"][-1][1]
+        over = np.mean(per_seed) - runs[f"run{i}"]["random_mean"] - 50.0
+        assert f"| {np.mean(per_seed):.1f} | {over:+.1f} |" in line, line
+    rows = report.plateau_table(runs)[2:]
+    assert len(rows) == 3
+    for row, bucket in zip(rows, (2_000, 10_000, 16_000), strict=True):
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert cells[:3] == [f"{bucket:,}", str(len(pooled[bucket])), str(below[bucket])], row
+        assert cells[4] == f"{min(pooled[bucket]):.0f}"

@@ -241,16 +241,20 @@ def _child(code: str, *args: str) -> None:
     done = subprocess.run(
         [sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=900, env=env
     )
+    print(done.stdout)  # the measured ratios (pytest -s shows them)
     assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-3000:]
 
 
 def test_data_parallel_is_the_one_device_update_and_its_checkpoints_move(tmp_path):
     """One agent's 4 envs, replay and batch of 4 windows over 4 devices against the same env
     groups on one device: one update from the same state agrees to float32 rounding (1e-5),
-    its program sums the gradient across devices and gathers no window, and the loop's stream
-    and parameters agree as for sharded seeds. A checkpoint restores onto 4, 2 and 1 devices
-    and resumes on 4 bit-identically. ``experiments.train --data-parallel`` lays the run out
-    as it says."""
+    its program sums the gradient across devices and gathers no window, and the loop's next
+    chunk from that same state agrees as for sharded seeds. A checkpoint restores onto 4, 2
+    and 1 devices and resumes on 4 bit-identically. ``experiments.train --data-parallel`` lays
+    the run out as it says.
+
+    Why no comparison after several chunks: docs/decisions/testing-and-ci.md (a 2-core AMD
+    EPYC failed one that passes here with a wide margin on every instruction-set path)."""
     _child(DATA_CHILD, str(tmp_path / "checkpoints"))
 
 
@@ -261,9 +265,12 @@ def test_sharded_seeds_equal_vmapped_seeds_and_their_checkpoints_move(tmp_path):
     and resumes on 4 bit-identically to the run that went on without it.
 
     A device's seed runs at batch 1 where the vmapped program runs batch 4, so the matmuls may
-    sum in another order: the streams agree to the last bit or two before the first update
-    (1e-7 here; the policy already acts through them) and the parameters to 1e-3 after it, as
-    for vmapped seeds against separate runs (``test_dreamer_loop.py``).
+    sum in another order. So the two programs are compared where that rounding has not grown:
+    the first chunk from one init (acting only: the streams agree to 1e-4), then one chunk from
+    one and the same state (each parameter's change to 1e-2 of its leaf's largest change, the
+    losses to 1e-3); after that, once updates and acting have fed on each other, only what is
+    invariant. Why: docs/decisions/testing-and-ci.md (a 2-core AMD EPYC failed the old
+    comparison after two chunks, which passes here with a wide margin on every path).
     """
     _child(CHILD, str(tmp_path / "checkpoints"))
 
