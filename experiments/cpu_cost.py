@@ -35,6 +35,16 @@ UPDATE_SECONDS: Mapping[tuple[str, str], float] = MappingProxyType(
 DREAMER_UPDATE = ("oracle", "dreamer")
 
 
+def table_text() -> str:
+    """:data:`UPDATE_SECONDS` in one line: ``"debug 0.0134 / 0.367 s, size1m ..."``."""
+    presets = dict.fromkeys(preset for preset, _ in UPDATE_SECONDS)
+    cells = [
+        f"{p} {UPDATE_SECONDS[(p, 'proprio')]:.3g} / {UPDATE_SECONDS[(p, 'pixels')]:.3g} s"
+        for p in presets
+    ]
+    return ", ".join(cells)
+
+
 def describe_duration(seconds: float) -> str:
     """``"45 seconds"``, ``"12 minutes"``, ``"5.3 hours"`` or ``"1,234 days"``."""
     if seconds < 90:
@@ -89,6 +99,7 @@ def note(
             f"  the estimate leaves out the environment steps ({frames:,} frames from {source}) "
             f"and compilation{lower}."
         )
+    lines.append("  one update on a 2-core CPU by preset (proprio / pixels): " + table_text() + ".")
     lines.append(f"  to train on this CPU, run the quick start instead: {quickstart.command()}")
     if not dry_run:
         lines.append("  this run goes ahead as asked (Ctrl-C stops it after the current chunk).")

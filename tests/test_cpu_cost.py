@@ -62,6 +62,11 @@ def test_the_headline_command_on_a_cpu_says_what_it_would_cost(capsys):
     assert "this run computes in bfloat16" in note
     assert f"run the quick start instead: {quickstart.command()}" in note
     assert "goes ahead as asked" not in note  # a dry run does not go ahead
+    # the whole measured table, so that a user can pick a preset this CPU affords
+    for (preset, obs), cost in cpu_cost.UPDATE_SECONDS.items():
+        other = "pixels" if obs == "proprio" else "proprio"
+        pair = (cost, cpu_cost.UPDATE_SECONDS[preset, other])[:: 1 if obs == "proprio" else -1]
+        assert f"{preset} {pair[0]:.3g} / {pair[1]:.3g} s" in note, (preset, note)
 
 
 def test_no_note_for_the_debug_preset_or_an_accelerator(capsys):
