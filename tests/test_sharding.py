@@ -75,7 +75,8 @@ CHILD = textwrap.dedent(
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
     # 2. The next chunk (8 updates and the acting between them) from the same state, the
     # reference's, in both programs: each parameter's change over the chunk agrees to 1e-2 of
-    # the leaf's largest change, the losses to 1e-3.
+    # the leaf's largest change (2.9e-4 measured on the default and the AVX2 path of an
+    # AVX-512 Xeon), the losses to 1e-3.
     runs = [jax.device_get(loop.chunk(loop.place(fresh(a)))) for loop in loops]
     (x, mx), (y, my) = runs
     assert mx["updates_done"].min() == my["updates_done"].min() > 0
@@ -186,9 +187,10 @@ DATA_CHILD = textwrap.dedent(
     assert any(" all-reduce(" in line and "transpose(jvp(" in line for line in ops)
     assert not any(op in text for op in ("all-to-all(", "collective-permute(")), text[:2000]
 
-    # The loop's next chunk (24 updates and the acting between them) from that same state in
+    # The loop's next chunk (48 updates and the acting between them) from that same state in
     # both programs: each parameter's change over the chunk agrees to 1e-2 of the leaf's
-    # largest change; the split state stays laid out one env a device.
+    # largest change (1.0e-5 measured on the default and the AVX2 path of an AVX-512 Xeon);
+    # the split state stays laid out one env a device.
     runs = []
     for loop in (one, spread):  # a copy of every buffer each time: the chunk donates its state
         state, metrics = loop.chunk(loop.place(jax.tree.map(lambda v: v.copy(), saved)))
