@@ -22,12 +22,12 @@ RESULTS = "benchmarks/results/cpu-update-cost.md"
 #: own batch, on a 2-core CPU: the table of :data:`RESULTS`.
 UPDATE_SECONDS: Mapping[tuple[str, str], float] = MappingProxyType(
     {
-        ("debug", "proprio"): 0.01343,
-        ("debug", "pixels"): 0.3673,
-        ("size1m", "proprio"): 1.569,
-        ("size1m", "pixels"): 5.96,
-        ("size12m", "proprio"): 5.295,
-        ("size12m", "pixels"): 49.92,
+        ("debug", "proprio"): 0.009051,
+        ("debug", "pixels"): 0.2992,
+        ("size1m", "proprio"): 0.8782,
+        ("size1m", "pixels"): 8.504,
+        ("size12m", "proprio"): 6.196,
+        ("size12m", "pixels"): 36.49,
     }
 )
 
