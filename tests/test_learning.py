@@ -6,9 +6,10 @@ start trains the undelayed agent (``--method oracle``, the debug model) on MJX
 cartpole_swingup from proprioception, a random policy scoring about 40 there. One seed's run
 moves with the last bits of the arithmetic, and so with the CPU: on a 2-core AMD EPYC (AVX2) the
 old one-seed quick start stayed on the 75 plateau that every seed reaches first and ended at 75.1,
-where an AVX-512 machine reached 123.6. Measured over 8 seeds on two instruction-set paths, a
-seed leaves that plateau between 4k and 14k frames; by 16k frames no seed of the 8 was on it. So
-the quick start trains 2 vmapped seeds for 16k frames and is judged by their mean.
+where an AVX-512 machine reached 123.6. Measured over 11 runs on five instruction-set paths, a
+seed leaves that plateau between 4k and 14k frames and may fall back to it later (2 of 36 seeds
+were on it at 16k frames). So the quick start trains 2 vmapped seeds for 16k frames and is
+judged by their mean, which ended 125.5 to 162.9 against the threshold of 89.2.
 
 Why the cache: the run is the README's command exactly, at XLA's default optimisation level
 and with the per-user compilation cache (not the suite's), so after ``.ci/run``'s quick start it
