@@ -403,15 +403,16 @@ class _Job:
                 latest["loss"] = float(np.mean(m["loss"]))
                 name = next(k for k in SHOWN_LOSSES if f"{k}_loss" in m)
                 latest[name] = float(np.mean(m[f"{name}_loss"]))
-            episodes = jax.device_get((state.episode_return, state.episode_length))
-            running = running_returns(*episodes, self.info.episode_steps)
-            recent = latest_returns(carried, interval)
-            latest["return"] = shown_return(return_fields(recent, running, seeds))
-            if plan.is_report(i):
+            report = plan.is_report(i)
+            if report or bar.enabled:  # the running totals leave the device only to be shown
+                episodes = jax.device_get((state.episode_return, state.episode_length))
+                running = running_returns(*episodes, self.info.episode_steps)
+                recent = latest_returns(carried, interval)
+                latest["return"] = shown_return(return_fields(recent, running, seeds))
+            if report:
                 row = self._report(state, i, interval, frames, updates, recent, running)
                 interval, carried = Interval(), recent
-                cost = self.clock() - t0 - (self.compile.total - c0)
-                left = time_left([*costs, cost], plan.chunks - done)
+                left = time_left([*costs, self._spent(t0, c0)], plan.chunks - done)
                 if not legend_shown:
                     bar.print(legend(self.info.episode_steps))
                     legend_shown = True
@@ -423,7 +424,7 @@ class _Job:
                         self._save(done, state, None)
             shown = {k: latest[k] for k in ("return", "loss", *SHOWN_LOSSES) if k in latest}
             bar.update(frames, updates, shown)
-            costs.append(self.clock() - t0 - (self.compile.total - c0))
+            costs.append(self._spent(t0, c0))
             if stop.requested and done < plan.chunks:
                 bar.close()
                 if run_dir.checkpoints.latest_step != done:
@@ -454,6 +455,10 @@ class _Job:
         else:
             print(scores.score_line(self.args.task, self.last_eval, self.random, plan.frames))
         return 0
+
+    def _spent(self, t0: float, c0: float) -> float:
+        """Seconds since ``t0`` less the compilation since the compile clock read ``c0``."""
+        return self.clock() - t0 - (self.compile.total - c0)
 
     def _save(self, done: int, state, interval: Interval | None) -> None:
         self.run_dir.save(done, state, self.args, interval)
