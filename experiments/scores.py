@@ -62,12 +62,11 @@ def verdict(agent: np.ndarray, random: np.ndarray) -> str:
     margin"`` above two standard errors of the difference; else ``"not yet above random"``."""
     agent, random = np.asarray(agent, np.float64), np.asarray(random, np.float64)
     gain = float(agent.mean() - random.mean())
-    if gain > learning_margin(agent, random):
+    se, margin = _se_difference(agent, random), learning_margin(agent, random)
+    if gain > margin:
         return "learning"
-    if gain > 2.0 * _se_difference(agent, random):
-        return (
-            f"above random, by less than the learning margin ({learning_margin(agent, random):.0f})"
-        )
+    if gain > 2.0 * se:
+        return f"above random, by less than the learning margin ({margin:.0f})"
     return "not yet above random"
 
 
