@@ -18,9 +18,33 @@ from delayjax.dreamer.delayed import DelayedDreamer
 from delayjax.dreamer.rssm import RSSMState
 from delayjax.envs import LinearEnv
 from delayjax.training import Loop, LoopConfig, delayed_envs
+from tests.reports import true_reports
 
 OBS = (7,)
 CFG = preset("debug", batch_length=6, imag_length=3)
+
+
+def _with_ages(batch: dict, dmax_a: int, seed: int) -> dict:
+    """``batch`` with the ages of a sampled execution (uniform delays) that agree with its
+    ``is_first``: ``prev_age[k] = executed_age[k - 1]``, and ``e_{k-1} = 0`` where record ``k``
+    is first (step ``k - 1``, from record ``k - 1`` to ``k``, starts the episode)."""
+    rng = np.random.default_rng(seed + 1000)
+    first = np.asarray(batch["is_first"])
+    B, L = first.shape
+    pmf = np.full(dmax_a + 1, 1.0 / (dmax_a + 1))
+    ages = np.stack(
+        [
+            true_reports(
+                rng, pmf, L + 1, 0 if first[b, 0] else None, np.r_[first[b, 1:], False, False], 1
+            )
+            for b in range(B)
+        ]
+    )  # [B, L + 1]: e_{k-1} for k = 0..L
+    return dict(
+        batch,
+        prev_age=jnp.asarray(ages[:, :-1], jnp.int32),
+        executed_age=jnp.asarray(ages[:, 1:], jnp.int32),
+    )
 
 
 def _batch(agent: Dreamer, B: int, L: int, seed: int, dmax_a: int = 0, first: bool = True):
@@ -39,6 +63,8 @@ def _batch(agent: Dreamer, B: int, L: int, seed: int, dmax_a: int = 0, first: bo
             out[k] = jnp.asarray(rng.normal(size=shape), s.dtype)
     out.setdefault("valid", jnp.ones((B, L), bool))
     out["valid"] = jnp.ones((B, L), bool)
+    if "prev_age" in out:
+        out = _with_ages(out, dmax_a, seed)
     if "action_buffer" in out:  # one issued sequence: each buffer holds the N actions before it
         N = out["action_buffer"].shape[2]
         issued = jnp.asarray(rng.normal(size=(B, N + L, out["action"].shape[-1])), jnp.float32)
@@ -313,12 +339,12 @@ def _episode_batch(agent, B, L, r, seed):
     first = jnp.zeros((B, L), bool).at[:, r].set(True)
     k = jnp.arange(L)[:, None] - N + jnp.arange(N)[None]  # record index of each buffer entry
     stale = (jnp.arange(L)[:, None] >= r) & (k < r)
-    return dict(
+    batch = dict(
         batch,
         is_first=first,
-        prev_age=batch["prev_age"].at[:, r].set(0),
         action_buffer=jnp.where(stale[None, :, :, None], 0.0, batch["action_buffer"]),
     )
+    return _with_ages(batch, agent.dmax_action, seed)
 
 
 def _renoise(agent, B, T, seed):
@@ -479,6 +505,46 @@ def test_the_acting_filter_is_the_training_filter(kwargs):
     assert compared >= 2 * E  # several held observations of every environment, episode starts too
 
 
+@pytest.mark.parametrize("model", ["exact", "paper"])
+def test_open_loop_acting_runs_the_training_chain(model):
+    """Issue 39: under the open-loop prior the posterior chain is the ``K = 1`` filter in
+    training, so acting must run it too. With a random observation delay (several new
+    observations in one decision, skipped steps) the held posteriors of ``K = 2`` open-loop
+    acting equal, at every decision, those of ``K = 1`` closed-loop acting (whose filter is
+    the training one: ``test_the_acting_filter_is_the_training_filter``) on the same stream,
+    keys and actions."""
+    E, steps = 3, 18
+    env = DelayedEnv(
+        LinearEnv(action_size=2, episode_length=7),
+        DelayConfig(obs_delay=uniform(3), action_delay=uniform(2)),
+    )
+    kw = dict(method="expected", dmax_obs=3, dmax_action=2, model=model)
+    opened = DelayedDreamer(CFG, (5,), 2, K=2, prior="open_loop", **kw)
+    closed = DelayedDreamer(CFG, (5,), 2, K=1, prior="closed_loop", **kw)
+    params = opened.init(jax.random.PRNGKey(3)).params
+    pmf = jnp.asarray([0.3, 0.4, 0.3])
+    env_state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), E))
+    carries = [a.act_initial(E) for a in (opened, closed)]
+    perceive = [jax.jit(a.perceive) for a in (opened, closed)]
+    step = jax.jit(jax.vmap(env.step))
+    rng = np.random.default_rng(0)
+    widest = 0
+    for t in range(steps):
+        key = jax.random.PRNGKey(200 + t)
+        obs, first = env_state.obs, env_state.first
+        (_, a), (_, b) = (
+            f(params, c, obs, first, key, pmf) for f, c in zip(perceive, carries, strict=True)
+        )
+        gap = np.where(env_state.first, 1, np.asarray(a.held_at) - np.asarray(carries[0].held_at))
+        widest = max(widest, int(gap.max()))
+        np.testing.assert_allclose(a.post.deter, b.post.deter, rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(a.post.stoch, b.post.stoch)
+        action = jnp.asarray(rng.uniform(-1, 1, (E, 2)), jnp.float32)
+        carries = [opened.issue(a, action), closed.issue(b, action)]
+        env_state = step(env_state, action)
+    assert widest >= 2  # some decision held two or more new observations
+
+
 def _open_case(dmax_a: int, K: int, prior: str, model: str = "exact", seed: int = 0):
     agent = DelayedDreamer(
         CFG, OBS, 2, method="expected", dmax_obs=1, dmax_action=dmax_a, K=K, model=model,
@@ -522,8 +588,9 @@ OPEN_CASES = [
 @pytest.mark.parametrize(("dmax_a", "K", "prior", "model"), OPEN_CASES)
 def test_open_loop_prior_equals_an_enumeration_of_imagined_paths(dmax_a, K, prior, model):
     """From the posterior before each block, every age path imagined with the prior (``z``
-    sampled with the level's noise); the level's prior is the path-weighted mixture of the
-    priors, or ``p(z | h̄)``. With ``dmax_a = 0`` this is DreamerV3's K-step open-loop prior."""
+    sampled with the level's noise) that agrees with the block's reports; the level's prior is
+    the path-weighted mixture of the priors, or ``p(z | h̄)``. With ``dmax_a = 0`` this is
+    DreamerV3's K-step open-loop prior."""
     agent, params, batch, start, open_noise, pmf, (post, _, got) = _open_case(
         dmax_a, K, prior, model
     )
@@ -542,7 +609,7 @@ def test_open_loop_prior_equals_an_enumeration_of_imagined_paths(dmax_a, K, prio
             )
             first = np.eye(d + 1)[int(batch["prev_age"][b, j])] @ trans
             for lvl in range(min(K, T - j)):
-                mix, hbar = 0.0, 0.0
+                mix, hbar, total = 0.0, 0.0, 0.0
                 for path in itertools.product(range(d + 1), repeat=lvl + 1):
                     if model == "paper":
                         w = np.prod(marginal[list(path)])
@@ -550,6 +617,11 @@ def test_open_loop_prior_equals_an_enumeration_of_imagined_paths(dmax_a, K, prio
                         w = first[path[0]] * np.prod(
                             [trans[x, y] for x, y in itertools.pairwise(path)]
                         )
+                    # every step's report e_{k-1} is known: the paths keep to it
+                    reported = [int(batch["prev_age"][b, j + i]) for i in range(1, lvl + 1)]
+                    if list(path[:-1]) != reported:
+                        w = 0.0
+                    total += w
                     if w == 0:
                         continue
                     deter, stoch = s0
@@ -560,6 +632,7 @@ def test_open_loop_prior_equals_an_enumeration_of_imagined_paths(dmax_a, K, prio
                         stoch = rssm.sample_noise(probs, open_noise[b, j + i])
                     mix = mix + w * np.asarray(probs, np.float64)
                     hbar = hbar + w * np.asarray(deter, np.float64)
+                mix, hbar = mix / total, hbar / total
                 if prior == "open_loop_eq3":
                     h = jnp.asarray(hbar, jnp.float32)
                     mix = np.asarray(unimix(rssm.prior(p, h), CFG.unimix))

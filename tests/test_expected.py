@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 import delayjax as dj
 from delayjax import delays
 from delayjax.expected import branch_probabilities
+from tests.reports import true_reports
 
 S, A = 3, 2  # state and action sizes of the test transitions
 
@@ -424,6 +425,20 @@ def test_init_age_is_checked_when_concrete():
         dj.expected_latent(**{**args, "pmf": jnp.array([0.5, 0.2, 0.2])})
 
 
+def test_a_state_with_a_prng_key_leaf_is_carried():
+    """An environment state holds a typed PRNG key (e.g. ``DMCState.key``): the memory check
+    counts its raw bytes and the merge keeps the most probable branch's key."""
+    key = jax.random.key(5)
+    state = {"h": jnp.asarray([0.3, -0.2]), "key": key}
+    step = lambda s, a: {"h": jnp.tanh(s["h"] + a.sum()), "key": s["key"]}  # noqa: E731
+    issued = jnp.asarray(np.random.default_rng(1).normal(size=(2 + 3, 1)), jnp.float32)
+    out, last, _ = dj.expected_latent(step, state, issued, delays.uniform(2), horizon=3, K=2)
+    plain = lambda h, a: step({"h": h, "key": key}, a)["h"]  # noqa: E731
+    want, _, _ = dj.expected_latent(plain, state["h"], issued, delays.uniform(2), horizon=3, K=2)
+    np.testing.assert_allclose(out["h"], want, rtol=1e-6)
+    assert (jax.random.key_data(last["key"]) == jax.random.key_data(key)).all()
+
+
 def test_integer_leaves_take_the_most_probable_branch():
     def step(s, a):
         return {"h": s["h"] + a[0], "n": s["n"] + 1}
@@ -531,13 +546,18 @@ def block_starts(T, K, resets):
 def reference_events(
     step, merge, s0, issued, pmf, T, K, model, init_age, xs, resets, reports, s_reset
 ):
-    """Trees with resets and reports, every path of every block enumerated (float64)."""
+    """Trees with resets and reports, every path of every block enumerated (float64): a path's
+    probability is the model's times the indicator that it agrees with every known report
+    ``e_{k-1}`` of its block, renormalised per level (a zero total is a contradiction)."""
     d = pmf.size - 1
     P, marg = np_transition(pmf), np_paper_marginal(pmf)
     law = np_stationary(pmf) if init_age is None else np.eye(d + 1)[init_age]
     starts = [*block_starts(T, K, resets), T]
     outs, state, last_reset = [], s0, None
     for s, e in itertools.pairwise(starts):
+        before = marg if model == "paper" else law
+        if not resets[s] and reports[s] >= 0 and before[reports[s]] <= 0:
+            raise ValueError(f"report at step {s} contradicts every path")
         if resets[s]:
             first, state = np.eye(d + 1)[0], s_reset
         elif model == "paper":
@@ -550,8 +570,10 @@ def reference_events(
             states, probs, ends = [], [], []
             for path in itertools.product(range(d + 1), repeat=j + 1):
                 p = first[path[0]]
-                for a, b in itertools.pairwise(path):
+                for i, (a, b) in enumerate(itertools.pairwise(path)):
                     p *= marg[b] if model == "paper" else P[a, b]
+                    if reports[s + i + 1] >= 0 and a != reports[s + i + 1]:
+                        p = 0.0
                 x = state
                 for i, age in enumerate(path):
                     k = s + i
@@ -563,6 +585,9 @@ def reference_events(
                 probs.append(p)
                 ends.append(path[-1])
             probs = np.array(probs)
+            if probs.sum() <= 0:
+                raise ValueError(f"report at step {s + j} contradicts every path")
+            probs = probs / probs.sum()
             outs.append(merge(states, probs, xs[s + j]))
         law = np.zeros(d + 1)
         np.add.at(law, np.array(ends), probs)
@@ -595,7 +620,7 @@ def event_case(seed, d, T, n_resets):
     xs = rng.normal(size=(T, S)) * 0.3
     resets = np.zeros(T, bool)
     resets[rng.choice(T, size=n_resets, replace=False)] = True
-    reports = np.where(rng.random(T) < 0.5, rng.integers(0, d + 1, T), -1)
+    reports = true_reports(rng, pmf, T, 1, resets)
     s_reset = {"h": rng.normal(size=S)}
     return pmf, params, {"h": s0["h"]}, issued, xs, resets, reports, s_reset
 
@@ -646,12 +671,14 @@ def reference_collapsed_events(
     q = np_stationary(pmf) if init_age is None else np.eye(d + 1)[init_age]
     branches, merged, since, last_reset, outs = [s0] * (d + 1), s0, 0, None, []
     for k in range(T):
+        if reports[k] >= 0 and not resets[k] and q[reports[k]] <= 0:
+            raise ValueError(f"report at step {k} contradicts every path")
         if k == 0 or resets[k] or (reports[k] >= 0 and since >= K):
             source = s_reset if resets[k] else (s0 if k == 0 else merged)
             branches = [source] * (d + 1)
-            if reports[k] >= 0:
-                q = np.eye(d + 1)[reports[k]]
             since = 0
+        if reports[k] >= 0:  # the age law given the report, at every step
+            q = np.eye(d + 1)[reports[k]]
         if resets[k]:
             last_reset = k
         joint = q[:, None] * P
@@ -712,6 +739,113 @@ def test_collapsed_with_resets_and_reports_equals_its_reference(d, T, K, n_reset
         )
         for k in range(T):
             np.testing.assert_allclose(per_step["h"][k], want[k]["h"], rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("model", ["paper", "exact", "collapsed"])
+def test_a_report_at_a_reset_belongs_to_the_old_episode(model):
+    """At an episode start the age law restarts at 0 whatever the report (the old episode's
+    last age) says: the next report, ``e = 0``, agrees with it, and the steps after it follow
+    the restarted law."""
+    d, T, K, r = 3, 7, 4, 2
+    with jax.enable_x64(True):
+        pmf, params, s0, issued, xs, _, _, s_reset = event_case(77, d, T, 0)
+        resets = np.arange(T) == r
+        reports = np.array([-1, 2, 3, 0, -1, -1, 1])  # e_1 = 3 before the start, e_2 = 0 at it
+        step, merge = event_transition(jax.tree.map(jnp.asarray, params))
+        np_step = lambda s, a, x: step(s, a, x, xp=np)  # noqa: E731
+        np_merge = lambda st_, w, x: merge(st_, w, x, xp=np)  # noqa: E731
+        args = (np_step, np_merge, s0, issued, pmf, T, K)
+        if model == "collapsed":
+            want = reference_collapsed_events(*args, None, xs, resets, reports, s_reset)
+        else:
+            want = reference_events(*args, model, None, xs, resets, reports, s_reset)
+        got, _, _ = dj.expected_latent(
+            step, s0, issued, pmf, horizon=T, K=K, model=model, merge=merge, inputs=xs,
+            resets=resets, reports=jnp.asarray(reports, jnp.int32), reset_state=s_reset,
+        )  # fmt: skip
+        for k in range(T):
+            np.testing.assert_allclose(got["h"][k], want[k]["h"], rtol=1e-10, atol=1e-12)
+
+
+def reference_reported_path(step, merge, s0, issued, pmf, T, K, reports, xs):
+    """``exact`` with every report known, in closed form: inside a block the path up to ``t - 1``
+    is the reported one, so step ``t`` averages one uncertain age, ``P[e_{t-1}, ·]``, over the
+    reported path's state; a block starts from the previous step's merged state."""
+    d = pmf.size - 1
+    P = np_transition(pmf)
+    outs, merged, path_state = [], s0, s0
+    for t in range(T):
+        parent = merged if t % K == 0 else path_state
+        kids = [step(parent, issued[t + d - b], xs[t]) for b in range(d + 1)]
+        outs.append(merge(kids, P[reports[t]], xs[t]))
+        merged = outs[-1]
+        if t + 1 < T:  # the next report is e_t: the path's state at t
+            path_state = kids[reports[t + 1]]
+    return outs
+
+
+@pytest.mark.parametrize("model", ["paper", "exact", "collapsed"])
+@pytest.mark.parametrize("K", [2, 4])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_reports_at_every_step_condition_every_level(model, K, seed):
+    """Issue 39: a report known at every step conditions every level of a block, not only its
+    first. Float64 enumeration of every path (``paper``, ``exact``), the collapsed reference,
+    and for ``exact``/``collapsed`` the closed form of :func:`reference_reported_path`; K > 1
+    then differs from K = 1 (it uses the report at ``t`` to pick the branch of ``t - 1``)."""
+    d, T = 2, 7
+    with jax.enable_x64(True):
+        pmf, params, s0, issued, xs, _, _, s_reset = event_case(40 + seed, d, T, 0)
+        rng = np.random.default_rng(seed)
+        resets = np.zeros(T, bool)
+        reports = true_reports(rng, pmf, T, None, resets, share=1.0)
+        step, merge = event_transition(jax.tree.map(jnp.asarray, params))
+        np_step = lambda s, a, x: step(s, a, x, xp=np)  # noqa: E731
+        np_merge = lambda st_, w, x: merge(st_, w, x, xp=np)  # noqa: E731
+        if model == "collapsed":
+            want = reference_collapsed_events(
+                np_step, np_merge, s0, issued, pmf, T, K, None, xs, resets, reports, s_reset
+            )
+        else:
+            want = reference_events(
+                np_step, np_merge, s0, issued, pmf, T, K, model, None, xs, resets, reports, s_reset
+            )
+        if model != "paper":
+            closed = reference_reported_path(np_step, np_merge, s0, issued, pmf, T, K, reports, xs)
+            for k in range(T):
+                np.testing.assert_allclose(want[k]["h"], closed[k]["h"], rtol=1e-10, atol=1e-12)
+
+        def run(k_merge):
+            return jax.jit(
+                lambda s, i, p, x, rep: dj.expected_latent(
+                    step, s, i, p, horizon=T, K=k_merge, model=model, merge=merge, inputs=x,
+                    reports=rep,
+                )[0]
+            )(s0, issued, pmf, xs, jnp.asarray(reports, jnp.int32))  # fmt: skip
+
+        got, one = run(K), run(1)
+        for k in range(T):
+            np.testing.assert_allclose(got["h"][k], want[k]["h"], rtol=1e-10, atol=1e-12)
+        inner = [t for t in range(T) if t % K]  # steps where K > 1 keeps the reported branch
+        assert all(not np.allclose(got["h"][t], one["h"][t], atol=1e-6) for t in inner)
+
+
+@pytest.mark.parametrize("model", ["paper", "exact", "collapsed"])
+def test_a_report_that_contradicts_every_path_is_an_error(model):
+    """An impossible report raises with its step named, eagerly and under ``jit``; no NaN."""
+    d, T = 3, 5
+    pmf = np.array([0.4, 0.0, 0.3, 0.3])  # paper: age 1 has probability zero
+    # exact/collapsed: e_{-1} = 0, so e_1 <= 2 and a report e_1 = 3 (at step 2) is impossible
+    reports = np.array([-1, -1, 1 if model == "paper" else 3, -1, -1], np.int32)
+    step = lambda s, a: jnp.tanh(s + a.sum())  # noqa: E731
+    issued = jnp.asarray(np.random.default_rng(0).normal(size=(d + T, 2)), jnp.float32)
+    kw = dict(horizon=T, K=4, model=model, init_age=0)
+    call = lambda rep: dj.expected_latent(step, jnp.ones(2), issued, pmf, reports=rep, **kw)[0]  # noqa: E731
+    with pytest.raises(ValueError, match=r"report at step 2 .* contradicts every execution path"):
+        call(jnp.asarray(reports))
+    with pytest.raises(Exception, match="contradicts every execution path"):
+        jax.block_until_ready(jax.jit(call)(jnp.asarray(reports)))
+    fine = np.array([-1, -1, 0 if model == "paper" else 2, -1, -1], np.int32)
+    assert np.isfinite(np.asarray(jax.jit(call)(jnp.asarray(fine)))).all()
 
 
 @pytest.mark.parametrize("model", ["paper", "exact", "collapsed"])

@@ -12,6 +12,7 @@ import pytest
 import delayjax as dj
 from delayjax import delays
 from delayjax.expected import spread_below, weighted_mean
+from tests.reports import true_reports
 
 S, A = 3, 2  # state and action sizes of the test transitions
 
@@ -146,7 +147,7 @@ def test_never_true_adapt_is_bit_identical_with_resets_reports_and_inputs(model)
     kw = dict(
         inputs=xs,
         resets=jnp.asarray(np.arange(T) == 4),
-        reports=jnp.asarray(rng.integers(-1, d + 1, T), jnp.int32),
+        reports=jnp.asarray(true_reports(rng, pmf, T, 1, np.arange(T) == 4), jnp.int32),
         reset_state={"h": jnp.asarray(rng.normal(size=S)), "z": jnp.ones(S)},
     )
     step_x = lambda s, a, x: step({"h": s["h"] + x, "z": s["z"]}, a)  # noqa: E731
@@ -247,7 +248,8 @@ def test_batched_adapt_is_per_element(model):
     state["z"] = jnp.asarray(rng.normal(size=(B, S)), jnp.float32)
     issued = jnp.asarray(rng.normal(size=(B, d + T, A)), jnp.float32)
     resets = jnp.asarray(np.arange(T)[None, :] == np.array([[4], [2], [5]]))
-    reports = jnp.asarray(rng.integers(-1, d + 1, (B, T)), jnp.int32)
+    reports = np.stack([true_reports(rng, pmf, T, 1, r) for r in np.asarray(resets)])
+    reports = jnp.asarray(reports, jnp.int32)
     reset_state = {"h": jnp.ones(S), "m": jnp.zeros(()), "z": jnp.zeros(S)}
 
     def step_x(s, a, x):

@@ -106,6 +106,7 @@ PRIORS = ("closed_loop", "open_loop", "open_loop_eq3")
 #: ``z`` of the expected latent the actor sees at inference: the merged law (``mean``) or a
 #: one-hot sample of it with straight-through gradients (``sample``).
 EXPECTED_STATES = ("mean", "sample")
+ESTIMATE_FLOOR = 1e-6  # share of the uniform law in the estimated delay pmf (delay_input)
 
 
 @dataclass(frozen=True)
@@ -233,6 +234,12 @@ class DelayedDreamer(DelayedActing, Dreamer):
         return self.train_belief.tree and self.prior != "closed_loop"
 
     @property
+    def filter_period(self) -> int:
+        """The merge period of the posterior chain, in training and in acting alike: ``1``
+        under an open-loop prior (its chain is the ``K = 1`` filter), else ``K``."""
+        return 1 if self.open_loop else self.K
+
+    @property
     def augmented(self) -> bool:
         return self.method in ("extended", "expected")
 
@@ -253,10 +260,15 @@ class DelayedDreamer(DelayedActing, Dreamer):
         return state.replace(delay=delay_stats.init(self.dmax_action, prior=self.stats_prior))
 
     def delay_input(self, state: TrainState) -> jax.Array:
-        """The action-delay pmf ``[dmax_a + 1]`` the agent uses: true or estimated online."""
+        """The action-delay pmf ``[dmax_a + 1]`` the agent uses: true or estimated online.
+
+        The estimate is mixed with ``ESTIMATE_FLOOR`` of the uniform law: the hazard's running
+        maximum in ``delay_pmf_from_ages`` can give a delay probability zero, and the executor's
+        reports, which condition the filter, must never have probability zero."""
         if self.true_pmf is not None:
             return jnp.asarray(self.true_pmf, jnp.float32)
-        return delay_stats.delay_pmf_from_ages(delay_stats.pmf(state.delay))
+        pmf = delay_stats.delay_pmf_from_ages(delay_stats.pmf(state.delay))
+        return (1.0 - ESTIMATE_FLOOR) * pmf + ESTIMATE_FLOOR / pmf.shape[-1]
 
     def count_delays(self, state: TrainState, record: StepRecord) -> TrainState:
         """Adds the executed ages of released records ``[E]`` to the online statistics.
@@ -376,7 +388,7 @@ class DelayedDreamer(DelayedActing, Dreamer):
         step = self.branch_step(p)
         if ages is None:  # the reset state is expected_latent's default: zeros
             out, _, _ = expected_latent(
-                step, start, issued, pmf, horizon=resets.shape[1], K=K or self.K,
+                step, start, issued, pmf, horizon=resets.shape[1], K=K or self.filter_period,
                 model=self.model, merge=self.branch_merge, inputs=inputs, resets=resets,
                 reports=reports, adapt=self.merge_rule, remat=self.remat,
             )  # fmt: skip
@@ -425,8 +437,7 @@ class DelayedDreamer(DelayedActing, Dreamer):
         ages = belief.path(pmf, reports.reshape(-1), 1, self.model)  # each step from its report
         if ages is not None:  # every replayed step is observed: its report is known
             ages = belief.reported(ages.reshape(B, T), batch["executed_age"][:, :-1])
-        K = 1 if self.open_loop else None
-        out = self.filter(p, start, issued, inputs, resets, reports, pmf, ages, K=K)
+        out = self.filter(p, start, issued, inputs, resets, reports, pmf, ages)
         post = RSSMState(out.deter, out.stoch)
         if not self.open_loop:
             return post, out.post, out.prior

@@ -25,8 +25,10 @@ def collapse(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: Ste
              remat: bool = False):  # fmt: skip
     """``collapsed``: one branch per current age, rebuilt every step from the reachable
     transitions ``a -> b`` (``b <= a + 1``). A restart (step 0, a reset, or every ``K`` steps at
-    a known report) starts every branch from one state. ``remat``: each step is recomputed in
-    the backward pass (``jax.checkpoint``). Returns the outputs ``[T, ...]``."""
+    a known report) starts every branch from one state. A known report ``e_{t-1}`` sets the age
+    law at every step. ``remat``: each step is recomputed in the backward pass
+    (``jax.checkpoint``). Returns the outputs ``[T, ...]`` and bool ``[T]``: the step's report
+    has probability zero under the law before it."""
     d, K = plan.dmax, plan.K
     trans = execution.executed_age_transition(pmf)
     src, dst = collapsed_pairs(d)
@@ -39,10 +41,13 @@ def collapse(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: Ste
         known = inp.report >= 0
         restart = (inp.t == 0) | inp.reset | (known & (since >= K))
         source = tree_where(inp.reset, reset_state, tree_where(inp.t == 0, state, merged))
-        before = jnp.where(known, jax.nn.one_hot(jnp.maximum(inp.report, 0), d + 1, dtype=q.dtype),
-                           jnp.where(inp.t == 0, law0, q))  # fmt: skip
+        law = jnp.where(inp.t == 0, law0, q)  # of e_{t-1}
+        reported = jax.nn.one_hot(jnp.maximum(inp.report, 0), d + 1, dtype=q.dtype)
+        bad = known & ~inp.reset & (jnp.sum(reported * law) <= 0)
         branches = tree_where(restart, tree_broadcast(source, d + 1), branches)
-        q = jnp.where(restart, before, q)
+        # A known report conditions the age law at every step; the branches are already the
+        # states given each age, so only a restart (every K steps) replaces them by their mean.
+        q = jnp.where(known & ~bad, reported, law)
         last_reset = jnp.where(inp.reset, inp.t, last_reset)
         w = q[src] * trans[src, dst]  # joint P(e_{t-1} = a, e_t = b) per pair
         q_new = jnp.where(inp.reset, point, jnp.zeros_like(q).at[dst].add(w))
@@ -55,7 +60,7 @@ def collapse(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: Ste
         new = jax.vmap(lambda c: split_merged(call_with(merge, inp.x, cand, c))[0])(cond)
         out = call_with(merge, inp.x, new, q_new)
         since = jnp.where(restart, 1, since + 1)
-        return (new, q_new, split_merged(out)[0], since, last_reset), out
+        return (new, q_new, split_merged(out)[0], since, last_reset), (out, bad)
 
     carry = (
         tree_broadcast(state, d + 1),

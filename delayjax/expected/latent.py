@@ -37,10 +37,28 @@ def _check_init_age(init_age: Any, dmax: int, batch: int | None) -> jax.Array:
     return age.astype(jnp.int32)
 
 
+def _raise_on_contradiction(bad: np.ndarray, reports: np.ndarray) -> None:
+    """Host check of the flags ``[..., T]`` of ``expected_latent`` (a ``jax.debug.callback``:
+    under ``jit`` the error reaches the caller as a runtime error with this message)."""
+    bad = np.asarray(bad)
+    if not bad.any():
+        return
+    where = tuple(int(i) for i in np.argwhere(bad)[0])
+    raise ValueError(
+        f"expected_latent: the report at step {where[-1]} (index {where}), e = "
+        f"{int(np.asarray(reports)[where])}, contradicts every execution path: it has "
+        "probability zero under the pmf and the earlier reports and resets. Reports must be "
+        "the executed ages (e_k <= e_{k-1} + 1, 0 at an episode start) and the pmf must give "
+        "them positive probability (e.g. a Dirichlet prior on the estimate)."
+    )
+
+
 def _state_bytes(state: Any, batched: bool) -> int:
     """Bytes of one (unbatched) state."""
     total = 0
     for leaf in jax.tree.leaves(state):
+        if jax.dtypes.issubdtype(getattr(leaf, "dtype", None), jax.dtypes.prng_key):
+            leaf = jax.eval_shape(jax.random.key_data, leaf)  # a key's bytes: its raw data
         shape = np.shape(leaf)[1:] if batched else np.shape(leaf)
         total += int(np.prod(shape)) * np.dtype(jnp.result_type(leaf)).itemsize
     return total
@@ -122,8 +140,8 @@ def expected_latent(
         branches ``[n, ...]`` and probabilities ``[n]`` are formed and merged (the step's output
         is unchanged). Where it is true (traced, per batch element), every branch's state is
         replaced by the step's merged state, keeping the branches' ages and probabilities: the
-        rest of the block expands from the merged state with the carried age law, as a merge
-        with restart would, except that a known report is not re-read there. It changes the
+        rest of the block expands from the merged state with the carried path probabilities,
+        which later known reports still condition. It changes the
         result, not the cost: the branch count is that of ``K`` and nothing is saved under
         ``jit``.
       remat: recompute each block's branches (each step's, for ``collapsed``) in the backward
@@ -227,10 +245,14 @@ def expected_latent(
     if batched:
         axis = lambda v: None if v is None or jnp.ndim(v) == 0 else 0  # noqa: E731
         in_axes = (0, 0, axis(init_age), None if inputs is None else 0, axis(resets), axis(reports))
-        per_step = jax.vmap(one, in_axes=in_axes)(state, issued, init_age, inputs, resets, reports)
+        per_step, bad = jax.vmap(one, in_axes=in_axes)(
+            state, issued, init_age, inputs, resets, reports
+        )
         pick = lambda v: v[:, -1]  # noqa: E731
     else:
-        per_step = one(state, issued, init_age, inputs, resets, reports)
+        per_step, bad = one(state, issued, init_age, inputs, resets, reports)
         pick = lambda v: v[-1]  # noqa: E731
+    if reports is not None:
+        jax.debug.callback(_raise_on_contradiction, bad, reports)
     last = jax.tree.map(pick, split_merged(per_step)[0])
     return per_step, last, jnp.asarray(plan.branch_counts, jnp.int32)

@@ -104,8 +104,12 @@ def expand_tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: 
     levels. ``static``: no resets (every block's depth is its level). ``adapt``: at every level
     but a block's last, a true ``adapt(children, probs)`` replaces the frontier's states by the
     step's merged state (ages and probabilities kept). ``remat``: each block is recomputed in
-    the backward pass (``jax.checkpoint``) rather than its branches kept. Returns the per-step
-    outputs ``[S, ...]`` of ``merge``."""
+    the backward pass (``jax.checkpoint``) rather than its branches kept.
+
+    A known report ``e_{t-1}`` conditions every level: at a block's first level it replaces the
+    carried age law (``exact``); at an inner level it keeps the paths whose age at ``t - 1``
+    agrees, renormalised. Returns the per-step outputs ``[S, ...]`` of ``merge`` and bool
+    ``[S]``: the step's report contradicts every path (probability zero)."""
     d, T = plan.dmax, plan.horizon
     length = min(plan.K, T)
     tables = _depth_tables(plan.model, d, length)
@@ -114,18 +118,30 @@ def expand_tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: 
     else:
         trans = execution.executed_age_transition(pmf)
 
-    def first_weights(inp: Steps, law: jax.Array) -> jax.Array:
-        """``[d + 1]`` probabilities of the ages of a restarted tree's first step."""
-        if plan.model == "paper":
-            w = marginal
-        else:
-            known = jax.nn.one_hot(jnp.maximum(inp.report, 0), d + 1, dtype=law.dtype)
-            w = jnp.where(inp.report >= 0, known, law) @ trans
-        return jnp.where(inp.reset, jax.nn.one_hot(0, d + 1, dtype=w.dtype), w)
+    def first_weights(inp: Steps, law: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``[d + 1]`` probabilities of the ages of a restarted tree's first step, and whether
+        its report ``e_{t-1}`` has probability zero under the age law before it."""
+        before = marginal if plan.model == "paper" else law
+        known = inp.report >= 0
+        point = jax.nn.one_hot(jnp.maximum(inp.report, 0), d + 1, dtype=before.dtype)
+        w = marginal if plan.model == "paper" else jnp.where(known, point, law) @ trans
+        bad = known & ~inp.reset & (jnp.sum(point * before) <= 0)
+        return jnp.where(inp.reset, jax.nn.one_hot(0, d + 1, dtype=w.dtype), w), bad
+
+    def condition(probs, parent_ages, inp: Steps, restart) -> tuple[jax.Array, jax.Array]:
+        """Path probabilities given the report ``e_{t-1}`` (the parent's age), renormalised;
+        unchanged where it is unknown, where the level restarts (its first weights read it),
+        or where it contradicts every path (then flagged: the caller raises)."""
+        use = (inp.report >= 0) & ~restart
+        kept = jnp.where(parent_ages == inp.report, probs, 0.0)
+        mass = kept.sum()
+        bad = use & (mass <= 0)
+        kept = kept / jnp.where(mass > 0, mass, 1.0)
+        return jnp.where(use & ~bad, kept, probs), bad
 
     def block(carry, inputs: Steps):
         start, law, last_reset = carry
-        outs, frontier = [], None
+        outs, flags, frontier = [], [], None
         n_levels = inputs.t.shape[0]
         for m in range(n_levels):
             inp = tree_take(inputs, m)
@@ -139,7 +155,7 @@ def expand_tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: 
                 depth = jnp.where(restart, 0, frontier[3] + 1) if m else jnp.zeros((), jnp.int32)
                 ages, parent, valid = (jnp.asarray(v)[depth] for v in tables[m])
             acts = executed_actions(issued, inp.t, ages, last_reset, d)
-            w_first = first_weights(inp, law)
+            w_first, bad = first_weights(inp, law)
             if static and m == 0:
                 children = jax.vmap(lambda a, s=src, x=inp.x: call_with(step, x, s, a))(acts)
                 probs = w_first[ages]
@@ -159,13 +175,19 @@ def expand_tree(step, merge, state, issued, pmf, plan: BranchPlan, law0, steps: 
                     parents, probs = src_n, w_first[ages]
                 children = jax.vmap(lambda s, a, x=inp.x: call_with(step, x, s, a))(parents, acts)
             probs = probs * jnp.asarray(valid, probs.dtype)
+            if m:  # inner levels read the report too: K > 1 is never less informed than K = 1
+                restart = jnp.asarray(False) if static else depth == 0
+                probs, bad_inner = condition(probs, frontier[2][parent], inp, restart)
+                bad = jnp.where(restart, bad, bad_inner)
+            flags.append(bad & (inp.t >= 0))
             outs.append(call_with(merge, inp.x, children, probs))
             if adapt is not None and m < n_levels - 1:  # the block's last level merges anyway
                 children = _adapt_merge(adapt, children, probs, split_merged(outs[-1])[0])
             frontier = (children, probs, ages, None if static else depth)
         last_state = split_merged(outs[-1])[0]
         law = jnp.zeros(d + 1, frontier[1].dtype).at[frontier[2]].add(frontier[1])
-        return (last_state, law, last_reset), jax.tree.map(lambda *v: jnp.stack(v), *outs)
+        stacked = jax.tree.map(lambda *v: jnp.stack(v), *outs)
+        return (last_state, law, last_reset), (stacked, jnp.stack(flags))
 
     if remat:
         block = jax.checkpoint(block)
