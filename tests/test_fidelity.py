@@ -360,3 +360,75 @@ def test_a_path_carried_as_laws_is_the_mean_step_along_it():
                             H, ages)  # fmt: skip
     z = np.asarray(sampled.stoch)  # one-hot samples (straight-through: 1 up to rounding)
     assert ((z > 0.5).sum(-1) == 1).all() and np.allclose(z.max(-1), 1)
+
+
+def _ceiling(gains: dict[str, float]) -> dict:
+    """A ceiling result whose paired gains (present-state error) are ``gains``; other keys 0."""
+    from experiments.fidelity.ceiling import GAINS, HYPOTHESES
+
+    zero = [0.0, 0.0]
+    table = {}
+    for a, b in GAINS:
+        table[f"{a}-vs-{b}"] = dict(present=[gains.get(f"{a}-vs-{b}", 0.0), 0.001], d_step_H=zero)
+    settings = dict(task="linear", obs="proprio", obs_delay=4, action_delay=2)
+    return dict(
+        hypotheses={h: dict(present=zero, d_step=[zero] * 4) for h in HYPOTHESES},
+        gains=table,
+        decisions=100,
+        envs=8,
+        all_paths_mc_se=0.0,
+        settings=dict(settings, obs_delay_law="constant"),
+    )
+
+
+def test_a_comparison_below_its_ceiling_is_reported_as_unresolvable(tmp_path):
+    """Issue 39: where the physics gain is below the paired resolution the report says
+    "cannot resolve here (ceiling X, resolution Y)" instead of a finding; an ungated cell
+    (``executed`` not below ``dreamer``) is marked; a ceiling alone still makes a section."""
+    rng = np.random.default_rng(3)
+    shared = rng.uniform(0.2, 0.3, size=5)
+    expected = {"expected-exact-K1": shared - 0.03, "expected-exact-K2": shared - 0.031}
+    present = dict(dreamer=shared, latent=shared - 0.02, executed=shared - 0.05, **expected)
+    cell = {k: {"mean": {"present": list(v + rng.normal(size=5) * 0.01)}}
+            for k, v in present.items()}  # fmt: skip
+    tight = _ceiling({"all_paths-vs-latent": 1.0, "all_paths-vs-still": 1.0,
+                      "all_paths-vs-mean_step": 1.0})  # fmt: skip
+    loose = _ceiling({"all_paths-vs-latent": 0.001, "all_paths-vs-mean_step": 0.002,
+                      "all_paths-vs-still": 1.0})  # fmt: skip
+    resolved = "\n".join(report.answers(cell, tight))
+    assert "cannot resolve" not in resolved and "Ungated" not in resolved
+    text = "\n".join(report.answers(cell, loose))
+    res = report.paired(
+        cell["expected-exact-K1"]["mean"]["present"], cell["latent"]["mean"]["present"]
+    )
+    assert f"`latent`: cannot resolve here (ceiling 0.001, resolution {res[1]:.2g})" in text
+    assert "K=2 cannot resolve here (ceiling 0.002" in text
+    assert "`dreamer`: cannot resolve" not in text
+    ungated = dict(cell, executed=cell["dreamer"])
+    assert report.answers(ungated, tight)[0].startswith("**Ungated**")
+    path = tmp_path / "linear-proprio" / "obs4c-act2"
+    path.mkdir(parents=True)
+    (path / "ceiling.json").write_text(json.dumps(loose))
+    written = report.write(tmp_path, tmp_path / "fidelity.md")
+    assert "## linear (proprio), observation delay 4 (constant), action delay U[0, 2]" in written
+    assert "**Physics ceiling**" in written and "No variant results yet." in written
+    assert report.load(tmp_path) == {}  # the ceiling is no variant
+
+
+def test_the_observation_law_and_behaviour_are_options_that_name_the_cell(tmp_path):
+    from experiments.fidelity import run
+
+    args = run.parse_args(["--obs-delay-law", "constant", "--behaviour-rho", "0",
+                           "--behaviour-sigma", "3", "--root", str(tmp_path)])  # fmt: skip
+    assert args.behaviour == fdata.Behaviour(0.0, 3.0)
+    np.testing.assert_array_equal(run.obs_law(args), np.eye(9)[8])
+    where = run.cell_dir(tmp_path, "cartpole_swingup", "proprio", 8, 4, run.cell_tag(args))
+    assert where.name == "obs8c-act4-rho0-s3"
+    want = run.settings(args, "cartpole_swingup", 4)
+    assert want["obs_delay_law"] == "constant" and want["behaviour"] == dict(rho=0.0, sigma=3.0)
+    default = run.parse_args(["--root", str(tmp_path)])
+    assert run.cell_tag(default) == "" and "behaviour" not in run.settings(default, "x", 4)
+    for bad in (["--behaviour-rho", "1.0"], ["--behaviour-sigma", "0"],
+                ["--ceiling", "--obs-delay", "0"], ["--ceiling-samples", "1"]):  # fmt: skip
+        with pytest.raises(SystemExit):
+            run.parse_args(bad)

@@ -23,6 +23,15 @@ NOTES = "## Reading (written by hand)"
 BASELINES = ("dreamer", "latent")
 #: Columns of the main table: (label, key of a reading, index into a list or None).
 OPEN_AT = (1, 4, 8)
+CEILING = "ceiling"  # the cell's physics ceiling file (experiments.fidelity.ceiling)
+#: Belief comparisons of a cell and the physics gain that bounds each: ``(variant, reference,
+#: ceiling gain key)``; ``dreamer``'s belief about the present is the held state (``still``).
+BOUNDED_BY = {
+    "dreamer": "all_paths-vs-still",
+    "latent": "all_paths-vs-latent",
+    "K": "all_paths-vs-mean_step",
+    "gate": "executed-vs-still",
+}
 
 
 #: Student's t 0.975 quantiles for 1..10 degrees of freedom (where scipy is missing).
@@ -85,7 +94,7 @@ def load(root: Path) -> dict[str, dict[str, dict]]:
             result = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError):
             continue
-        if "error" in result:  # a failed variant: listed by ``failures``
+        if "error" in result or path.stem == CEILING:  # failed variants: ``failures``
             continue
         cells.setdefault(f"{path.parent.parent.name}/{path.parent.name}", {})[path.stem] = result
     from experiments.fidelity.variants import all_variants
@@ -212,6 +221,72 @@ def age_table(cell: dict[str, dict], dmax_obs: int) -> list[str]:
     return lines
 
 
+def load_ceilings(root: Path) -> dict[str, dict]:
+    """``{cell: ceiling result}`` of every ``ceiling.json`` under ``root``."""
+    out = {}
+    for path in sorted(root.glob(f"*/*/{CEILING}.json")):
+        try:
+            out[f"{path.parent.parent.name}/{path.parent.name}"] = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+    return out
+
+
+def resolvable(ceiling: dict | None, key: str, resolution: float) -> str | None:
+    """``None`` where the physics gain ``key`` of the ceiling is at least ``resolution`` (the
+    comparison can see it), else the sentence that replaces the comparison's finding."""
+    if ceiling is None:
+        return None
+    gain = ceiling["gains"][BOUNDED_BY.get(key, key)]["present"][0]
+    if gain >= resolution:
+        return None
+    return f"cannot resolve here (ceiling {gain:.3g}, resolution {resolution:.2g})"
+
+
+def ceiling_command(s: dict) -> str:
+    """The command that measures a ceiling with these settings."""
+    cmd = (f"python -m experiments.fidelity --ceiling --tasks {s['task']} --action-delays "
+           f"{s['action_delay']} --obs-delay {s['obs_delay']}")  # fmt: skip
+    if s.get("obs_delay_law", "uniform") != "uniform":
+        cmd += f" --obs-delay-law {s['obs_delay_law']}"
+    if b := s.get("behaviour"):
+        cmd += f" --behaviour-rho {b['rho']:g} --behaviour-sigma {b['sigma']:g}"
+    for key, flag in (("test_envs", "--test-envs"), ("steps", "--steps"), ("obs", "--obs")):
+        if key in s:
+            cmd += f" {flag} {s[key]}"
+    if samples := s.get("ceiling", {}).get("samples"):
+        cmd += f" --ceiling-samples {samples}"
+    return cmd
+
+
+def ceiling_lines(ceiling: dict) -> list[str]:
+    """The physics ceiling block at the top of a cell."""
+    from experiments.fidelity.ceiling import GAINS, HYPOTHESES
+
+    h = ceiling["hypotheses"]
+    H = len(h["executed"]["d_step"])
+    at = sorted({1, max(1, H // 2), H})
+    pm = lambda v: f"{v[0]:.4f} ± {v[1]:.2g}"  # noqa: E731
+    lines = [
+        f"**Physics ceiling** (true dynamics restored at each held observation; proprioceptive "
+        f"error in the units below; {ceiling['decisions']} decisions over {ceiling['envs']} "
+        f"held-out environments, 95% intervals over environments; Monte Carlo standard error "
+        f"of `all_paths` {ceiling['all_paths_mc_se']:.2g}; {ceiling.get('device', '?')}, "
+        f"{ceiling.get('wall_s', float('nan')):.0f} s): `{ceiling_command(ceiling['settings'])}`",
+        "",
+        "| hypothesis | present-state error | " + " | ".join(f"d={d}" for d in at) + " |",
+        "|---" * (len(at) + 2) + "|",
+    ]
+    for name in HYPOTHESES:
+        cols = [pm(h[name]["present"])] + [pm(h[name]["d_step"][d - 1]) for d in at]
+        lines.append(f"| {name} | " + " | ".join(cols) + " |")
+    lines += ["", "| gain (paired) | present-state error | d=" + str(H) + " |", "|---|---|---|"]
+    for a, b in GAINS:
+        g = ceiling["gains"][f"{a}-vs-{b}"]
+        lines.append(f"| `{b}` minus `{a}` | {pm(g['present'])} | {pm(g['d_step_H'])} |")
+    return lines
+
+
 def _best(cell: dict[str, dict], prefix: str) -> tuple[str, dict] | None:
     cands = [(label, r) for label, r, _ in rows(cell, ("mean",)) if label.startswith(prefix)]
     if not cands:
@@ -234,17 +309,33 @@ def _gap(present: dict, mean: dict[str, float], label: str) -> str:
             "model, so there is no gap for the beliefs to close.")  # fmt: skip
 
 
-def answers(cell: dict[str, dict]) -> list[str]:
-    """The issue's questions, answered from the present-state error."""
+def gate(present: dict) -> str | None:
+    """The sentence that marks a cell's belief rows ungated (``executed`` not below
+    ``dreamer``, paired by seed), or ``None`` where the gate passes."""
+    if "executed" not in present or "dreamer" not in present:
+        return None
+    if paired_sign(present["executed"], present["dreamer"]) < 0:
+        return None
+    diff = paired_mark(present["executed"], present["dreamer"])
+    return (f"**Ungated**: `executed` is not below `dreamer` paired by seed ({diff}); this "
+            "world model cannot use the true execution path, so the belief rows below are not "
+            "read as findings.")  # fmt: skip
+
+
+def answers(cell: dict[str, dict], ceiling: dict | None = None) -> list[str]:
+    """The issue's questions, answered from the present-state error; a comparison whose
+    physics ceiling is below its paired resolution is reported as unresolvable."""
     present = {label: r["present"] for label, r, _ in rows(cell, ("mean",))}
     mean = {k: float(np.mean(v)) for k, v in present.items()}
-    out = []
+    out = [g] if (g := gate(present)) else []
     best = _best(cell, "expected")
     if best and all(b in present for b in BASELINES):
         label, r = best
         verdict = []
         for b in BASELINES:
-            if below(r["present"], present[b]):
+            if (why := resolvable(ceiling, b, paired(r["present"], present[b])[1])) is not None:
+                verdict.append(f"`{b}`: {why}")
+            elif below(r["present"], present[b]):
                 verdict.append(f"better than `{b}` (intervals apart)")
             elif below(present[b], r["present"]):
                 verdict.append(f"**worse** than `{b}` (intervals apart)")
@@ -262,8 +353,11 @@ def answers(cell: dict[str, dict]) -> list[str]:
             out.append(f"- `{model}`, closed-loop prior, by K: "
                        + ", ".join(f"K={k}: {v:.3g}" for k, v in by_k) + ".")  # fmt: skip
             base = f"expected-{model}-K{by_k[0][0]}"
-            deltas = [f"K={k} {paired_mark(present[f'expected-{model}-K{k}'], present[base])}"
-                      for k, _ in by_k[1:]]  # fmt: skip
+            deltas = []
+            for k, _ in by_k[1:]:
+                a = present[f"expected-{model}-K{k}"]
+                why = resolvable(ceiling, "K", paired(a, present[base])[1])
+                deltas.append(f"K={k} " + (why or paired_mark(a, present[base])))
             out.append(f"  Paired by seed, minus K={by_k[0][0]}: " + ", ".join(deltas) + ".")
     pairs = [(n, f"{n}-open") for n in mean if n.startswith("expected") and f"{n}-open" in mean]
     if pairs:
@@ -325,9 +419,21 @@ def plot_cell(cell: dict[str, dict], title: str, path: Path) -> Path:
     return path
 
 
+def cell_title(s: dict) -> str:
+    """A cell's heading from its settings."""
+    law = s.get("obs_delay_law", "uniform")
+    obs = f"{s['obs_delay']} (constant)" if law == "constant" else f"U[0, {s['obs_delay']}]"
+    b = s.get("behaviour")
+    behaviour = f", behaviour rho {b['rho']:g}, sigma {b['sigma']:g}" if b else ""
+    return (f"{s['task']} ({s['obs']}), observation delay {obs}, action delay "
+            f"U[0, {s['action_delay']}]{behaviour}")  # fmt: skip
+
+
 def write(root: Path, out: Path, command: str = "python -m experiments.fidelity") -> str:
     """Writes ``out`` and its figures (folder ``out`` without suffix); returns the markdown."""
-    cells = load(root)
+    cells, ceilings = load(root), load_ceilings(root)
+    for name in ceilings:
+        cells.setdefault(name, {})
     figdir = out.with_suffix("")
     lines = [
         "# World-model fidelity under random delays",
@@ -348,13 +454,20 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
     ]
     if not cells:
         lines.append("No results yet.")
-    for name, cell in cells.items():
-        first = next(iter(cell.values()))
+    for name, cell in sorted(cells.items()):
+        ceiling = ceilings.get(name)
+        first = next(iter(cell.values()), ceiling)
         s = first["settings"]
+        lines += [f"## {cell_title(s)}", ""]
+        if ceiling is not None:
+            lines += [*ceiling_lines(ceiling), ""]
+        else:
+            lines += ["No physics ceiling for this cell yet (`--ceiling`): its comparisons "
+                      "cannot be told from noise.", ""]  # fmt: skip
+        if not cell:
+            lines += ["No variant results yet.", ""]
+            continue
         lines += [
-            f"## {s['task']} ({s['obs']}), observation delay U[0, {s['obs_delay']}], "
-            f"action delay U[0, {s['action_delay']}]",
-            "",
             f"{len(cell)} variants; {s['budget']['seeds']} seeds; {s['budget']['updates']} "
             f"updates of {s['budget']['batch']} x {s['budget']['length']} windows; preset "
             f"`{s['preset']}`; data {s['train_envs']} (train) + {s['test_envs']} (held-out) "
@@ -362,7 +475,7 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
             "",
             *main_table(cell),
             "",
-            *answers(cell),
+            *answers(cell, ceiling),
             *missing(cell),
             "",
             "Present-state error minus that of a reference, paired by seed (mean ± 95% "

@@ -33,13 +33,16 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from delayjax import envs
-from delayjax.delays import DelayConfig, DelayedEnv, uniform
+from delayjax.delays import DelayConfig, DelayedEnv, constant, uniform
 from delayjax.dreamer import preset
 from delayjax.expected import expected_latent_plan
-from experiments.fidelity import bench, report, variants
+from experiments.fidelity import bench, ceiling, report, variants
 from experiments.fidelity import data as fdata
+
+OBS_LAWS = ("uniform", "constant")
 
 
 @dataclass(frozen=True)
@@ -107,7 +110,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--tasks", nargs="+", default=None)
     p.add_argument("--action-delays", nargs="+", type=int, default=None, metavar="D",
                    help="action delays U[0, D]")  # fmt: skip
-    p.add_argument("--obs-delay", type=int, default=8, help="observation delays U[0, N]")
+    p.add_argument("--obs-delay", type=int, default=8,
+                   help="observation delay bound N: U[0, N], or N itself with --obs-delay-law "
+                   "constant")  # fmt: skip
+    p.add_argument("--obs-delay-law", choices=OBS_LAWS, default="uniform",
+                   help="the observation delay's law (constant: each decision imagines N "
+                   "steps)")  # fmt: skip
+    p.add_argument("--behaviour-rho", type=float, default=fdata.Behaviour.rho,
+                   help="the AR(1) behaviour's correlation in [0, 1) (0: i.i.d.)")  # fmt: skip
+    p.add_argument("--behaviour-sigma", type=float, default=fdata.Behaviour.sigma,
+                   help="the AR(1) behaviour's scale before clipping to [-1, 1] (3: near "
+                   "bang-bang)")  # fmt: skip
+    p.add_argument("--ceiling", action="store_true",
+                   help="measure each cell's physics ceiling (experiments.fidelity.ceiling) "
+                   "instead of training the variants")  # fmt: skip
+    p.add_argument("--ceiling-samples", type=int, default=64,
+                   help="Monte Carlo paths of the ceiling's mean over all paths")  # fmt: skip
     p.add_argument("--variants", nargs="+", default=None, help="default: all")
     p.add_argument("--ks", nargs="+", type=int, default=[1, 2, 4], help="merge periods K")
     p.add_argument("--preset", default=None)
@@ -149,20 +167,51 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for task in args.tasks:
         envs.check_task(task)
     variants.by_name(args.variants, tuple(args.ks))  # fail now on an unknown name
+    try:
+        args.behaviour = fdata.Behaviour(args.behaviour_rho, args.behaviour_sigma)
+        args.ceiling_config = ceiling.CeilingConfig(samples=args.ceiling_samples)
+    except ValueError as err:
+        p.error(str(err))
+    if args.obs_delay < (1 if args.ceiling else 0):
+        p.error(f"--obs-delay must be >= {1 if args.ceiling else 0}, got {args.obs_delay}")
     return args
 
 
-def cell_dir(root: Path, task: str, obs: str, dmax_obs: int, d: int) -> Path:
-    return root / f"{task}-{obs}" / f"obs{dmax_obs}-act{d}"
+def obs_law(args: argparse.Namespace):
+    """The observation-delay pmf of the flags."""
+    if args.obs_delay_law == "constant":
+        return constant(args.obs_delay)
+    return uniform(args.obs_delay)
+
+
+def cell_tag(args: argparse.Namespace) -> str:
+    """What the folder of a cell adds for a non-default observation law or behaviour (empty
+    for the defaults, so the committed cells keep their names)."""
+    tag = "c" if args.obs_delay_law == "constant" else ""
+    if args.behaviour != fdata.Behaviour():
+        tag += f"-rho{args.behaviour.rho:g}-s{args.behaviour.sigma:g}"
+    return tag
+
+
+def cell_dir(root: Path, task: str, obs: str, dmax_obs: int, d: int, tag: str = "") -> Path:
+    """``root/<task>-<obs>/obs<N>[c]-act<d>[-rho<r>-s<s>]``."""
+    law, rest = (tag[:1], tag[1:]) if tag.startswith("c") else ("", tag)
+    return root / f"{task}-{obs}" / f"obs{dmax_obs}{law}-act{d}{rest}"
 
 
 def settings(args: argparse.Namespace, task: str, d: int) -> dict:
-    """What a result depends on: a result with other settings is run again."""
-    return dict(
+    """What a result depends on: a result with other settings is run again (the observation
+    law and behaviour are named only where they differ from the defaults)."""
+    out = dict(
         task=task, obs=args.obs, obs_delay=args.obs_delay, action_delay=d, preset=args.preset,
         train_envs=args.train_envs, test_envs=args.test_envs, steps=args.steps,
         budget=asdict(args.budget),
     )  # fmt: skip
+    if args.obs_delay_law != "uniform":
+        out["obs_delay_law"] = args.obs_delay_law
+    if args.behaviour != fdata.Behaviour():
+        out["behaviour"] = asdict(args.behaviour)
+    return out
 
 
 def cost(v: variants.Variant, d: int, length: int) -> float:
@@ -194,19 +243,47 @@ def _done(path: Path, want: dict) -> bool:
         return False
 
 
-def recorder(task: str, obs: str, delay: DelayConfig):
+def recorder(task: str, obs: str, delay: DelayConfig, behaviour: fdata.Behaviour | None = None):
     """``(base, record)``: the task's MJX env and ``record(key, num_envs, steps)``, the
     :class:`data.Episodes` of its delayed episodes under the behaviour policy (jitted; the
     env is shared, so equal shapes compile once)."""
+    behaviour = fdata.Behaviour() if behaviour is None else behaviour
     base = envs.make(task, obs=obs, num_envs=1).env
     env = DelayedEnv(base, delay)
     rec = jax.jit(fdata.record, static_argnums=(0, 1, 3, 4))
-    return base, lambda key, num_envs, steps: rec(env, fdata.Behaviour(), key, num_envs, steps)
+    return base, lambda key, num_envs, steps: rec(env, behaviour, key, num_envs, steps)
+
+
+def run_ceiling(args: argparse.Namespace, task: str, d: int, log) -> dict:
+    """The physics ceiling of one cell on its held-out split (the episodes the variants are
+    evaluated on), written to ``ceiling.json`` in the cell's folder."""
+    out_dir = cell_dir(args.root, task, args.obs, args.obs_delay, d, cell_tag(args))
+    path = out_dir / "ceiling.json"
+    want = dict(settings(args, task, d), ceiling=asdict(args.ceiling_config))
+    if _done(path, want):
+        log(f"{task} d={d}: the ceiling is done")
+        return json.loads(path.read_text())
+    delay = DelayConfig(obs_delay=obs_law(args), action_delay=uniform(d))
+    env = DelayedEnv(envs.make(task, obs="proprio", num_envs=1).env, delay)
+    rec = jax.jit(ceiling.record_ceiling, static_argnums=(0, 1, 3, 4, 6, 7))
+    t0 = time.perf_counter()
+    key = jax.random.fold_in(jax.random.key(0), 1)  # run_cell's held-out split
+    out = rec(env, args.behaviour, key, args.test_envs, args.steps, delay.action_delay,
+              args.ceiling_config, ceiling.observation)  # fmt: skip
+    out = jax.tree.map(np.asarray, jax.block_until_ready(out))
+    truth = out["truth"][..., 0, :][out["live"]]  # o_{τ+1}: every live step's observation once
+    result = ceiling.summarize(out, ceiling.scale_of(truth))
+    result.update(settings=want, wall_s=time.perf_counter() - t0,
+                  device=jax.devices()[0].device_kind)  # fmt: skip
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=1))
+    log(f"{task} d={d}: ceiling in {result['wall_s']:.0f} s: " + ceiling.headline(result))
+    return result
 
 
 def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
     """Every variant of one ``(task, d)`` cell on one recording."""
-    todo_dir = cell_dir(args.root, task, args.obs, args.obs_delay, d)
+    todo_dir = cell_dir(args.root, task, args.obs, args.obs_delay, d, cell_tag(args))
     want = settings(args, task, d)
     todo = [
         v
@@ -223,8 +300,8 @@ def run_cell(args: argparse.Namespace, task: str, d: int, log) -> None:
     if not todo:
         log(f"{task} d={d}: every variant is done")
         return
-    delay = DelayConfig(obs_delay=uniform(args.obs_delay), action_delay=uniform(d))
-    base, rec = recorder(task, args.obs, delay)
+    delay = DelayConfig(obs_delay=obs_law(args), action_delay=uniform(d))
+    base, rec = recorder(task, args.obs, delay, args.behaviour)
     key = jax.random.key(0)
     t0 = time.perf_counter()
     train = rec(jax.random.fold_in(key, 0), args.train_envs, args.steps)
@@ -274,6 +351,11 @@ def main(argv: list[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(f"[fidelity {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
+    if args.ceiling:
+        for task in args.tasks:
+            for d in args.action_delays:
+                run_ceiling(args, task, d, log)
+        return 0
     if not args.report_only and args.jobs > 1:
         run_workers(args, argv if argv is not None else sys.argv[1:], log)
     elif not args.report_only:
@@ -282,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
                 run_cell(args, task, d, log)
     if args.claims is not None:  # a worker: the parent writes the report
         return 0
-    if not report.load(args.root) and args.out.exists():
+    if not report.load(args.root) and not report.load_ceilings(args.root) and args.out.exists():
         log(f"no results under {args.root}: {args.out} is left as it is")
         return 1
     text = report.write(args.root, args.out, SIZES[args.size].command)
