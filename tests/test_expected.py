@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 import delayjax as dj
 from delayjax import delays
 from delayjax.expected import branch_probabilities
+from tests.reports import age_chain as np_transition
 from tests.reports import true_reports
 
 S, A = 3, 2  # state and action sizes of the test transitions
@@ -25,17 +26,6 @@ S, A = 3, 2  # state and action sizes of the test transitions
 def np_paper_marginal(pmf):
     raw = np.array([pmf[i] * np.prod(1 - pmf[:i]) for i in range(pmf.size)])
     return raw / raw.sum()
-
-
-def np_transition(pmf):
-    d = pmf.size - 1
-    F = np.cumsum(pmf)
-    P = np.zeros((d + 1, d + 1))
-    for a in range(d + 1):
-        P[a, : a + 1] = pmf[: a + 1]
-        if a < d:
-            P[a, a + 1] = 1 - F[a]
-    return P
 
 
 def np_stationary(pmf):

@@ -413,6 +413,14 @@ def test_a_comparison_below_its_ceiling_is_reported_as_unresolvable(tmp_path):
     assert "## linear (proprio), observation delay 4 (constant), action delay U[0, 2]" in written
     assert "**Physics ceiling**" in written and "No variant results yet." in written
     assert report.load(tmp_path) == {}  # the ceiling is no variant
+    # the primary metric, the open loop at d = H, is judged against the ceiling's d = H gains
+    with_open = {k: {"mean": dict(v["mean"], open_loop=[[x, 2 * x] for x in v["mean"]["present"]])}
+                 for k, v in cell.items()}  # fmt: skip
+    lines = report.open_loop_answers(with_open, loose)
+    assert lines[0].startswith("- **Open loop d=2** (primary)")
+    assert "Gate (`executed` minus `dreamer`): -0.0" in lines[1] and lines[1].endswith("▼.")
+    assert "`latent` cannot resolve here (ceiling 0," in lines[2]  # loose: d = H gains are 0
+    assert "K=2 cannot resolve here" in lines[3]
 
 
 def test_the_observation_law_and_behaviour_are_options_that_name_the_cell(tmp_path):

@@ -232,12 +232,15 @@ def load_ceilings(root: Path) -> dict[str, dict]:
     return out
 
 
-def resolvable(ceiling: dict | None, key: str, resolution: float) -> str | None:
-    """``None`` where the physics gain ``key`` of the ceiling is at least ``resolution`` (the
-    comparison can see it), else the sentence that replaces the comparison's finding."""
+def resolvable(
+    ceiling: dict | None, key: str, resolution: float, metric: str = "present"
+) -> str | None:
+    """``None`` where the physics gain ``key`` of the ceiling (``metric``: ``present``, or
+    ``d_step_H`` for the open loop) is at least ``resolution`` (the comparison can see it),
+    else the sentence that replaces the comparison's finding."""
     if ceiling is None:
         return None
-    gain = ceiling["gains"][BOUNDED_BY.get(key, key)]["present"][0]
+    gain = ceiling["gains"][BOUNDED_BY.get(key, key)][metric][0]
     if gain >= resolution:
         return None
     return f"cannot resolve here (ceiling {gain:.3g}, resolution {resolution:.2g})"
@@ -320,6 +323,46 @@ def gate(present: dict) -> str | None:
     return (f"**Ungated**: `executed` is not below `dreamer` paired by seed ({diff}); this "
             "world model cannot use the true execution path, so the belief rows below are not "
             "read as findings.")  # fmt: skip
+
+
+def open_loop_answers(cell: dict[str, dict], ceiling: dict | None = None) -> list[str]:
+    """The primary metric (issue 39): the open-loop error ``d = H`` steps after the held
+    observation (aligned, no acting filter in it), paired by seed: the gate, the best expected
+    variant against each baseline and ``K > 1`` against ``K = 1``, each checked against the
+    ceiling's ``d = H`` gain."""
+    per = {n: np.asarray(r["mean"]["open_loop"], np.float64) for n, r in cell.items()
+           if "mean" in r and "open_loop" in r["mean"]}  # fmt: skip
+    if not per:
+        return []
+    H = min(v.shape[1] for v in per.values())
+    last = {n: v[:, H - 1] for n, v in per.items()}
+    shown = ", ".join(f"`{n}` {fmt(v)}" for n, v in last.items() if "-open" not in n)
+    out = [f"- **Open loop d={H}** (primary): {shown}."]
+    if "executed" in last and "dreamer" in last:
+        ok = paired_sign(last["executed"], last["dreamer"]) < 0
+        out.append(f"  Gate (`executed` minus `dreamer`): "
+                   f"{paired_mark(last['executed'], last['dreamer'])}"
+                   + ("" if ok else " (**ungated** at this metric)") + ".")  # fmt: skip
+    expected = [n for n in last if n.startswith("expected")]
+    if expected and all(b in last for b in BASELINES):
+        best = min(expected, key=lambda n: float(np.mean(last[n])))
+        parts = []
+        for b in BASELINES:
+            half = paired(last[best], last[b])[1]
+            why = resolvable(ceiling, b, half, "d_step_H")
+            parts.append(f"`{b}` " + (why or paired_mark(last[best], last[b])))
+        out.append(f"  Best expected `{best}` minus: " + ", ".join(parts) + ".")
+    for model in ("paper", "exact", "collapsed"):
+        base = f"expected-{model}-K1"
+        ks = [k for k in (2, 4) if f"expected-{model}-K{k}" in last]
+        if base in last and ks:
+            parts = []
+            for k in ks:
+                a = last[f"expected-{model}-K{k}"]
+                why = resolvable(ceiling, "K", paired(a, last[base])[1], "d_step_H")
+                parts.append(f"K={k} " + (why or paired_mark(a, last[base])))
+            out.append(f"  `{model}` minus K=1: " + ", ".join(parts) + ".")
+    return out
 
 
 def answers(cell: dict[str, dict], ceiling: dict | None = None) -> list[str]:
@@ -475,6 +518,8 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
             "",
             *main_table(cell),
             "",
+            *open_loop_answers(cell, ceiling),
+            "- Present-state error (beside it):",
             *answers(cell, ceiling),
             *missing(cell),
             "",
