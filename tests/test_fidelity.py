@@ -403,6 +403,12 @@ def test_a_comparison_below_its_ceiling_is_reported_as_unresolvable(tmp_path):
     )
     assert f"`latent`: cannot resolve here (ceiling 0.001, resolution {res[1]:.2g})" in text
     assert "K=2 cannot resolve here (ceiling 0.002" in text
+    # resolved although the ceiling is below the resolution: a finding, marked as not the
+    # belief about the present
+    k4 = [x - 0.06 for x in cell["expected-exact-K1"]["mean"]["present"]]
+    k4 = dict(cell, **{"expected-exact-K4": {"mean": {"present": k4}}})
+    marked = "▼ (beyond its physics ceiling 0.002: not the belief about the present)"
+    assert marked in "\n".join(report.answers(k4, loose))
     assert "`dreamer`: cannot resolve" not in text
     ungated = dict(cell, executed=cell["dreamer"])
     assert report.answers(ungated, tight)[0].startswith("**Ungated**")

@@ -67,9 +67,6 @@ from delayjax.dreamer.beliefs import (
     BELIEF,
     BELIEFS,
     Issued,
-    age_window,
-    expected_transition,
-    take_age,
 )
 from delayjax.dreamer.branches import (
     Branch,
@@ -84,6 +81,7 @@ from delayjax.dreamer.branches import (
 from delayjax.dreamer.categorical import unimix
 from delayjax.dreamer.collect import DelayedStream
 from delayjax.dreamer.delayed_act import DelayedActing, DelayedActState
+from delayjax.dreamer.delayed_imagine import DelayedImagination
 from delayjax.dreamer.rssm import RSSMState
 from delayjax.expected import (
     EXPECTED_MODELS,
@@ -110,7 +108,7 @@ ESTIMATE_FLOOR = 1e-6  # share of the uniform law in the estimated delay pmf (de
 
 
 @dataclass(frozen=True)
-class DelayedDreamer(DelayedActing, Dreamer):
+class DelayedDreamer(DelayedActing, DelayedImagination, Dreamer):
     """DreamerV3 for random observation delays ``0..dmax_obs`` and action delays
     ``0..dmax_action`` (see the module docstring for the methods).
 
@@ -469,50 +467,6 @@ class DelayedDreamer(DelayedActing, Dreamer):
             merge=merge, inputs=inputs, resets=resets, reports=reports, remat=self.remat,
         )  # fmt: skip
         return out.extra
-
-    # -- imagination for the actor-critic -----------------------------------------------------
-
-    def imagine(self, params, starts, rest, key, delay):
-        c, rssm, p, pmf = self.config, self.rssm, params["rssm"], delay
-        H, dmax_a = c.imag_length, self.dmax_action
-        n = starts.deter.shape[0]
-        buffer = rest["action_buffer"].reshape(n, self.buffer_size, self.action_size)
-        report = rest["prev_age"].reshape(n)  # e_{k-1}
-        belief = self.train_belief.imagined
-        laws = jnp.swapaxes(belief.laws(pmf, report, H, self.model), 0, 1)  # [H, n, d+1]
-
-        def act(state: RSSMState, buf: jax.Array, noise: jax.Array) -> jax.Array:
-            mean, std = self.policy(params, state, self.augment(buf))
-            return sg(mean + std * noise)
-
-        def step(carry, inputs):
-            state, buf = carry
-            law, act_noise, z_noise = inputs
-            action = act(state, buf, act_noise)
-            window = age_window(buf, action, dmax_a)
-            if belief.tree:
-                deter, prior = expected_transition(rssm, p, state, window, law)
-                state = RSSMState(deter, rssm.sample_noise(prior, z_noise))
-            else:
-                a = take_age(window, jnp.argmax(law, -1))
-                state, _ = rssm.img_step_noise(p, state, a, z_noise)
-            new_buf = jnp.concatenate([buf, action[:, None]], 1)[:, 1:]
-            return (state, new_buf), (state, action, buf)
-
-        k_img, k_last = jax.random.split(key)  # all draws before the scan, the same bits
-        keys = jax.vmap(jax.random.split)(jax.random.split(k_img, H))  # [H, 2]: act, step
-        act_noise = jax.vmap(lambda k: jax.random.normal(k, (n, self.action_size)))(keys[:, 0])
-        z_noise = rssm.step_noise(keys[:, 1], (n,))
-        (last, last_buf), (states, actions, bufs) = jax.lax.scan(
-            step, (starts, buffer), (laws, act_noise, z_noise)
-        )
-        traj = jax.tree.map(
-            lambda s, x: jnp.concatenate([s[:, None], x], 1), starts, swap_tree(states)
-        )
-        last_action = act(last, last_buf, jax.random.normal(k_last, (n, self.action_size)))
-        actions = jnp.concatenate([swap_tree(actions), last_action[:, None]], 1)
-        bufs = jnp.concatenate([swap_tree(bufs), last_buf[:, None]], 1)  # [n, H + 1, N, A]
-        return traj, actions, self.augment(bufs)
 
 
 __all__ = [

@@ -15,75 +15,31 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.fidelity.bounds import (
+    BASELINES,
+    CEILING,
+    bounded,
+    ceiling_lines,
+    gate,
+    load_ceilings,
+    open_loop_answers,
+    resolvable,
+)
+from experiments.fidelity.intervals import (
+    below,
+    fmt,
+    interval,
+    paired,
+    paired_mark,
+    paired_sign,
+)
 from experiments.learn_cpu import commit, machine
 from experiments.plot import figure
 
 #: A hand-written section at the end of the report survives a rewrite.
 NOTES = "## Reading (written by hand)"
-BASELINES = ("dreamer", "latent")
 #: Columns of the main table: (label, key of a reading, index into a list or None).
 OPEN_AT = (1, 4, 8)
-CEILING = "ceiling"  # the cell's physics ceiling file (experiments.fidelity.ceiling)
-#: Belief comparisons of a cell and the physics gain that bounds each: ``(variant, reference,
-#: ceiling gain key)``; ``dreamer``'s belief about the present is the held state (``still``).
-BOUNDED_BY = {
-    "dreamer": "all_paths-vs-still",
-    "latent": "all_paths-vs-latent",
-    "K": "all_paths-vs-mean_step",
-    "gate": "executed-vs-still",
-}
-
-
-#: Student's t 0.975 quantiles for 1..10 degrees of freedom (where scipy is missing).
-T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
-
-
-def t_quantile(df: int) -> float:
-    """Student's t 0.975 quantile with ``df`` degrees of freedom."""
-    try:
-        from scipy.stats import t as student
-    except ImportError:  # e.g. on an accelerator image without scipy
-        return T975[df - 1] if df <= len(T975) else 1.96
-    return float(student.ppf(0.975, df))
-
-
-def interval(values) -> tuple[float, float]:
-    """``(mean, half-width of the 95% t interval)`` of per-seed values (0 for one seed)."""
-    x = np.asarray(values, np.float64)
-    if x.size < 2:
-        return float(x.mean()), 0.0
-    half = t_quantile(x.size - 1) * x.std(ddof=1) / np.sqrt(x.size)
-    return float(x.mean()), float(half)
-
-
-def below(a, b) -> bool:
-    """The 95% interval of ``a`` lies entirely below that of ``b``."""
-    (ma, ha), (mb, hb) = interval(a), interval(b)
-    return ma + ha < mb - hb
-
-
-def paired(a, b) -> tuple[float, float]:
-    """``(mean, half-width)`` of the 95% t interval of the per-seed differences ``a - b``.
-
-    Every variant trains seed ``s`` from the same initial key on the same windows, so the
-    difference removes what the seeds share (initialisation, data order): a paired test."""
-    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if x.shape != y.shape:
-        raise ValueError(f"paired: per-seed values of different shapes {x.shape} and {y.shape}")
-    return interval(x - y)
-
-
-def paired_sign(a, b) -> int:
-    """``-1`` where the whole paired interval of ``a - b`` is below zero, ``1`` above, else 0."""
-    m, h = paired(a, b)
-    return -1 if m + h < 0 else 1 if m - h > 0 else 0
-
-
-def paired_mark(a, b) -> str:
-    """``a - b`` as ``mean ± half``, with ``▼`` where the whole interval is below zero (``a``
-    lower) and ``▲`` where it is above."""
-    m, h = paired(a, b)
-    return f"{m:+.3g} ± {h:.2g}" + {-1: " ▼", 0: "", 1: " ▲"}[paired_sign(a, b)]
 
 
 def load(root: Path) -> dict[str, dict[str, dict]]:
@@ -144,14 +100,6 @@ def _metric(reading: dict, result: dict, key: str):
         per_seed = np.asarray(reading["open_loop"])
         return per_seed[:, d - 1] if per_seed.shape[1] >= d else None
     return reading.get(key, result.get(key))
-
-
-def fmt(values, bold: bool = False, digits: int = 3) -> str:
-    if values is None:
-        return "-"
-    m, h = interval(values)
-    text = f"{m:.{digits}g} ± {h:.2g}"
-    return f"**{text}**" if bold else text
 
 
 def main_table(cell: dict[str, dict]) -> list[str]:
@@ -221,75 +169,6 @@ def age_table(cell: dict[str, dict], dmax_obs: int) -> list[str]:
     return lines
 
 
-def load_ceilings(root: Path) -> dict[str, dict]:
-    """``{cell: ceiling result}`` of every ``ceiling.json`` under ``root``."""
-    out = {}
-    for path in sorted(root.glob(f"*/*/{CEILING}.json")):
-        try:
-            out[f"{path.parent.parent.name}/{path.parent.name}"] = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue
-    return out
-
-
-def resolvable(
-    ceiling: dict | None, key: str, resolution: float, metric: str = "present"
-) -> str | None:
-    """``None`` where the physics gain ``key`` of the ceiling (``metric``: ``present``, or
-    ``d_step_H`` for the open loop) is at least ``resolution`` (the comparison can see it),
-    else the sentence that replaces the comparison's finding."""
-    if ceiling is None:
-        return None
-    gain = ceiling["gains"][BOUNDED_BY.get(key, key)][metric][0]
-    if gain >= resolution:
-        return None
-    return f"cannot resolve here (ceiling {gain:.3g}, resolution {resolution:.2g})"
-
-
-def ceiling_command(s: dict) -> str:
-    """The command that measures a ceiling with these settings."""
-    cmd = (f"python -m experiments.fidelity --ceiling --tasks {s['task']} --action-delays "
-           f"{s['action_delay']} --obs-delay {s['obs_delay']}")  # fmt: skip
-    if s.get("obs_delay_law", "uniform") != "uniform":
-        cmd += f" --obs-delay-law {s['obs_delay_law']}"
-    if b := s.get("behaviour"):
-        cmd += f" --behaviour-rho {b['rho']:g} --behaviour-sigma {b['sigma']:g}"
-    for key, flag in (("test_envs", "--test-envs"), ("steps", "--steps"), ("obs", "--obs")):
-        if key in s:
-            cmd += f" {flag} {s[key]}"
-    if samples := s.get("ceiling", {}).get("samples"):
-        cmd += f" --ceiling-samples {samples}"
-    return cmd
-
-
-def ceiling_lines(ceiling: dict) -> list[str]:
-    """The physics ceiling block at the top of a cell."""
-    from experiments.fidelity.ceiling import GAINS, HYPOTHESES
-
-    h = ceiling["hypotheses"]
-    H = len(h["executed"]["d_step"])
-    at = sorted({1, max(1, H // 2), H})
-    pm = lambda v: f"{v[0]:.4f} ± {v[1]:.2g}"  # noqa: E731
-    lines = [
-        f"**Physics ceiling** (true dynamics restored at each held observation; proprioceptive "
-        f"error in the units below; {ceiling['decisions']} decisions over {ceiling['envs']} "
-        f"held-out environments, 95% intervals over environments; Monte Carlo standard error "
-        f"of `all_paths` {ceiling['all_paths_mc_se']:.2g}; {ceiling.get('device', '?')}, "
-        f"{ceiling.get('wall_s', float('nan')):.0f} s): `{ceiling_command(ceiling['settings'])}`",
-        "",
-        "| hypothesis | present-state error | " + " | ".join(f"d={d}" for d in at) + " |",
-        "|---" * (len(at) + 2) + "|",
-    ]
-    for name in HYPOTHESES:
-        cols = [pm(h[name]["present"])] + [pm(h[name]["d_step"][d - 1]) for d in at]
-        lines.append(f"| {name} | " + " | ".join(cols) + " |")
-    lines += ["", "| gain (paired) | present-state error | d=" + str(H) + " |", "|---|---|---|"]
-    for a, b in GAINS:
-        g = ceiling["gains"][f"{a}-vs-{b}"]
-        lines.append(f"| `{b}` minus `{a}` | {pm(g['present'])} | {pm(g['d_step_H'])} |")
-    return lines
-
-
 def _best(cell: dict[str, dict], prefix: str) -> tuple[str, dict] | None:
     cands = [(label, r) for label, r, _ in rows(cell, ("mean",)) if label.startswith(prefix)]
     if not cands:
@@ -312,59 +191,6 @@ def _gap(present: dict, mean: dict[str, float], label: str) -> str:
             "model, so there is no gap for the beliefs to close.")  # fmt: skip
 
 
-def gate(present: dict) -> str | None:
-    """The sentence that marks a cell's belief rows ungated (``executed`` not below
-    ``dreamer``, paired by seed), or ``None`` where the gate passes."""
-    if "executed" not in present or "dreamer" not in present:
-        return None
-    if paired_sign(present["executed"], present["dreamer"]) < 0:
-        return None
-    diff = paired_mark(present["executed"], present["dreamer"])
-    return (f"**Ungated**: `executed` is not below `dreamer` paired by seed ({diff}); this "
-            "world model cannot use the true execution path, so the belief rows below are not "
-            "read as findings.")  # fmt: skip
-
-
-def open_loop_answers(cell: dict[str, dict], ceiling: dict | None = None) -> list[str]:
-    """The primary metric (issue 39): the open-loop error ``d = H`` steps after the held
-    observation (aligned, no acting filter in it), paired by seed: the gate, the best expected
-    variant against each baseline and ``K > 1`` against ``K = 1``, each checked against the
-    ceiling's ``d = H`` gain."""
-    per = {n: np.asarray(r["mean"]["open_loop"], np.float64) for n, r in cell.items()
-           if "mean" in r and "open_loop" in r["mean"]}  # fmt: skip
-    if not per:
-        return []
-    H = min(v.shape[1] for v in per.values())
-    last = {n: v[:, H - 1] for n, v in per.items()}
-    shown = ", ".join(f"`{n}` {fmt(v)}" for n, v in last.items() if "-open" not in n)
-    out = [f"- **Open loop d={H}** (primary): {shown}."]
-    if "executed" in last and "dreamer" in last:
-        ok = paired_sign(last["executed"], last["dreamer"]) < 0
-        out.append(f"  Gate (`executed` minus `dreamer`): "
-                   f"{paired_mark(last['executed'], last['dreamer'])}"
-                   + ("" if ok else " (**ungated** at this metric)") + ".")  # fmt: skip
-    expected = [n for n in last if n.startswith("expected")]
-    if expected and all(b in last for b in BASELINES):
-        best = min(expected, key=lambda n: float(np.mean(last[n])))
-        parts = []
-        for b in BASELINES:
-            half = paired(last[best], last[b])[1]
-            why = resolvable(ceiling, b, half, "d_step_H")
-            parts.append(f"`{b}` " + (why or paired_mark(last[best], last[b])))
-        out.append(f"  Best expected `{best}` minus: " + ", ".join(parts) + ".")
-    for model in ("paper", "exact", "collapsed"):
-        base = f"expected-{model}-K1"
-        ks = [k for k in (2, 4) if f"expected-{model}-K{k}" in last]
-        if base in last and ks:
-            parts = []
-            for k in ks:
-                a = last[f"expected-{model}-K{k}"]
-                why = resolvable(ceiling, "K", paired(a, last[base])[1], "d_step_H")
-                parts.append(f"K={k} " + (why or paired_mark(a, last[base])))
-            out.append(f"  `{model}` minus K=1: " + ", ".join(parts) + ".")
-    return out
-
-
 def answers(cell: dict[str, dict], ceiling: dict | None = None) -> list[str]:
     """The issue's questions, answered from the present-state error; a comparison whose
     physics ceiling is below its paired resolution is reported as unresolvable."""
@@ -376,7 +202,7 @@ def answers(cell: dict[str, dict], ceiling: dict | None = None) -> list[str]:
         label, r = best
         verdict = []
         for b in BASELINES:
-            if (why := resolvable(ceiling, b, paired(r["present"], present[b])[1])) is not None:
+            if (why := resolvable(ceiling, b, r["present"], present[b])) is not None:
                 verdict.append(f"`{b}`: {why}")
             elif below(r["present"], present[b]):
                 verdict.append(f"better than `{b}` (intervals apart)")
@@ -399,8 +225,7 @@ def answers(cell: dict[str, dict], ceiling: dict | None = None) -> list[str]:
             deltas = []
             for k, _ in by_k[1:]:
                 a = present[f"expected-{model}-K{k}"]
-                why = resolvable(ceiling, "K", paired(a, present[base])[1])
-                deltas.append(f"K={k} " + (why or paired_mark(a, present[base])))
+                deltas.append(f"K={k} " + bounded(ceiling, "K", a, present[base]))
             out.append(f"  Paired by seed, minus K={by_k[0][0]}: " + ", ".join(deltas) + ".")
     pairs = [(n, f"{n}-open") for n in mean if n.startswith("expected") and f"{n}-open" in mean]
     if pairs:
@@ -557,10 +382,14 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
 __all__ = [
     "NOTES",
     "answers",
+    "below",
     "interval",
     "load",
+    "load_ceilings",
     "main_table",
+    "open_loop_answers",
     "paired",
+    "paired_mark",
     "paired_sign",
     "paired_table",
     "write",
