@@ -33,13 +33,13 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy import stats as sstats
 
 from delayjax.delays import DelayedEnv
 from delayjax.delays.execution import executed_age_transition
 from delayjax.delays.paths import most_likely_ages
 from delayjax.expected import expected_latent, expected_latent_plan
 from experiments.fidelity.data import Behaviour
+from experiments.fidelity.intervals import t_quantile
 
 HYPOTHESES = ("executed", "issued", "still", "latent", "mean_step", "all_paths")
 #: The comparisons a cell's beliefs make, as ``(better, worse)``: the gain of the first.
@@ -267,7 +267,7 @@ def interval(x: np.ndarray) -> tuple[float, float]:
     """Mean and 95% t half-width over the first axis (units: environments)."""
     x = np.asarray(x, np.float64)
     n = x.shape[0]
-    half = sstats.t.ppf(0.975, n - 1) * x.std(ddof=1) / np.sqrt(n) if n > 1 else np.inf
+    half = t_quantile(n - 1) * x.std(ddof=1, axis=0) / np.sqrt(n) if n > 1 else np.inf
     return float(x.mean()), float(half)
 
 
