@@ -307,7 +307,7 @@ def write(root: Path, out: Path, command: str = "python -m experiments.fidelity"
         "# World-model fidelity under random delays",
         "",
         f"- command: `{command}`; commit `{commit()}`; date {datetime.date.today().isoformat()}",
-        f"- machine: {machine()}",
+        f"- report written on: {machine()} (each result names its own device)",
         "- metrics (held-out split, mean ± 95% interval over seeds): present-state error = "
         "normalised squared error of the decoded belief about the current step against the "
         "true observation; reward error = |predicted - true| of the reward that came with it; "

@@ -367,7 +367,11 @@ def main(argv: list[str] | None = None) -> int:
     if not report.load(args.root) and not report.load_ceilings(args.root) and args.out.exists():
         log(f"no results under {args.root}: {args.out} is left as it is")
         return 1
-    text = report.write(args.root, args.out, SIZES[args.size].command)
+    size = SIZES[args.size]
+    command = size.command
+    if args.root != size.root:  # another root: this invocation's own flags
+        command = " ".join(["python -m experiments.fidelity", *(argv or sys.argv[1:])])
+    text = report.write(args.root, args.out, command)
     log(f"wrote {args.out} ({len(text)} characters)")
     return 0
 
