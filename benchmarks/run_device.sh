@@ -97,9 +97,10 @@ fi
 if [[ $part == lease ]]; then
   # both grids side by side (8 cells at once: compilation is CPU-bound and the card has room),
   # stopped by SIGTERM after DELAYJAX_LEASE_S so that cells checkpoint and the report still fits
-  # in one 600 s call
+  # in one 600 s call (--foreground: timeout signals the grid alone, which passes one SIGTERM to
+  # each cell; a second, from timeout's process group, would stop them without saving)
   for preset in ${DELAYJAX_LEASE_PRESETS:-lease baselines}; do
-    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -s TERM -k 45 ${DELAYJAX_LEASE_S:-480} \
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout --foreground -s TERM -k 45 ${DELAYJAX_LEASE_S:-480} \
       python3 -m experiments.grid --preset $preset --root runs/lease \
       --jobs ${DELAYJAX_LEASE_JOBS:-4} ${DELAYJAX_LEASE_ARGS:-} >"/tmp/grid-$preset.out" 2>&1 &
   done

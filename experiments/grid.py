@@ -222,9 +222,17 @@ def _launch(cmd: list[str], log: pathlib.Path, slot: str | None = None) -> subpr
         return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
 
 
-def _finished(root: pathlib.Path, name: str, code: int, failed: list[str]) -> None:
+def _finished(
+    root: pathlib.Path,
+    name: str,
+    code: int,
+    failed: list[str],
+    on_done: Callable[[str], None] | None = None,
+) -> None:
     if code != 0 or not (root / name / "done").exists():
         failed.append(f"{name} (exit {code})")
+    elif on_done is not None:
+        on_done(name)
 
 
 def _run_parallel(
@@ -235,6 +243,7 @@ def _run_parallel(
     poll_s: float,
     failed: list[str],
     slots: Sequence[str] = (),
+    on_done: Callable[[str], None] | None = None,
 ) -> bool:
     """Keeps up to ``jobs`` cells running until all ran, each on a free one of ``slots`` if
     any are given (then ``jobs`` is their number); False if Ctrl-C or SIGTERM stopped it (the
@@ -262,7 +271,7 @@ def _run_parallel(
                     del running[name]
                     if slots:
                         free.append(held.pop(name))
-                    _finished(root, name, code, failed)
+                    _finished(root, name, code, failed, on_done)
                     print(f"== {name}: exit {code}", flush=True)
             time.sleep(poll_s)
     except KeyboardInterrupt:
@@ -289,12 +298,13 @@ def run_cells(
     launcher: Callable[..., subprocess.Popen] = _launch,
     poll_s: float = 5.0,
     slots: Sequence[str] = (),
+    on_done: Callable[[str], None] | None = None,
 ) -> int:
     """Runs the unfinished cells (``root / cell.name``; a name may hold a folder), ``jobs`` at a
     time (``runner`` runs one cell in the foreground, ``launcher`` starts one in the
     background), or one a device slot at a time (``slots``, :func:`hosts.device_slots`; they
     replace ``jobs``); returns 0, 130 on Ctrl-C, or 1 if any cell failed (the others still
-    run)."""
+    run); ``on_done(name)`` is called as each cell finishes."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     jobs = len(slots) or jobs
@@ -320,8 +330,8 @@ def run_cells(
         if code == 130:
             print(f"interrupted in {cell.name}; the same command resumes the grid.")
             return 130
-        _finished(root, cell.name, code, failed)
-    if todo and not _run_parallel(todo, root, jobs, launcher, poll_s, failed, slots):
+        _finished(root, cell.name, code, failed, on_done)
+    if todo and not _run_parallel(todo, root, jobs, launcher, poll_s, failed, slots, on_done):
         print("interrupted; the same command resumes the grid.")
         return 130
     if failed:

@@ -33,16 +33,20 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from experiments import dreamerv3_scores, plot, report
+from experiments import dreamerv3_scores, pilot, plot, report
 from experiments.grid import Cell, Grid, cells, run_cells
-from experiments.rundir import RANDOM_FILE
+from experiments.rundir import EVAL_FILE, RANDOM_FILE
 from experiments.runs import Run, label, load_run, series
 from experiments.runtime import cpu_name
 
-#: Flags of every cell: the debug model from proprioception, 8 environments, an evaluation of
-#: 8 episodes per seed every 5 reports (and after the last).
-AGENT = ("--obs", "proprio", "--preset", "debug", "--num-envs", "8", "--eval-every", "5",
-         "--eval-episodes", "8")  # fmt: skip
+#: Flags of every cell: from proprioception, an evaluation of 8 episodes per seed every 5
+#: reports (and after the last); then the machine's (:data:`MACHINES`).
+COMMON = ("--obs", "proprio", "--eval-every", "5", "--eval-episodes", "8")
+#: Agent size per machine: the debug model with 8 environments on the 2-core CPU, size1m (16
+#: environments, its preset's) on a lent accelerator (``benchmarks/device_learn.sh``).
+MACHINES = {"cpu": ("--preset", "debug", "--num-envs", "8"), "card": ("--preset", "size1m")}
+AGENT = (*COMMON, *MACHINES["cpu"])
+WHERE = {"cpu": "a 2-core CPU", "card": "the lent accelerator"}
 #: Flags of the world-model cells only (the SAC baselines update once per policy step).
 MODEL_BASED = ("--train-ratio", "64")
 #: Final evaluation returns the undelayed agent is asked to reach.
@@ -54,17 +58,41 @@ ORACLE_TASKS = ("cartpole_balance", "cartpole_swingup")
 DELAYED_TASK = "cartpole_swingup"
 #: expected's merge periods and, per K, its execution model (flags after the cell's own).
 EXPECTED = {2: (), 4: ("--execution-model", "collapsed")}
-PARTS = ("oracle", "delayed")
+#: The pilot (issue 40, part 1): candidate tasks and (observation, action) delay maxima, each
+#: run as oracle (once per task), dreamer and expected K = 1, PILOT_SEEDS seeds, PILOT_FRAMES.
+PILOT_TASKS = ("cartpole_balance", "cartpole_swingup", "finger_spin", "walker_stand",
+               "walker_walk", "finger_turn_easy")  # fmt: skip
+PILOT_DELAYS = ((8, 4), (4, 2))
+PILOT_FRAMES = {"cpu": 100_000, "card": 100_000}
+PILOT_SEEDS = {"cpu": 2, "card": 3}
+#: The table (part 2): cells chosen from the pilot, ``(task, observation dmax, action dmax)``
+#: (docs/decisions/benchmarks.md), 5 seeds each, TABLE_FRAMES.
+TABLE_CELLS: tuple[tuple[str, int, int], ...] = ()
+TABLE_FRAMES = {"cpu": 100_000, "card": 100_000}
+TABLE_SEEDS = 5
+#: The table's rows besides oracle: world-model methods, then expected per variant (folder
+#: suffix, K, flags), then the model-free baselines (at their own update rates).
+TABLE_MODEL_BASED = ("dreamer", "extended", "latent")
+PAPER_FLAGS = ("--execution-model", "paper", "--prior", "open_loop")
+TABLE_EXPECTED = (("", 1, ()), ("", 2, ()), ("", 4, ()), ("-paper", 2, PAPER_FLAGS))
+TABLE_MODEL_FREE = ("memoryless", "dcac", "dtrpo")
+PARTS = ("oracle", "delayed", "pilot", "table")
 SEEDS = 3
 #: The heading of a hand-written reading at the end of the report, which a rewrite keeps.
 NOTES = "## Reading (written by hand)"
-#: The file under the root that records how the cells were run.
+#: The file under the results folder that records how the cells were run.
 INVOCATIONS = "learn_cpu_runs.jsonl"
+#: The files of a finished cell that are committed (per-seed metrics, no checkpoints).
+KEPT = ("config.json", "metrics.jsonl", "done", RANDOM_FILE, EVAL_FILE)
+#: The report of the first CPU benchmark (the ``oracle`` and ``delayed`` parts, 2026-12-18),
+#: whose runs were not committed: kept as written.
+EARLIER = "learning-cpu-2026-12-18.md"
 
 
-def grids(parts: Sequence[str]) -> list[tuple[str, Grid]]:
-    """``(folder under the root, grid)`` of each set of cells of ``parts``; the delayed part
-    has its own oracle cell, at its own budget."""
+def grids(parts: Sequence[str], machine: str = "cpu") -> list[tuple[str, Grid]]:
+    """``(folder under the root, grid)`` of each set of cells of ``parts``, in run order; the
+    delayed part has its own oracle cell, at its own budget. ``oracle`` and ``delayed`` (the
+    first CPU benchmark) always run on the CPU's flags."""
     out = []
     if "oracle" in parts:
         out.append(("oracle", _grid(ORACLE_TASKS, ("oracle",), ORACLE_FRAMES, MODEL_BASED)))
@@ -75,17 +103,73 @@ def grids(parts: Sequence[str]) -> list[tuple[str, Grid]]:
             out.append(("delayed", dataclasses.replace(grid, K=(k,), expected_flags=flags)))
         out.append(("delayed", _grid(task, ("oracle", "dreamer", "latent"), frames, MODEL_BASED)))
         out.append(("delayed", _grid(task, ("memoryless", "dcac"), frames, ())))
+    agent = (*COMMON, *MACHINES[machine])
+    if "pilot" in parts:
+        frames, seeds = PILOT_FRAMES[machine], PILOT_SEEDS[machine]
+        for task in PILOT_TASKS:  # task by task, dreamer before expected: the first finish first
+            base = Grid(tasks=(task,), action_dmax=(0,), methods=("oracle",), seeds=seeds,
+                        frames=frames, flags=(*agent, *MODEL_BASED))  # fmt: skip
+            out.append(("pilot/oracle", base))
+            for method in ("dreamer", "expected"):
+                for obs, act in PILOT_DELAYS:
+                    grid = dataclasses.replace(base, methods=(method,), K=(1,),
+                                               action_dmax=(act,), obs_dmax=obs)  # fmt: skip
+                    out.append((f"pilot/o{obs}", grid))
+    if "table" in parts:
+        if not TABLE_CELLS:
+            raise ValueError("the table's cells are chosen by the pilot: run --parts pilot first "
+                             "and set learn_cpu.TABLE_CELLS")  # fmt: skip
+        frames = TABLE_FRAMES[machine]
+        for task, obs, act in TABLE_CELLS:
+            base = Grid(tasks=(task,), action_dmax=(act,), methods=("oracle",),
+                        seeds=TABLE_SEEDS, frames=frames, obs_dmax=obs,
+                        flags=(*agent, *MODEL_BASED))  # fmt: skip
+            out.append(("table/oracle", base))
+            for suffix, k, flags in TABLE_EXPECTED:
+                grid = dataclasses.replace(base, methods=("expected",), K=(k,),
+                                           expected_flags=flags)  # fmt: skip
+                out.append((f"table/o{obs}{suffix}", grid))
+            out.append((f"table/o{obs}", dataclasses.replace(base, methods=TABLE_MODEL_BASED)))
+            free = dataclasses.replace(base, methods=TABLE_MODEL_FREE, flags=agent)
+            out.append((f"table/o{obs}", free))
     return out
 
 
-def all_cells(parts: Sequence[str]) -> list[Cell]:
-    """Every cell of ``parts``, named ``FOLDER/CELL`` (``oracle/cartpole_balance-oracle``)."""
-    return [Cell(f"{folder}/{c.name}", c.flags) for folder, g in grids(parts) for c in cells(g)]
+def all_cells(parts: Sequence[str], machine: str = "cpu") -> list[Cell]:
+    """Every cell of ``parts``, named ``FOLDER/CELL`` (``oracle/cartpole_balance-oracle``); a
+    cell listed twice (the oracle of a task in two delay cells) once."""
+    out = {}
+    for folder, g in grids(parts, machine):
+        for c in cells(g):
+            out.setdefault(f"{folder}/{c.name}", Cell(f"{folder}/{c.name}", c.flags))
+    return list(out.values())
 
 
 def _grid(tasks, methods, frames: int, flags: tuple[str, ...]) -> Grid:
     return Grid(tasks=tasks, action_dmax=(4,), methods=methods, seeds=SEEDS, frames=frames,
                 obs_dmax=8, flags=(*AGENT, *flags))  # fmt: skip
+
+
+def publish(root: pathlib.Path, results: pathlib.Path, name: str) -> None:
+    """Copies the :data:`KEPT` files of the finished cell ``root / name`` to ``results / name``
+    (the committed per-seed results)."""
+    dest = results / name
+    dest.mkdir(parents=True, exist_ok=True)
+    for file in KEPT:
+        if (root / name / file).exists():
+            (dest / file).write_bytes((root / name / file).read_bytes())
+
+
+def restore(results: pathlib.Path, root: pathlib.Path, names: Sequence[str]) -> list[str]:
+    """Copies each finished cell of ``names`` that ``results`` holds and ``root`` lacks into
+    ``root``, so that the grid skips it (a fresh clone then runs only what is missing);
+    returns the names copied."""
+    copied = []
+    for name in names:
+        if (results / name / "done").exists() and not (root / name / "done").exists():
+            publish(results, root, name)
+            copied.append(name)
+    return copied
 
 
 # -- reading the runs ----------------------------------------------------------------------
@@ -94,12 +178,7 @@ def _grid(tasks, methods, frames: int, flags: tuple[str, ...]) -> Grid:
 def random_returns(runs: Sequence[Run]) -> np.ndarray:
     """The random policy's returns of all ``runs`` pooled (``[episodes]``; empty if none
     recorded them)."""
-    parts = []
-    for run in runs:
-        path = run.path / RANDOM_FILE
-        if path.exists():
-            parts.append(np.asarray(json.loads(path.read_text())["returns"], np.float64))
-    return np.concatenate(parts) if parts else np.zeros(0)
+    return np.concatenate([pilot.random_returns(run) for run in runs] or [np.zeros(0)])
 
 
 def wall_clock(run: Run, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -114,20 +193,8 @@ def _mean_std(values: np.ndarray) -> str:
     return "-" if values.size == 0 else report.format_cell(values, "return")
 
 
-def compare(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float, str]:
-    """``(mean(a) - mean(b), its standard error, p, verdict)`` over per-seed values, by
-    Welch's t-test: ``p`` is the two-sided p-value of ``t = diff / se`` with the
-    Welch-Satterthwaite degrees of freedom; ``holds`` if ``p < 0.05`` and ``a`` is higher,
-    ``reversed`` if ``p < 0.05`` and ``b`` is higher, else ``unresolved`` (the seeds cannot
-    tell)."""
-    from scipy.stats import t as student
-
-    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
-    diff, se = float(a.mean() - b.mean()), float(np.sqrt(va + vb))
-    df = (va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1))
-    p = float(2 * student.sf(abs(diff) / se, df))
-    verdict = "unresolved" if p >= 0.05 else "holds" if diff > 0 else "reversed"
-    return diff, se, p, verdict
+#: Welch's test of per-seed values (:func:`experiments.pilot.welch`).
+compare = pilot.welch
 
 
 def _expected_label(k: int) -> str:
@@ -349,12 +416,16 @@ def delayed_section(runs: list[Run], figdir: pathlib.Path, link: str) -> list[st
     return [*lines, ""]
 
 
-def log_invocation(root: pathlib.Path, argv: Sequence[str], start: datetime.datetime) -> None:
-    """Appends the command and its start and end (UTC) to ``root``'s :data:`INVOCATIONS`, so
-    that the report says how its cells were run (``--jobs`` changes their wall-clock)."""
+def log_invocation(
+    root: pathlib.Path, argv: Sequence[str], start: datetime.datetime, code: int = 0
+) -> None:
+    """Appends the command, its start and end (UTC), its exit code and the machine to
+    ``root``'s :data:`INVOCATIONS`, so that the report says how its cells were run (``--jobs``
+    changes their wall-clock) and for how many process-hours."""
     end = datetime.datetime.now(datetime.UTC)
     entry = dict(argv=list(argv), start=start.isoformat(timespec="seconds"),
-                 end=end.isoformat(timespec="seconds"))  # fmt: skip
+                 end=end.isoformat(timespec="seconds"), exit=code, machine=cpu_name())  # fmt: skip
+    root.mkdir(parents=True, exist_ok=True)
     with open(root / INVOCATIONS, "a") as f:
         f.write(json.dumps(entry) + "\n")
 
@@ -368,13 +439,33 @@ def invocations(root: pathlib.Path) -> list[str]:
     for line in path.read_text().splitlines():
         entry = json.loads(line)
         command = " ".join(["python -m experiments.learn_cpu", *entry["argv"]])
-        items.append(f"  - `{command}`: {entry['start']} to {entry['end']}")
+        where = f" on {entry['machine']}" if "machine" in entry else ""
+        stopped = " (stopped; resumed later)" if entry.get("exit", 0) else ""
+        items.append(f"  - `{command}`: {entry['start']} to {entry['end']}{where}{stopped}")
     return items
 
 
-def write_report(root: pathlib.Path, out: pathlib.Path, argv: Sequence[str]) -> str:
+def pilot_section(runs: dict[str, Run], results: pathlib.Path, figdir: pathlib.Path,
+                  link: str) -> list[str]:  # fmt: skip
+    """The pilot's table (:mod:`experiments.pilot`) with each cell's physics ceiling where
+    ``results``' sibling ``ceilings/`` holds one, and a figure per task."""
+    by_cell = pilot.candidates(runs)
+    verdicts = [pilot.judge(cell, cell_runs) for cell, cell_runs in by_cell.items()]
+    ceilings = {}
+    for cell in by_cell:
+        path = results.parent / "ceilings" / f"{cell.task}-proprio" / f"obs{cell.obs}-act{cell.act}"
+        if (path / "ceiling.json").exists():
+            ceilings[cell] = json.loads((path / "ceiling.json").read_text())
+    tasks = dict.fromkeys(cell.task for cell in by_cell)
+    figures = [pilot.plot_task(t, by_cell, figdir / f"pilot_{t}.png") for t in tasks]
+    return pilot.section(verdicts, ceilings, figures, link)
+
+
+def write_report(
+    root: pathlib.Path, out: pathlib.Path, argv: Sequence[str], machine_name: str = "cpu"
+) -> str:
     """Writes ``out`` and its figures (in the folder ``out`` without its suffix) from the
-    finished runs under ``root``; returns the markdown."""
+    finished runs under ``root`` (the committed results); returns the markdown."""
     finished, skipped = report.find_runs(root)
     runs = {str(path.relative_to(root)): load_run(path) for path in finished}
     figdir, link = out.with_suffix(""), out.with_suffix("").name
@@ -385,22 +476,29 @@ def write_report(root: pathlib.Path, out: pathlib.Path, argv: Sequence[str]) -> 
     delayed += [load_run(p) for name, p in sorted(stopped.items()) if name in names]
     delayed = [run for run in delayed if len(series(run, "eval_return")[0])]
     skipped = [p for name, p in stopped.items() if name not in names]
+    pilot_runs = {name: run for name, run in runs.items() if name.startswith("pilot/")}
+    agent = " ".join((*COMMON, *MACHINES[machine_name]))
     lines = [
-        "# Learning on a 2-core CPU",
+        f"# Returns under random delays, learned on {WHERE[machine_name]}",
         "",
         "- the cells were run by (a cell finished earlier is skipped, `--jobs N` runs N at once on "
         "the same cores, which stretches their wall-clock):",
         *(invocations(root) or ["  - (not recorded)"]),
         f"- this report: `{' '.join(['python -m experiments.learn_cpu', *argv])}`",
         f"- commit: `{commit()}`; date: {datetime.date.today().isoformat()}",
-        f"- machine: {machine()}",
-        f"- flags of every cell: `{' '.join(AGENT)}`, and `{' '.join(MODEL_BASED)}` for the "
-        f"world-model methods; {SEEDS} vmapped seeds each",
+        f"- report written on: {machine()}",
+        f"- flags of every pilot and table cell: `{agent}`, and `{' '.join(MODEL_BASED)}` for "
+        "the world-model methods; the seeds of a cell are vmapped in one process",
+        f"- per-seed results (metrics, random policy, configs): `{root}`",
+        f"- the first CPU benchmark (2026-12-18: oracle on cartpole, one delayed cell at 40k "
+        f"frames): [{EARLIER}]({EARLIER})",
     ]
     if skipped:
         unfinished = ", ".join(str(p.relative_to(root)) for p in skipped)
         lines.append(f"- unfinished (not shown): {unfinished}")
     lines.append("")
+    if pilot_runs:
+        lines += pilot_section(pilot_runs, root, figdir, link)
     if oracle:
         lines += oracle_section(oracle, figdir, link)
     if len(delayed) > 1:
@@ -416,11 +514,26 @@ def write_report(root: pathlib.Path, out: pathlib.Path, argv: Sequence[str]) -> 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m experiments.learn_cpu", description=__doc__)
-    parser.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
+    parser.add_argument("--parts", nargs="+", default=["pilot"], choices=PARTS)
     parser.add_argument("--root", default="runs/learn_cpu", help="folder of the cells.")
-    parser.add_argument("--out", default="benchmarks/results/learning-cpu.md")
+    parser.add_argument(
+        "--machine",
+        default="cpu",
+        choices=sorted(MACHINES),
+        help="agent size of the pilot and table cells (MACHINES).",
+    )
+    parser.add_argument(
+        "--results",
+        default=None,
+        help="committed per-seed results of the finished cells, which the "
+        "report reads (default benchmarks/results/learning-MACHINE/runs).",
+    )
+    parser.add_argument(
+        "--out", default=None, help="the report (default benchmarks/results/learning-MACHINE.md)."
+    )
     parser.add_argument("--jobs", type=int, default=1, help="cells at once (experiments.grid).")
     parser.add_argument("--report-only", action="store_true", help="only rewrite the report.")
+    parser.add_argument("--no-report", action="store_true", help="run the cells only.")
     parser.add_argument("--dry-run", action="store_true", help="list the cells and commands.")
     return parser
 
@@ -428,20 +541,31 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    root, out = pathlib.Path(args.root), pathlib.Path(args.out)
+    root = pathlib.Path(args.root)
+    base = pathlib.Path("benchmarks/results") / f"learning-{args.machine}"
+    results = pathlib.Path(args.results) if args.results else base / "runs"
+    out = pathlib.Path(args.out) if args.out else base.with_suffix(".md")
+    todo = all_cells(args.parts, args.machine)
+    if not args.dry_run:  # cells that finished under an earlier version of this command
+        for cell in todo:
+            if (root / cell.name / "done").exists():
+                publish(root, results, cell.name)
     if not args.report_only:
+        if not args.dry_run:
+            restore(results, root, [cell.name for cell in todo])
         start = datetime.datetime.now(datetime.UTC)
-        code = run_cells(all_cells(args.parts), root, dry_run=args.dry_run, jobs=args.jobs)
+        code = run_cells(todo, root, dry_run=args.dry_run, jobs=args.jobs,
+                         on_done=lambda name: publish(root, results, name))  # fmt: skip
+        if not args.dry_run:
+            log_invocation(results, argv, start, code)
         if code:
             return code
-        if not args.dry_run:
-            log_invocation(root, argv, start)
-    if args.dry_run:
+    if args.dry_run or args.no_report:
         return 0
-    if not root.is_dir():
-        print(f"error: {root} holds no runs; run without --report-only first", file=sys.stderr)
+    if not results.is_dir():
+        print(f"error: {results} holds no runs; run without --report-only first", file=sys.stderr)
         return 2
-    print(write_report(root, out, argv))
+    print(write_report(results, out, argv, args.machine))
     print(f"wrote {out}")
     return 0
 

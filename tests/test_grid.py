@@ -388,6 +388,19 @@ def test_jobs_run_cells_side_by_side_at_most_jobs_at_once(tmp_path):
         assert p.cmd[p.cmd.index("--progress") + 1] == "off"
 
 
+def test_on_done_hears_of_each_finished_cell_once_and_of_no_failed_one(tmp_path):
+    heard = []
+    runner = FakeRunner(codes={NAMES[1]: 1}, no_marker=(NAMES[4],))
+    grid.run_grid(REDUCED, tmp_path / "a", runner=runner, on_done=heard.append)
+    assert heard == [n for i, n in enumerate(NAMES) if i not in (1, 4)]
+    heard.clear()
+    launcher = FakeLauncher(codes={NAMES[5]: 1}, polls={NAMES[0]: 6})
+    grid.run_grid(REDUCED, tmp_path / "b", jobs=3, launcher=launcher, poll_s=0.0,
+                  on_done=heard.append)  # fmt: skip
+    assert sorted(heard) == sorted(n for n in NAMES if n != NAMES[5])
+    assert heard.index(NAMES[0]) > 0  # heard as it finishes, after faster cells
+
+
 def test_jobs_keep_a_progress_flag_given_after_the_dashes(tmp_path):
     launcher = FakeLauncher()
     extra = ["--progress", "on"]

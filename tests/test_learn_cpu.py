@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from experiments import dreamerv3_scores, learn_cpu
+from experiments import dreamerv3_scores, grid, learn_cpu, pilot
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -28,7 +28,7 @@ def test_the_cells_are_the_issues():
         + [f"{task}-a4-{m}" for m in ("dreamer", "latent", "expected-K2", "expected-K4")]
         + [f"{task}-a4-{m}" for m in ("memoryless", "dcac")]
     )
-    assert learn_cpu.all_cells(list(learn_cpu.PARTS)) == [
+    assert learn_cpu.all_cells(["oracle", "delayed"]) == [
         *learn_cpu.all_cells(["oracle"]),
         *learn_cpu.all_cells(["delayed"]),
     ]
@@ -45,6 +45,89 @@ def test_the_cells_are_the_issues():
         if _flag(flags, "--method") == "expected":
             extra = learn_cpu.EXPECTED[int(_flag(flags, "--K"))]
             assert list(flags[-2 - len(extra) : -2]) == list(extra), name  # before --K k
+
+
+@pytest.mark.parametrize("machine", ["cpu", "card"])
+def test_the_pilot_is_oracle_dreamer_and_expected_k1_per_task_and_delay(machine):
+    pilot_cells = learn_cpu.all_cells(["pilot"], machine)
+    names = [c.name for c in pilot_cells]
+    expect = []
+    for task in learn_cpu.PILOT_TASKS:
+        expect.append(f"pilot/oracle/{task}-oracle")
+        for method in ("dreamer", "expected-K1"):
+            expect += [f"pilot/o{o}/{task}-a{a}-{method}" for o, a in learn_cpu.PILOT_DELAYS]
+    assert names == expect  # the oracle once per task, dreamer before expected
+    for cell in pilot_cells:
+        f = cell.flags
+        assert _flag(f, "--seeds") == str(learn_cpu.PILOT_SEEDS[machine])
+        assert _flag(f, "--frames") == str(learn_cpu.PILOT_FRAMES[machine])
+        assert _flag(f, "--preset") == {"cpu": "debug", "card": "size1m"}[machine]
+        assert _flag(f, "--obs") == "proprio" and _flag(f, "--train-ratio") == "64"
+        assert ("--num-envs" in f) == (machine == "cpu")
+        if "oracle" in cell.name:
+            assert "--obs-delay" not in f and _flag(f, "--method") == "oracle"
+            continue
+        obs = cell.name.split("/")[1][1:]
+        act = cell.name.split("-a")[-1].split("-")[0]
+        assert _flag(f, "--obs-delay") == f"uniform:{obs}"
+        assert _flag(f, "--action-delay") == f"uniform:{act}"
+        assert (int(obs), int(act)) in learn_cpu.PILOT_DELAYS
+        if _flag(f, "--method") == "expected":
+            assert _flag(f, "--K") == "1" and "--execution-model" not in f  # the project's
+
+
+def test_the_table_needs_the_pilots_choice_then_runs_every_row(monkeypatch):
+    monkeypatch.setattr(learn_cpu, "TABLE_CELLS", ())
+    with pytest.raises(ValueError, match="run --parts pilot first"):
+        learn_cpu.all_cells(["table"])
+    monkeypatch.setattr(
+        learn_cpu, "TABLE_CELLS", (("cartpole_balance", 4, 2), ("finger_spin", 8, 4))
+    )
+    table = {c.name: c.flags for c in learn_cpu.all_cells(["table"])}
+    for task, o, a in learn_cpu.TABLE_CELLS:
+        rows = {
+            f"table/oracle/{task}-oracle": "oracle",
+            **{f"table/o{o}/{task}-a{a}-{m}": m for m in
+               ("dreamer", "extended", "latent", "memoryless", "dcac", "dtrpo")},
+            **{f"table/o{o}/{task}-a{a}-expected-K{k}": "expected" for k in (1, 2, 4)},
+            f"table/o{o}-paper/{task}-a{a}-expected-K2": "expected",
+        }  # fmt: skip
+        for name, method in rows.items():
+            f = table.pop(name)
+            assert _flag(f, "--method") == method and _flag(f, "--seeds") == "5", name
+            assert _flag(f, "--frames") == str(learn_cpu.TABLE_FRAMES["cpu"])
+            model_free = method in ("memoryless", "dcac", "dtrpo")
+            assert ("--train-ratio" in f) != model_free, name
+            if method != "oracle":
+                assert _flag(f, "--obs-delay") == f"uniform:{o}"
+                assert _flag(f, "--action-delay") == f"uniform:{a}"
+            paper = "-paper/" in name
+            assert ("--execution-model" in f) == paper, name
+            if paper:
+                assert (
+                    _flag(f, "--execution-model") == "paper" and _flag(f, "--prior") == "open_loop"
+                )
+    assert table == {}  # no other cell
+
+
+def test_publish_keeps_the_per_seed_files_and_restore_lets_the_grid_skip(tmp_path):
+    root, results, name = tmp_path / "runs", tmp_path / "results", "pilot/o8/t-a4-dreamer"
+    cell = root / name
+    (cell / "checkpoints" / "10").mkdir(parents=True)
+    for file in learn_cpu.KEPT:
+        (cell / file).write_text(f"{file} of the cell")
+    (cell / "events.out").write_text("tensorboard")
+    learn_cpu.publish(root, results, name)
+    kept = sorted(p.name for p in (results / name).iterdir())
+    assert kept == sorted(learn_cpu.KEPT)  # no checkpoints, no event files
+    assert (results / name / "metrics.jsonl").read_text() == "metrics.jsonl of the cell"
+    fresh = tmp_path / "fresh"
+    unfinished = "pilot/o8/t-a4-expected-K1"
+    (results / unfinished).mkdir(parents=True)  # a published cell without its marker
+    assert learn_cpu.restore(results, fresh, [name, unfinished]) == [name]
+    assert grid.status(fresh / name) == "done"
+    assert not (fresh / unfinished).exists()
+    assert learn_cpu.restore(results, fresh, [name]) == []  # already there
 
 
 @pytest.mark.parametrize("shift", [-40.0, -3.0, 0.5, 3.0, 40.0])
@@ -200,3 +283,67 @@ def test_slope_is_the_least_squares_fit_of_the_second_half(tmp_path):
     ref = ((x - x.mean()) * (y - y.mean())).sum() / ((x - x.mean()) ** 2).sum()
     np.testing.assert_allclose(rate, ref, rtol=1e-9)
     np.testing.assert_allclose(seconds, 30.0 / 20_000)
+
+
+def _pilot_runs(root, rng, task, obs, act, oracle_level, dreamer_level, n=5, short=None):
+    """Pilot runs of one candidate: evaluation returns drawn around the given levels (3
+    seeds); ``short`` stops that method's run an evaluation early."""
+    made = {}
+    names = {"oracle": f"pilot/oracle/{task}-oracle",
+             "dreamer": f"pilot/o{obs}/{task}-a{act}-dreamer",
+             "expected": f"pilot/o{obs}/{task}-a{act}-expected-K1"}  # fmt: skip
+    levels = {"oracle": oracle_level, "dreamer": dreamer_level, "expected": dreamer_level + 10}
+    for method, name in names.items():
+        if (root / name).exists():
+            continue
+        k = 1 if method == "expected" else None
+        rows = _run(root, name, rng, method=method, task=task, K=k, action_delay=f"uniform:{act}",
+                    n=n - (method == short))  # fmt: skip
+        for row in rows:
+            row["eval_return"] = rng.normal(levels[method], 15.0, 3).tolist()
+        (root / name / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        made[method] = rows
+    return made
+
+
+def test_the_pilot_judges_each_candidate_by_its_rule(tmp_path):
+    rng = np.random.default_rng(11)
+    root = tmp_path / "runs"
+    hurt = _pilot_runs(root, rng, "cartpole_balance", 8, 4, 800.0, 400.0, short="dreamer")
+    _pilot_runs(root, rng, "cartpole_balance", 4, 2, 800.0, 795.0)  # the same oracle
+    _pilot_runs(root, rng, "walker_stand", 8, 4, 150.0, 50.0)
+    finished = learn_cpu.report.find_runs(root)[0]
+    runs = {str(p.relative_to(root)): learn_cpu.load_run(p) for p in finished}
+    by_cell = pilot.candidates(runs)
+    assert list(by_cell) == [pilot.Candidate("cartpole_balance", 4, 2),
+                             pilot.Candidate("cartpole_balance", 8, 4),
+                             pilot.Candidate("walker_stand", 8, 4)]  # fmt: skip
+    verdicts = {c: pilot.judge(c, r) for c, r in by_cell.items()}
+    v = verdicts[pilot.Candidate("cartpole_balance", 8, 4)]
+    assert v.frames == 80_000  # dreamer stopped an evaluation early: all read at 80k
+    oracle = np.asarray(hurt["oracle"][3]["eval_return"])
+    dreamer = np.asarray(hurt["dreamer"][3]["eval_return"])
+    np.testing.assert_array_equal(v.oracle, oracle)
+    ref = stats.ttest_ind(oracle, dreamer, equal_var=False)
+    assert v.gap[0] == pytest.approx(oracle.mean() - dreamer.mean())
+    assert v.gap[2] == pytest.approx(ref.pvalue, rel=1e-9) and ref.pvalue < 0.05
+    random = [
+        json.loads((root / f"pilot/o8/cartpole_balance-a4-{m}/random_policy.json").read_text())
+        for m in ("dreamer", "expected-K1")
+    ]
+    np.testing.assert_array_equal(v.random, random[0]["returns"] + random[1]["returns"])
+    assert v.learns and v.hurts and v.chosen  # random returns are below 100 here
+    v = verdicts[pilot.Candidate("cartpole_balance", 4, 2)]
+    assert v.learns and not v.hurts and not v.chosen and v.frames == 100_000
+    np.testing.assert_array_equal(v.oracle, hurt["oracle"][-1]["eval_return"])
+    v = verdicts[pilot.Candidate("walker_stand", 8, 4)]
+    assert v.hurts and not v.learns and not v.chosen  # 150 is not 200 above a random < 100
+
+    out = tmp_path / "results" / "learning-cpu.md"
+    text = learn_cpu.write_report(root, out, ["--report-only"])
+    row = next(x for x in text.splitlines() if x.startswith("| cartpole_balance, obs U[0, 8]"))
+    assert row.endswith("| yes | yes | - | **yes** |") and "| 80,000 |" in row
+    assert "Chosen: cartpole_balance, obs U[0, 8], act U[0, 4]." in text
+    for task in ("cartpole_balance", "walker_stand"):
+        assert (out.with_suffix("") / f"pilot_{task}.png").read_bytes()[:8] == PNG
+        assert f"(learning-cpu/pilot_{task}.png)" in text
