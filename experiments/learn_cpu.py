@@ -36,7 +36,7 @@ import numpy as np
 from experiments import dreamerv3_scores, pilot, plot, report
 from experiments.grid import Cell, Grid, cells, run_cells
 from experiments.rundir import EVAL_FILE, RANDOM_FILE
-from experiments.runs import Run, label, load_run, series
+from experiments.runs import Run, label, label_order, load_run, series
 from experiments.runtime import cpu_name
 
 #: Flags of every cell: from proprioception, an evaluation of 8 episodes per seed every 5
@@ -206,14 +206,24 @@ def _expected_label(k: int) -> str:
 
 
 #: The paper's ordering, pair by pair: (better, worse) row labels of the delayed table.
+#: The rows a table lacks are left out, so one list serves the first benchmark (expected K = 2
+#: and K = 4 collapsed) and the table (K = 1, 2, 4 exact and K = 2 as the paper writes it).
 ORDER = (
+    ("expected K=1", "latent"),
     (_expected_label(2), "latent"),
     (_expected_label(4), "latent"),
+    ("expected K=4", "latent"),
     ("latent", "dreamer"),
+    ("expected K=2", "expected K=1"),
     (_expected_label(4), _expected_label(2)),
+    ("expected K=4", "expected K=2"),
+    ("expected K=2", "expected K=2 (paper)"),
 )
-MODEL_FREE = ("memoryless", "dcac")
-MODEL_BASED_ROWS = ("dreamer", "latent", *(_expected_label(k) for k in EXPECTED))
+MODEL_FREE = ("memoryless", "dcac", "dtrpo")
+MODEL_BASED_ROWS = (
+    "dreamer", "extended", "latent", *(_expected_label(k) for k in EXPECTED), "expected K=1",
+    "expected K=4", "expected K=2 (paper)",
+)  # fmt: skip
 
 
 def ordering(finals: dict[str, np.ndarray]) -> list[str]:
@@ -371,9 +381,38 @@ def truncate(run: Run, frames: int) -> Run:
     return dataclasses.replace(run, rows=[row for row in run.rows if row["frames"] <= frames])
 
 
-def delayed_section(runs: list[Run], figdir: pathlib.Path, link: str) -> list[str]:
-    """The delayed table, every run read at :func:`common_frames` (so that a cell stopped
-    early for time is compared with the others at equal frames)."""
+def _row_key(item: tuple[str, np.ndarray]) -> tuple:
+    return label_order(item[0])
+
+
+def table_section(runs: dict[str, Run], figdir: pathlib.Path, link: str, machine_name: str
+                  ) -> list[str]:  # fmt: skip
+    """Part 2: one :func:`delayed_section` per chosen cell of :data:`TABLE_CELLS` that has
+    runs (``table/oO[-paper]/TASK-aA-*`` and the task's ``table/oracle``)."""
+    lines = []
+    for task, obs, act in TABLE_CELLS:
+        mine = [run for name, run in sorted(runs.items())
+                if name == f"table/oracle/{task}-oracle"
+                or (name.split("/")[1] in (f"o{obs}", f"o{obs}-paper")
+                    and name.split("/")[2].startswith(f"{task}-a{act}-"))]  # fmt: skip
+        mine = [run for run in mine if len(series(run, "eval_return")[0])]
+        if len(mine) > 1:
+            title = f"Table: {task}, observation U[0, {obs}], action U[0, {act}]"
+            lines += delayed_section(mine, figdir, link, title, TABLE_FRAMES[machine_name],
+                                     f"table_o{obs}")  # fmt: skip
+    return lines
+
+
+def delayed_section(
+    runs: list[Run],
+    figdir: pathlib.Path,
+    link: str,
+    title: str = f"{DELAYED_TASK} with random delays: observation U[0, 8], action U[0, 4]",
+    planned: int = DELAYED_FRAMES,
+    prefix: str = "delayed",
+) -> list[str]:
+    """A delayed cell's table (every method a row), every run read at :func:`common_frames`
+    (so that a cell stopped early for time is compared with the others at equal frames)."""
     frames = common_frames(runs)
     short = sorted(f"`{run.path.name}` ({run.rows[-1]['frames']:,})" for run in runs
                    if not (run.path / "done").exists())  # fmt: skip
@@ -383,15 +422,22 @@ def delayed_section(runs: list[Run], figdir: pathlib.Path, link: str) -> list[st
     rand = random_returns(runs)
     when = f"at {frames:,} frames, the last evaluation every cell reached"
     if short:
-        when += f" (stopped before the {DELAYED_FRAMES:,} planned, for time: {', '.join(short)})"
+        when += f" (stopped before the {planned:,} planned, for time: {', '.join(short)})"
     lines = [
-        f"## {DELAYED_TASK} with random delays: observation U[0, 8], action U[0, 4], per message",
+        f"## {title}, per message",
         "",
-        f"Evaluation return {when}; mean ± std over 3 seeds (ddof=1), best delayed mean in bold "
+        f"Evaluation return {when}; mean ± std over seeds (ddof=1), best delayed mean in bold "
         f"(the undelayed oracle is a reference). Random policy: {_mean_std(rand)} "
         f"({rand.size} episodes). The other tables and the curves are cut at the same frames.",
         "",
         report.return_table(runs),
+        "Per seed: "
+        + "; ".join(
+            f"{row} {', '.join(f'{v:.0f}' for v in values)}"
+            for row, values in sorted(finals.items(), key=_row_key)
+        )
+        + ".",
+        "",
         "### The paper's ordering, pair by pair",
         "",
         "Difference of the mean returns ± its standard error over the seeds, and the two-sided "
@@ -410,7 +456,7 @@ def delayed_section(runs: list[Run], figdir: pathlib.Path, link: str) -> list[st
         "",
         report.budget_table(runs),
     ]
-    figures = report.write_figures(runs, figdir / "delayed.md")
+    figures = report.write_figures(runs, figdir / f"{prefix}.md")
     for paths in figures.values():
         lines += [f"![{p.stem}]({link}/{p.name})" for p in paths]
     return [*lines, ""]
@@ -499,6 +545,9 @@ def write_report(
     lines.append("")
     if pilot_runs:
         lines += pilot_section(pilot_runs, root, figdir, link)
+    table_runs = {name: run for name, run in runs.items() if name.startswith("table/")}
+    if table_runs:
+        lines += table_section(table_runs, figdir, link, machine_name)
     if oracle:
         lines += oracle_section(oracle, figdir, link)
     if len(delayed) > 1:

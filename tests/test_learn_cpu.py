@@ -347,3 +347,53 @@ def test_the_pilot_judges_each_candidate_by_its_rule(tmp_path):
     for task in ("cartpole_balance", "walker_stand"):
         assert (out.with_suffix("") / f"pilot_{task}.png").read_bytes()[:8] == PNG
         assert f"(learning-cpu/pilot_{task}.png)" in text
+
+
+def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monkeypatch):
+    monkeypatch.setattr(learn_cpu, "TABLE_CELLS", (("cartpole_balance", 4, 2),))
+    rng = np.random.default_rng(5)
+    root = tmp_path / "runs"
+    cell = "table/o4/cartpole_balance-a2"
+    specs = {  # row: (run directory, method, K, execution model, mean return)
+        "oracle": ("table/oracle/cartpole_balance-oracle", "oracle", None, "exact", 900.0),
+        "dreamer": (f"{cell}-dreamer", "dreamer", None, "exact", 300.0),
+        "extended": (f"{cell}-extended", "extended", None, "exact", 310.0),
+        "latent": (f"{cell}-latent", "latent", None, "exact", 500.0),
+        "expected K=1": (f"{cell}-expected-K1", "expected", 1, "exact", 520.0),
+        "expected K=2": (f"{cell}-expected-K2", "expected", 2, "exact", 700.0),
+        "expected K=4": (f"{cell}-expected-K4", "expected", 4, "exact", 710.0),
+        "expected K=2 (paper)": ("table/o4-paper/cartpole_balance-a2-expected-K2", "expected", 2,
+                                 "paper", 690.0),
+        "memoryless": (f"{cell}-memoryless", "memoryless", None, "exact", 200.0),
+        "dcac": (f"{cell}-dcac", "dcac", None, "exact", 250.0),
+        "dtrpo": (f"{cell}-dtrpo", "dtrpo", None, "exact", 150.0),
+    }  # fmt: skip
+    finals = {}
+    for row, (path, method, k, model, level) in specs.items():
+        rows = _run(root, path, rng, method=method, task="cartpole_balance", K=k,
+                    action_delay="uniform:2", n=5)  # fmt: skip
+        config = json.loads((root / path / "config.json").read_text())
+        config["flags"]["execution_model"] = model
+        (root / path / "config.json").write_text(json.dumps(config))
+        for r in rows:
+            r["eval_return"] = rng.normal(level, 10.0, 3).tolist()
+        (root / path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        finals[row] = np.asarray(rows[-1]["eval_return"])
+    # a cell of another task or delay is not this table's
+    _run(root, "table/o8/cartpole_balance-a4-dreamer", rng, method="dreamer",
+         task="cartpole_balance", n=5)  # fmt: skip
+    out = tmp_path / "results" / "learning-cpu.md"
+    text = learn_cpu.write_report(root, out, ["--report-only"])
+    assert "## Table: cartpole_balance, observation U[0, 4], action U[0, 2], per message" in text
+    assert "| cartpole_balance a≤2 |" in text and "a≤4" not in text
+    per_seed = next(x for x in text.splitlines() if x.startswith("Per seed: "))
+    assert f"dtrpo {', '.join(f'{v:.0f}' for v in finals['dtrpo'])}" in per_seed
+    assert per_seed.index("dtrpo") < per_seed.index("dreamer") < per_seed.index("expected K=1")
+    pairs = [("expected K=1", "latent"), ("latent", "dreamer"), ("expected K=2", "expected K=1"),
+             ("expected K=4", "expected K=2"), ("expected K=2", "expected K=2 (paper)"),
+             ("expected K=4", "dcac")]  # fmt: skip
+    for a, b in pairs:  # the best model-based row against the best model-free one last
+        diff, se, p, _ = learn_cpu.compare(finals[a], finals[b])
+        line = f"- {a} above {b}: {diff:+.1f} ± {se:.1f} (s.e.), p = {p:.2f}"
+        assert line in text, line
+    assert (out.with_suffix("") / "table_o4_cartpole_balance_a2_eval_return.png").exists()
