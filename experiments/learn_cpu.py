@@ -74,7 +74,10 @@ TABLE_SEEDS = 5
 #: suffix, K, flags), then the model-free baselines (at their own update rates).
 TABLE_MODEL_BASED = ("dreamer", "extended", "latent")
 PAPER_FLAGS = ("--execution-model", "paper", "--prior", "open_loop")
-TABLE_EXPECTED = (("", 1, ()), ("", 2, ()), ("", 4, ()), ("-paper", 2, PAPER_FLAGS))
+COLLAPSED = ("--execution-model", "collapsed")
+#: K = 4 runs the collapsed chain: the exact one costs 17x dreamer's update at the debug size
+#: (docs/decisions/benchmarks.md), and the fidelity table found the two level.
+TABLE_EXPECTED = (("", 1, ()), ("", 2, ()), ("", 4, COLLAPSED), ("-paper", 2, PAPER_FLAGS))
 TABLE_MODEL_FREE = ("memoryless", "dcac", "dtrpo")
 PARTS = ("oracle", "delayed", "pilot", "table")
 SEEDS = 3
@@ -212,17 +215,15 @@ ORDER = (
     ("expected K=1", "latent"),
     (_expected_label(2), "latent"),
     (_expected_label(4), "latent"),
-    ("expected K=4", "latent"),
     ("latent", "dreamer"),
     ("expected K=2", "expected K=1"),
     (_expected_label(4), _expected_label(2)),
-    ("expected K=4", "expected K=2"),
     ("expected K=2", "expected K=2 (paper)"),
 )
 MODEL_FREE = ("memoryless", "dcac", "dtrpo")
 MODEL_BASED_ROWS = (
     "dreamer", "extended", "latent", *(_expected_label(k) for k in EXPECTED), "expected K=1",
-    "expected K=4", "expected K=2 (paper)",
+    "expected K=2 (paper)",
 )  # fmt: skip
 
 

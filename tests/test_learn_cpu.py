@@ -101,8 +101,10 @@ def test_the_table_needs_the_pilots_choice_then_runs_every_row(monkeypatch):
             if method != "oracle":
                 assert _flag(f, "--obs-delay") == f"uniform:{o}"
                 assert _flag(f, "--action-delay") == f"uniform:{a}"
-            paper = "-paper/" in name
-            assert ("--execution-model" in f) == paper, name
+            paper, k4 = "-paper/" in name, name.endswith("-K4")
+            assert ("--execution-model" in f) == (paper or k4), name
+            if k4:
+                assert _flag(f, "--execution-model") == "collapsed"
             if paper:
                 assert (
                     _flag(f, "--execution-model") == "paper" and _flag(f, "--prior") == "open_loop"
@@ -361,7 +363,7 @@ def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monke
         "latent": (f"{cell}-latent", "latent", None, "exact", 500.0),
         "expected K=1": (f"{cell}-expected-K1", "expected", 1, "exact", 520.0),
         "expected K=2": (f"{cell}-expected-K2", "expected", 2, "exact", 700.0),
-        "expected K=4": (f"{cell}-expected-K4", "expected", 4, "exact", 710.0),
+        "expected K=4 (collapsed)": (f"{cell}-expected-K4", "expected", 4, "collapsed", 710.0),
         "expected K=2 (paper)": ("table/o4-paper/cartpole_balance-a2-expected-K2", "expected", 2,
                                  "paper", 690.0),
         "memoryless": (f"{cell}-memoryless", "memoryless", None, "exact", 200.0),
@@ -390,8 +392,9 @@ def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monke
     assert f"dtrpo {', '.join(f'{v:.0f}' for v in finals['dtrpo'])}" in per_seed
     assert per_seed.index("dtrpo") < per_seed.index("dreamer") < per_seed.index("expected K=1")
     pairs = [("expected K=1", "latent"), ("latent", "dreamer"), ("expected K=2", "expected K=1"),
-             ("expected K=4", "expected K=2"), ("expected K=2", "expected K=2 (paper)"),
-             ("expected K=4", "dcac")]  # fmt: skip
+             ("expected K=4 (collapsed)", "expected K=2"),
+             ("expected K=2", "expected K=2 (paper)"),
+             ("expected K=4 (collapsed)", "dcac")]  # fmt: skip
     for a, b in pairs:  # the best model-based row against the best model-free one last
         diff, se, p, _ = learn_cpu.compare(finals[a], finals[b])
         line = f"- {a} above {b}: {diff:+.1f} ± {se:.1f} (s.e.), p = {p:.2f}"
