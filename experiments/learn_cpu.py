@@ -1,22 +1,24 @@
-"""Evidence that the agents learn, made on a 2-core CPU: ``python -m experiments.learn_cpu``.
+"""Returns under random delays, learned on a 2-core CPU: ``python -m experiments.learn_cpu``.
 
-Two parts (``--parts``, default both), each a set of ``experiments.grid`` cells under ``--root``
+Parts (``--parts``, default ``pilot``), each a set of ``experiments.grid`` cells under ``--root``
 (default ``runs/learn_cpu``; a finished cell is skipped and an interrupted one resumed, so the
-same command continues), then the report ``--out`` (default
-``benchmarks/results/learning-cpu.md``) with its figures in the folder of the same name:
+same command continues):
 
-* ``oracle``: undelayed DreamerV3 (``--method oracle``) from proprioception on
-  ``cartpole_balance`` and ``cartpole_swingup``, three vmapped seeds, beside a random policy, the
-  targets of :data:`TARGETS` and the official DreamerV3 curves at the same frames
-  (:mod:`experiments.dreamerv3_scores`).
-* ``delayed``: ``cartpole_swingup`` with observation delays U[0, 8] and action delays U[0, 4]
-  per message: oracle, dreamer, latent, expected K = 2 and 4 (this project's variant, the
-  ``experiments.train`` defaults), memoryless and dcac, three seeds each, tabled as
-  ``experiments.report`` tables a grid, with the paper's ordering tested pair by pair.
+* ``pilot`` (issue 40, part 1): on the candidate tasks of :data:`PILOT_TASKS` with the delays of
+  :data:`PILOT_DELAYS`, the undelayed ``oracle``, ``dreamer`` and ``expected`` K = 1, a few
+  seeds; :mod:`experiments.pilot` marks the cells where the oracle learns and the delays hurt
+  dreamer by a margin the seeds resolve.
+* ``table`` (part 2): on the chosen cells (:data:`TABLE_CELLS`), every row of the paper's
+  Table 1 that the CPU affords, 5 seeds, with the paper's ordering tested pair by pair.
+* ``oracle`` and ``delayed``: the first CPU benchmark (2026-12-18, cartpole at 100k frames
+  undelayed and one delayed cell at 40k frames, 3 seeds).
 
-The sizes (the debug model, 8 environments, train ratio 64, the frame budgets) were picked from
-measurements on this machine to fit about two hours (docs/decisions/benchmarks.md).
-``--report-only`` rewrites the report from the runs there are.
+As each cell finishes, its per-seed files are copied to ``--results`` (default
+``benchmarks/results/learning-MACHINE/runs``, committed), and the report ``--out`` (default
+``benchmarks/results/learning-MACHINE.md``, figures in the folder of the same name) is written
+from them; ``--report-only`` rewrites it. ``--machine card`` gives the pilot and table cells the
+accelerator's size (``benchmarks/device_learn.sh``). The sizes were picked from measurements
+(docs/decisions/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -220,12 +220,7 @@ def plot_task(task: str, cells: Mapping[Candidate, Mapping[str, Run]], path: pat
     ax.set_xlabel(plot.FRAMES_LABEL)
     ax.set_ylabel(plot.AXIS_LABELS["eval_return"])
     ax.set_title(f"pilot: {task} (dotted: random policy on the delayed task)", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    return path
+    return plot.save(fig, ax, path)
 
 
 __all__ = ["LEARN_MARGIN", "Candidate", "Verdict", "candidates", "judge", "section", "welch"]

@@ -95,6 +95,11 @@ def plot_curves(
     ax.set_ylabel(AXIS_LABELS.get(key, key))
     if title:
         ax.set_title(title, fontsize=10)
+    return save(fig, ax, path)
+
+
+def save(fig, ax, path: pathlib.Path) -> pathlib.Path:
+    """Grid and legend on ``ax``, then ``fig`` written to ``path`` (folders made) at 120 dpi."""
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
