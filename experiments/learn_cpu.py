@@ -384,6 +384,33 @@ def truncate(run: Run, frames: int) -> Run:
     return dataclasses.replace(run, rows=[row for row in run.rows if row["frames"] <= frames])
 
 
+def cost_table(runs: Sequence[Run]) -> list[str]:
+    """Markdown rows: per run, its wall-clock (the last row's ``elapsed_s``), the compilation
+    in it (``compile_s`` summed), the seconds per 10k frames without compilation, and that
+    rate over dreamer's."""
+
+    def compiling(run: Run) -> float:
+        return sum(row.get("compile_s") or 0.0 for row in run.rows)
+
+    def rate(run: Run) -> float:
+        return (run.rows[-1]["elapsed_s"] - compiling(run)) / run.rows[-1]["frames"] * 1e4
+
+    by_label = {label(run): run for run in sorted(runs, key=lambda r: label_order(label(r)))}
+    ref = rate(by_label["dreamer"]) if "dreamer" in by_label else None
+    lines = ["| method | wall-clock | compilation | s per 10k frames | / dreamer |",
+             "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    for name, run in by_label.items():
+        ratio = "-" if ref is None else f"{rate(run) / ref:.2f}"
+        lines.append(f"| {name} | {run.rows[-1]['elapsed_s']:.0f} s | {compiling(run):.0f} s "
+                     f"| {rate(run):.0f} | {ratio} |")  # fmt: skip
+    return lines
+
+
+def process_hours(runs: Sequence[Run]) -> float:
+    """The wall-clock hours of ``runs`` summed (each cell one process)."""
+    return sum(run.rows[-1]["elapsed_s"] for run in runs if run.rows) / 3600
+
+
 def _row_key(item: tuple[str, np.ndarray]) -> tuple:
     return label_order(item[0])
 
@@ -458,6 +485,11 @@ def delayed_section(
         "### Training budget",
         "",
         report.budget_table(runs),
+        "Wall-clock of each cell, its seeds together, in the run that made it (cells shared the "
+        "cores with one other cell, so the ratios to dreamer are rough):",
+        "",
+        *cost_table(runs),
+        "",
     ]
     figures = report.write_figures(runs, figdir / f"{prefix}.md")
     for paths in figures.values():
@@ -538,7 +570,8 @@ def write_report(
         f"- report written on: {machine()}",
         f"- flags of every pilot and table cell: `{agent}`, and `{' '.join(MODEL_BASED)}` for "
         "the world-model methods; the seeds of a cell are vmapped in one process",
-        f"- per-seed results (metrics, random policy, configs): `{root}`",
+        f"- per-seed results (metrics, random policy, configs): `{root}`; "
+        f"{process_hours(list(runs.values())):.1f} process-hours in {len(runs)} finished cells",
         f"- the first CPU benchmark (2026-12-18: oracle on cartpole, one delayed cell at 40k "
         f"frames): [{EARLIER}]({EARLIER})",
     ]

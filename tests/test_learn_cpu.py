@@ -400,3 +400,18 @@ def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monke
         line = f"- {a} above {b}: {diff:+.1f} ± {se:.1f} (s.e.), p = {p:.2f}"
         assert line in text, line
     assert (out.with_suffix("") / "table_o4_cartpole_balance_a2_eval_return.png").exists()
+
+
+def test_the_cost_table_takes_compilation_out_and_divides_by_dreamer(tmp_path):
+    def run(method, elapsed, compile_s, frames):
+        rows = [dict(frames=frames // 2, elapsed_s=elapsed / 2, compile_s=compile_s),
+                dict(frames=frames, elapsed_s=elapsed, compile_s=0.0)]  # fmt: skip
+        return learn_cpu.Run(tmp_path, dict(method=method, K=None), rows)
+
+    lines = learn_cpu.cost_table([run("latent", 700.0, 100.0, 50_000),
+                                  run("dreamer", 400.0, 100.0, 50_000)])  # fmt: skip
+    # dreamer: (400 - 100) / 50k frames = 60 s per 10k; latent: 600 / 5 = 120, twice dreamer's
+    assert lines[2:] == ["| dreamer | 400 s | 100 s | 60 | 1.00 |",
+                         "| latent | 700 s | 100 s | 120 | 2.00 |"]  # fmt: skip
+    assert learn_cpu.process_hours([run("dreamer", 1800.0, 0.0, 10), run("latent", 5400.0, 0.0, 10)]
+                                   ) == pytest.approx(2.0)  # fmt: skip
