@@ -12,7 +12,8 @@ hold at the pilot's frames:
   for the delay-aware methods to recover).
 
 Run directories are named ``pilot/oracle/TASK-oracle`` and ``pilot/oO/TASK-aA-METHOD[-K1]``
-(``experiments.learn_cpu.grids``).
+(``experiments.learn_cells.grids``); runs of more seeds of the same cell, under ``pilot/x/``,
+are pooled with them.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from experiments.runs import Run, series
 LEARN_MARGIN = 200.0
 #: The pilot's methods on the delayed task, by the name their run directory ends with.
 DELAYED = {"dreamer": "dreamer", "expected-K1": "expected K=1"}
-_NAME = re.compile(r"pilot/o(\d+)/(\w+)-a(\d+)-(dreamer|expected-K1)")
+_NAME = re.compile(r"pilot/(x/)?o(\d+)/(\w+)-a(\d+)-(dreamer|expected-K1)")
 
 
 class Candidate(NamedTuple):
@@ -96,32 +97,40 @@ def finals_at(run: Run, frames: int) -> np.ndarray:
     return values[keep][-1] if keep.any() else np.zeros(0)
 
 
-def candidates(runs: Mapping[str, Run]) -> dict[Candidate, dict[str, Run]]:
-    """The pilot's runs by candidate cell: ``{cell: {"oracle": run, "dreamer": run, ...}}``
-    (a method missing where it has not run), in the order the names first appear."""
-    out: dict[Candidate, dict[str, Run]] = {}
+def candidates(runs: Mapping[str, Run]) -> dict[Candidate, dict[str, list[Run]]]:
+    """The pilot's runs by candidate cell: ``{cell: {"oracle": [runs], "dreamer": [runs],
+    ...}}`` (a method missing where it has not run; several runs where ``pilot/x/`` adds
+    seeds), in the order the names first appear."""
+    out: dict[Candidate, dict[str, list[Run]]] = {}
     for name, run in runs.items():
         match = _NAME.fullmatch(name)
         if match is None:
             continue
-        obs, task, act, method = match.groups()
+        _, obs, task, act, method = match.groups()
         cell = out.setdefault(Candidate(task, int(obs), int(act)), {})
-        cell[method] = run
-        oracle = runs.get(f"pilot/oracle/{task}-oracle")
-        if oracle is not None:
+        cell.setdefault(method, []).append(run)
+        oracle = [runs[f"pilot/{x}oracle/{task}-oracle"] for x in ("", "x/")
+                  if f"pilot/{x}oracle/{task}-oracle" in runs]  # fmt: skip
+        if oracle:
             cell["oracle"] = oracle
     return out
 
 
-def judge(cell: Candidate, runs: Mapping[str, Run]) -> Verdict:
-    """The verdict on ``cell`` from its runs, every run read at the last evaluation they all
-    reached."""
-    evaluated = [r for r in runs.values() if len(series(r, "eval_return")[0])]
+def judge(cell: Candidate, runs: Mapping[str, Sequence[Run]]) -> Verdict:
+    """The verdict on ``cell`` from its runs per method, every run read at the last evaluation
+    they all reached and the seeds of a method's runs pooled."""
+    every = [r for group in runs.values() for r in group]
+    evaluated = [r for r in every if len(series(r, "eval_return")[0])]
     frames = min((int(series(r, "eval_return")[0][-1]) for r in evaluated), default=0)
     empty = np.zeros(0)
-    oracle = finals_at(runs["oracle"], frames) if "oracle" in runs else empty
-    methods = {m: finals_at(runs[m], frames) for m in DELAYED if m in runs}
-    delayed = [runs[m] for m in DELAYED if m in runs]
+
+    def finals(method: str) -> np.ndarray:
+        parts = [finals_at(r, frames) for r in runs.get(method, ())]
+        return np.concatenate(parts) if parts else empty
+
+    oracle = finals("oracle")
+    methods = {m: finals(m) for m in DELAYED if m in runs}
+    delayed = [r for m in DELAYED for r in runs.get(m, ())]
     rand = np.concatenate([random_returns(r) for r in delayed]) if delayed else empty
     dreamer = methods.get("dreamer", empty)
     gap = welch(oracle, dreamer) if oracle.size > 1 and dreamer.size > 1 else None
@@ -191,30 +200,33 @@ def section(
     return [*lines, ""]
 
 
-def plot_task(task: str, cells: Mapping[Candidate, Mapping[str, Run]], path: pathlib.Path):
+def plot_task(task: str, cells: Mapping[Candidate, Mapping[str, Sequence[Run]]],
+              path: pathlib.Path) -> pathlib.Path:  # fmt: skip
     """Evaluation return against frames of the task's oracle and of each candidate's delayed
-    runs (mean ± std over seeds), with each cell's random policy dotted."""
+    runs (mean ± std over seeds, the runs of a method pooled at the frames they share), with
+    each cell's random policy dotted."""
     fig = plot.figure((6.4, 3.8))
     ax = fig.add_subplot(1, 1, 1)
     drawn, color = set(), 0
     for cell, runs in cells.items():
         if cell.task != task:
             continue
-        for method, run in runs.items():
+        for method, group in runs.items():
             key = "oracle" if method == "oracle" else f"{DELAYED[method]}, o{cell.obs} a{cell.act}"
-            if key in drawn:
+            curves = [series(r, "eval_return") for r in group]
+            curves = [(x, v) for x, v in curves if len(x)]
+            if key in drawn or not curves:
                 continue
             drawn.add(key)
-            x, values = series(run, "eval_return")
-            if not len(x):
-                continue
+            n = min(len(x) for x, _ in curves)
+            x, values = curves[0][0][:n], np.concatenate([v[:n] for _, v in curves], axis=1)
             mean, std = values.mean(1), values.std(1)
             c = "k" if method == "oracle" else f"C{color % 10}"
             color += method != "oracle"
             ax.plot(x, mean, color=c, marker="o", markersize=3, label=key)
             ax.fill_between(x, mean - std, mean + std, color=c, alpha=0.15, lw=0)
-        rand = np.concatenate([random_returns(r) for m, r in runs.items() if m != "oracle"] or
-                              [np.zeros(0)])  # fmt: skip
+        rand = [random_returns(r) for m, g in runs.items() if m != "oracle" for r in g]
+        rand = np.concatenate(rand) if rand else np.zeros(0)
         if rand.size:
             ax.axhline(rand.mean(), color="grey", ls=":", lw=1)
     ax.set_xlabel(plot.FRAMES_LABEL)

@@ -1,5 +1,6 @@
-"""``experiments.learn_cpu``: its cells, its statistics and its report on synthetic run logs;
-``experiments.dreamerv3_scores`` against the DreamerV3 paper's table."""
+"""``experiments.learn_cpu``: its cells (``learn_cells``), its statistics and its report
+(``learn_report``, ``pilot``) on synthetic run logs; ``experiments.dreamerv3_scores`` against
+the DreamerV3 paper's table."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from experiments import dreamerv3_scores, grid, learn_cpu, pilot
+from experiments import dreamerv3_scores, grid, learn_cells, learn_report, pilot
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -19,8 +20,8 @@ def _flag(flags, name):
 
 
 def test_the_cells_are_the_issues():
-    oracle = {c.name: c.flags for c in learn_cpu.all_cells(["oracle"])}
-    delayed = {c.name: c.flags for c in learn_cpu.all_cells(["delayed"])}
+    oracle = {c.name: c.flags for c in learn_cells.all_cells(["oracle"])}
+    delayed = {c.name: c.flags for c in learn_cells.all_cells(["delayed"])}
     assert sorted(oracle) == ["oracle/cartpole_balance-oracle", "oracle/cartpole_swingup-oracle"]
     task = "delayed/cartpole_swingup"
     assert sorted(delayed) == sorted(
@@ -28,11 +29,11 @@ def test_the_cells_are_the_issues():
         + [f"{task}-a4-{m}" for m in ("dreamer", "latent", "expected-K2", "expected-K4")]
         + [f"{task}-a4-{m}" for m in ("memoryless", "dcac")]
     )
-    assert learn_cpu.all_cells(["oracle", "delayed"]) == [
-        *learn_cpu.all_cells(["oracle"]),
-        *learn_cpu.all_cells(["delayed"]),
+    assert learn_cells.all_cells(["oracle", "delayed"]) == [
+        *learn_cells.all_cells(["oracle"]),
+        *learn_cells.all_cells(["delayed"]),
     ]
-    frames = {"oracle": learn_cpu.ORACLE_FRAMES, "delayed": learn_cpu.DELAYED_FRAMES}
+    frames = {"oracle": learn_cells.ORACLE_FRAMES, "delayed": learn_cells.DELAYED_FRAMES}
     for name, flags in {**oracle, **delayed}.items():
         assert _flag(flags, "--frames") == str(frames[name.split("/")[0]]), name
         assert _flag(flags, "--seeds") == "3" and _flag(flags, "--obs") == "proprio", name
@@ -43,48 +44,56 @@ def test_the_cells_are_the_issues():
             assert _flag(flags, "--obs-delay") == "uniform:8", name
             assert _flag(flags, "--action-delay") == "uniform:4", name
         if _flag(flags, "--method") == "expected":
-            extra = learn_cpu.EXPECTED[int(_flag(flags, "--K"))]
+            extra = learn_cells.EXPECTED[int(_flag(flags, "--K"))]
             assert list(flags[-2 - len(extra) : -2]) == list(extra), name  # before --K k
 
 
 @pytest.mark.parametrize("machine", ["cpu", "card"])
 def test_the_pilot_is_oracle_dreamer_and_expected_k1_per_task_and_delay(machine):
-    pilot_cells = learn_cpu.all_cells(["pilot"], machine)
+    pilot_cells = learn_cells.all_cells(["pilot"], machine)
     names = [c.name for c in pilot_cells]
     expect = []
-    for task in learn_cpu.PILOT_TASKS:
-        expect.append(f"pilot/oracle/{task}-oracle")
+    extra = learn_cells.PILOT_EXTRA[machine]
+    for task in learn_cells.PILOT_TASKS:
+        mine = [f"oracle/{task}-oracle"]
         for method in ("dreamer", "expected-K1"):
-            expect += [f"pilot/o{o}/{task}-a{a}-{method}" for o, a in learn_cpu.PILOT_DELAYS]
-    assert names == expect  # the oracle once per task, dreamer before expected
+            mine += [f"o{o}/{task}-a{a}-{method}" for o, a in learn_cells.PILOT_DELAYS]
+        expect += [f"pilot/{n}" for n in mine] + [f"pilot/x/{n}" for n in mine if extra]
+    assert names == expect  # the oracle once per task, dreamer before expected, then more seeds
+    assert (extra, learn_cells.PILOT_SEEDS[machine] + extra) == {"cpu": (1, 3), "card": (0, 3)}[
+        machine
+    ]
     for cell in pilot_cells:
         f = cell.flags
-        assert _flag(f, "--seeds") == str(learn_cpu.PILOT_SEEDS[machine])
-        assert _flag(f, "--frames") == str(learn_cpu.PILOT_FRAMES[machine])
+        more = cell.name.startswith("pilot/x/")
+        seeds = extra if more else learn_cells.PILOT_SEEDS[machine]
+        assert _flag(f, "--seeds") == str(seeds)
+        assert ("--seed" in f) == more and (not more or _flag(f, "--seed") == "100")
+        assert _flag(f, "--frames") == str(learn_cells.PILOT_FRAMES[machine])
         assert _flag(f, "--preset") == {"cpu": "debug", "card": "size1m"}[machine]
         assert _flag(f, "--obs") == "proprio" and _flag(f, "--train-ratio") == "64"
         assert ("--num-envs" in f) == (machine == "cpu")
         if "oracle" in cell.name:
             assert "--obs-delay" not in f and _flag(f, "--method") == "oracle"
             continue
-        obs = cell.name.split("/")[1][1:]
+        obs = cell.name.removeprefix("pilot/x/").removeprefix("pilot/").split("/")[0][1:]
         act = cell.name.split("-a")[-1].split("-")[0]
         assert _flag(f, "--obs-delay") == f"uniform:{obs}"
         assert _flag(f, "--action-delay") == f"uniform:{act}"
-        assert (int(obs), int(act)) in learn_cpu.PILOT_DELAYS
+        assert (int(obs), int(act)) in learn_cells.PILOT_DELAYS
         if _flag(f, "--method") == "expected":
             assert _flag(f, "--K") == "1" and "--execution-model" not in f  # the project's
 
 
 def test_the_table_needs_the_pilots_choice_then_runs_every_row(monkeypatch):
-    monkeypatch.setattr(learn_cpu, "TABLE_CELLS", ())
+    monkeypatch.setattr(learn_cells, "TABLE_CELLS", ())
     with pytest.raises(ValueError, match="run --parts pilot first"):
-        learn_cpu.all_cells(["table"])
+        learn_cells.all_cells(["table"])
     monkeypatch.setattr(
-        learn_cpu, "TABLE_CELLS", (("cartpole_balance", 4, 2), ("finger_spin", 8, 4))
+        learn_cells, "TABLE_CELLS", (("cartpole_balance", 4, 2), ("finger_spin", 8, 4))
     )
-    table = {c.name: c.flags for c in learn_cpu.all_cells(["table"])}
-    for task, o, a in learn_cpu.TABLE_CELLS:
+    table = {c.name: c.flags for c in learn_cells.all_cells(["table"])}
+    for task, o, a in learn_cells.TABLE_CELLS:
         rows = {
             f"table/oracle/{task}-oracle": "oracle",
             **{f"table/o{o}/{task}-a{a}-{m}": m for m in
@@ -95,7 +104,7 @@ def test_the_table_needs_the_pilots_choice_then_runs_every_row(monkeypatch):
         for name, method in rows.items():
             f = table.pop(name)
             assert _flag(f, "--method") == method and _flag(f, "--seeds") == "5", name
-            assert _flag(f, "--frames") == str(learn_cpu.TABLE_FRAMES["cpu"])
+            assert _flag(f, "--frames") == str(learn_cells.TABLE_FRAMES["cpu"])
             model_free = method in ("memoryless", "dcac", "dtrpo")
             assert ("--train-ratio" in f) != model_free, name
             if method != "oracle":
@@ -116,27 +125,27 @@ def test_publish_keeps_the_per_seed_files_and_restore_lets_the_grid_skip(tmp_pat
     root, results, name = tmp_path / "runs", tmp_path / "results", "pilot/o8/t-a4-dreamer"
     cell = root / name
     (cell / "checkpoints" / "10").mkdir(parents=True)
-    for file in learn_cpu.KEPT:
+    for file in learn_cells.KEPT:
         (cell / file).write_text(f"{file} of the cell")
     (cell / "events.out").write_text("tensorboard")
-    learn_cpu.publish(root, results, name)
+    learn_cells.publish(root, results, name)
     kept = sorted(p.name for p in (results / name).iterdir())
-    assert kept == sorted(learn_cpu.KEPT)  # no checkpoints, no event files
+    assert kept == sorted(learn_cells.KEPT)  # no checkpoints, no event files
     assert (results / name / "metrics.jsonl").read_text() == "metrics.jsonl of the cell"
     fresh = tmp_path / "fresh"
     unfinished = "pilot/o8/t-a4-expected-K1"
     (results / unfinished).mkdir(parents=True)  # a published cell without its marker
-    assert learn_cpu.restore(results, fresh, [name, unfinished]) == [name]
+    assert learn_cells.restore(results, fresh, [name, unfinished]) == [name]
     assert grid.status(fresh / name) == "done"
     assert not (fresh / unfinished).exists()
-    assert learn_cpu.restore(results, fresh, [name]) == []  # already there
+    assert learn_cells.restore(results, fresh, [name]) == []  # already there
 
 
 @pytest.mark.parametrize("shift", [-40.0, -3.0, 0.5, 3.0, 40.0])
 def test_compare_is_welchs_statistic(shift):
     rng = np.random.default_rng(int(shift * 10) % 97)
     a, b = rng.normal(500 + shift, 2.0, 3), rng.normal(500, 3.0, 3)
-    diff, se, p, verdict = learn_cpu.compare(a, b)
+    diff, se, p, verdict = learn_report.compare(a, b)
     ref = stats.ttest_ind(a, b, equal_var=False)
     np.testing.assert_allclose(diff / se, ref.statistic, rtol=1e-12)
     np.testing.assert_allclose(p, ref.pvalue, rtol=1e-9)
@@ -153,7 +162,7 @@ def test_ordering_tests_each_pair_and_the_best_of_each_side():
         "memoryless": np.array([50.0, 60, 70]),
         "dcac": np.array([80.0, 90, 100]),
     }
-    lines = learn_cpu.ordering(finals)
+    lines = learn_report.ordering(finals)
     assert len(lines) == 5
     assert lines[0].startswith("- expected K=2 above latent: -5.0 ± ") and "unresolved" in lines[0]
     assert lines[1].startswith("- expected K=4 (collapsed) above latent: +25.0 ± ")
@@ -163,7 +172,7 @@ def test_ordering_tests_each_pair_and_the_best_of_each_side():
         lines[4].startswith("- expected K=4 (collapsed) above dcac: +245.0") and "holds" in lines[4]
     )
     del finals["expected K=4 (collapsed)"]
-    assert len(learn_cpu.ordering(finals)) == 3  # its pairs are left out
+    assert len(learn_report.ordering(finals)) == 3  # its pairs are left out
 
 
 def test_dreamerv3_scores_reproduce_the_papers_table():
@@ -226,9 +235,9 @@ def test_the_report_from_synthetic_runs(tmp_path):
         rows[name] = _run(root, name, rng, method=m, task="cartpole_swingup", K=K, random=False,
                           n=4 if short else 6, done=not short)  # fmt: skip
     out = tmp_path / "results" / "learning-cpu.md"
-    start = learn_cpu.datetime.datetime(2026, 12, 18, 13, 0, tzinfo=learn_cpu.datetime.UTC)
-    learn_cpu.log_invocation(root, ["--jobs", "2"], start)
-    text = learn_cpu.write_report(root, out, ["--report-only"])
+    start = learn_cells.datetime.datetime(2026, 12, 18, 13, 0, tzinfo=learn_cells.datetime.UTC)
+    learn_cells.log_invocation(root, ["--jobs", "2"], start)
+    text = learn_report.write_report(root, out, ["--report-only"])
     assert out.read_text() == text
     assert "  - `python -m experiments.learn_cpu --jobs 2`: 2026-12-18T13:00:00+00:00 to " in text
     assert "- this report: `python -m experiments.learn_cpu --report-only`" in text
@@ -253,7 +262,7 @@ def test_the_report_from_synthetic_runs(tmp_path):
     assert "unfinished (not shown)" not in text
     finals = {"latent": rows["delayed/cartpole_swingup-a4-latent"][3]["eval_return"]}
     finals["dreamer"] = rows["delayed/cartpole_swingup-a4-dreamer"][3]["eval_return"]
-    diff, se, p, verdict = learn_cpu.compare(
+    diff, se, p, verdict = learn_report.compare(
         *map(np.asarray, (finals["latent"], finals["dreamer"]))
     )
     assert (
@@ -269,17 +278,17 @@ def test_the_report_from_synthetic_runs(tmp_path):
         assert (figures / name).read_bytes()[:8] == PNG
         assert f"(learning-cpu/{name})" in text
 
-    notes = f"{learn_cpu.NOTES}\n\nThe curves say so.\n"
+    notes = f"{learn_cells.NOTES}\n\nThe curves say so.\n"
     out.write_text(text + "\n" + notes)
-    again = learn_cpu.write_report(root, out, ["--report-only"])
-    assert again.endswith("\n\n" + notes) and again.count(learn_cpu.NOTES) == 1
+    again = learn_report.write_report(root, out, ["--report-only"])
+    assert again.endswith("\n\n" + notes) and again.count(learn_cells.NOTES) == 1
 
 
 def test_slope_is_the_least_squares_fit_of_the_second_half(tmp_path):
     rng = np.random.default_rng(7)
     rows = _run(tmp_path, "r", rng, method="oracle", task="cartpole_swingup", n=8)
-    run = learn_cpu.load_run(tmp_path / "r")
-    rate, seconds = learn_cpu.slope(run)
+    run = learn_report.load_run(tmp_path / "r")
+    rate, seconds = learn_report.slope(run)
     x = np.array([r["frames"] for r in rows[3:]], np.float64)  # frames >= 80k of 160k
     y = np.array([np.mean(r["eval_return"]) for r in rows[3:]])
     ref = ((x - x.mean()) * (y - y.mean())).sum() / ((x - x.mean()) ** 2).sum()
@@ -312,10 +321,18 @@ def test_the_pilot_judges_each_candidate_by_its_rule(tmp_path):
     rng = np.random.default_rng(11)
     root = tmp_path / "runs"
     hurt = _pilot_runs(root, rng, "cartpole_balance", 8, 4, 800.0, 400.0, short="dreamer")
+    more = _run(
+        root,
+        "pilot/x/o8/cartpole_balance-a4-dreamer",
+        rng,
+        method="dreamer",
+        task="cartpole_balance",
+        n=5,
+    )  # fmt: skip  (more seeds of the same cell)
     _pilot_runs(root, rng, "cartpole_balance", 4, 2, 800.0, 795.0)  # the same oracle
     _pilot_runs(root, rng, "walker_stand", 8, 4, 150.0, 50.0)
-    finished = learn_cpu.report.find_runs(root)[0]
-    runs = {str(p.relative_to(root)): learn_cpu.load_run(p) for p in finished}
+    finished = learn_report.report.find_runs(root)[0]
+    runs = {str(p.relative_to(root)): learn_report.load_run(p) for p in finished}
     by_cell = pilot.candidates(runs)
     assert list(by_cell) == [pilot.Candidate("cartpole_balance", 4, 2),
                              pilot.Candidate("cartpole_balance", 8, 4),
@@ -324,16 +341,18 @@ def test_the_pilot_judges_each_candidate_by_its_rule(tmp_path):
     v = verdicts[pilot.Candidate("cartpole_balance", 8, 4)]
     assert v.frames == 80_000  # dreamer stopped an evaluation early: all read at 80k
     oracle = np.asarray(hurt["oracle"][3]["eval_return"])
-    dreamer = np.asarray(hurt["dreamer"][3]["eval_return"])
+    dreamer = np.asarray(hurt["dreamer"][3]["eval_return"] + more[3]["eval_return"])  # pooled
     np.testing.assert_array_equal(v.oracle, oracle)
     ref = stats.ttest_ind(oracle, dreamer, equal_var=False)
     assert v.gap[0] == pytest.approx(oracle.mean() - dreamer.mean())
     assert v.gap[2] == pytest.approx(ref.pvalue, rel=1e-9) and ref.pvalue < 0.05
     random = [
-        json.loads((root / f"pilot/o8/cartpole_balance-a4-{m}/random_policy.json").read_text())
-        for m in ("dreamer", "expected-K1")
-    ]
-    np.testing.assert_array_equal(v.random, random[0]["returns"] + random[1]["returns"])
+        json.loads((root / f"pilot/{m}/random_policy.json").read_text())["returns"]
+        for m in ("o8/cartpole_balance-a4-dreamer", "x/o8/cartpole_balance-a4-dreamer",
+                  "o8/cartpole_balance-a4-expected-K1")
+    ]  # fmt: skip
+    np.testing.assert_array_equal(v.methods["dreamer"], dreamer)
+    np.testing.assert_array_equal(v.random, random[0] + random[1] + random[2])
     assert v.learns and v.hurts and v.chosen  # random returns are below 100 here
     v = verdicts[pilot.Candidate("cartpole_balance", 4, 2)]
     assert v.learns and not v.hurts and not v.chosen and v.frames == 100_000
@@ -342,7 +361,7 @@ def test_the_pilot_judges_each_candidate_by_its_rule(tmp_path):
     assert v.hurts and not v.learns and not v.chosen  # 150 is not 200 above a random < 100
 
     out = tmp_path / "results" / "learning-cpu.md"
-    text = learn_cpu.write_report(root, out, ["--report-only"])
+    text = learn_report.write_report(root, out, ["--report-only"])
     row = next(x for x in text.splitlines() if x.startswith("| cartpole_balance, obs U[0, 8]"))
     assert row.endswith("| yes | yes | - | **yes** |") and "| 80,000 |" in row
     assert "Chosen: cartpole_balance, obs U[0, 8], act U[0, 4]." in text
@@ -352,7 +371,7 @@ def test_the_pilot_judges_each_candidate_by_its_rule(tmp_path):
 
 
 def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monkeypatch):
-    monkeypatch.setattr(learn_cpu, "TABLE_CELLS", (("cartpole_balance", 4, 2),))
+    monkeypatch.setattr(learn_cells, "TABLE_CELLS", (("cartpole_balance", 4, 2),))
     rng = np.random.default_rng(5)
     root = tmp_path / "runs"
     cell = "table/o4/cartpole_balance-a2"
@@ -385,7 +404,7 @@ def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monke
     _run(root, "table/o8/cartpole_balance-a4-dreamer", rng, method="dreamer",
          task="cartpole_balance", n=5)  # fmt: skip
     out = tmp_path / "results" / "learning-cpu.md"
-    text = learn_cpu.write_report(root, out, ["--report-only"])
+    text = learn_report.write_report(root, out, ["--report-only"])
     assert "## Table: cartpole_balance, observation U[0, 4], action U[0, 2], per message" in text
     assert "| cartpole_balance a≤2 |" in text and "a≤4" not in text
     per_seed = next(x for x in text.splitlines() if x.startswith("Per seed: "))
@@ -396,7 +415,7 @@ def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monke
              ("expected K=2", "expected K=2 (paper)"),
              ("expected K=4 (collapsed)", "dcac")]  # fmt: skip
     for a, b in pairs:  # the best model-based row against the best model-free one last
-        diff, se, p, _ = learn_cpu.compare(finals[a], finals[b])
+        diff, se, p, _ = learn_report.compare(finals[a], finals[b])
         line = f"- {a} above {b}: {diff:+.1f} ± {se:.1f} (s.e.), p = {p:.2f}"
         assert line in text, line
     assert (out.with_suffix("") / "table_o4_cartpole_balance_a2_eval_return.png").exists()
@@ -406,12 +425,12 @@ def test_the_cost_table_takes_compilation_out_and_divides_by_dreamer(tmp_path):
     def run(method, elapsed, compile_s, frames):
         rows = [dict(frames=frames // 2, elapsed_s=elapsed / 2, compile_s=compile_s),
                 dict(frames=frames, elapsed_s=elapsed, compile_s=0.0)]  # fmt: skip
-        return learn_cpu.Run(tmp_path, dict(method=method, K=None), rows)
+        return learn_report.Run(tmp_path, dict(method=method, K=None), rows)
 
-    lines = learn_cpu.cost_table([run("latent", 700.0, 100.0, 50_000),
+    lines = learn_report.cost_table([run("latent", 700.0, 100.0, 50_000),
                                   run("dreamer", 400.0, 100.0, 50_000)])  # fmt: skip
     # dreamer: (400 - 100) / 50k frames = 60 s per 10k; latent: 600 / 5 = 120, twice dreamer's
     assert lines[2:] == ["| dreamer | 400 s | 100 s | 60 | 1.00 |",
                          "| latent | 700 s | 100 s | 120 | 2.00 |"]  # fmt: skip
-    assert learn_cpu.process_hours([run("dreamer", 1800.0, 0.0, 10), run("latent", 5400.0, 0.0, 10)]
-                                   ) == pytest.approx(2.0)  # fmt: skip
+    two = [run("dreamer", 1800.0, 0.0, 10), run("latent", 5400.0, 0.0, 10)]
+    assert learn_report.process_hours(two) == pytest.approx(2.0)

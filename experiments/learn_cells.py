@@ -1,0 +1,191 @@
+"""The cells of ``python -m experiments.learn_cpu``: what each part runs, with which flags, and
+where the per-seed results of a finished cell are committed (see :mod:`experiments.learn_cpu`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import pathlib
+from collections.abc import Sequence
+
+from experiments.grid import Cell, Grid, cells
+from experiments.rundir import EVAL_FILE, RANDOM_FILE
+from experiments.runtime import cpu_name
+
+#: Flags of every cell: from proprioception, an evaluation of 8 episodes per seed every 5
+#: reports (and after the last); then the machine's (:data:`MACHINES`).
+COMMON = ("--obs", "proprio", "--eval-every", "5", "--eval-episodes", "8")
+#: Agent size per machine: the debug model with 8 environments on the 2-core CPU, size1m (16
+#: environments, its preset's) on a lent accelerator (``benchmarks/device_learn.sh``).
+MACHINES = {"cpu": ("--preset", "debug", "--num-envs", "8"), "card": ("--preset", "size1m")}
+AGENT = (*COMMON, *MACHINES["cpu"])
+WHERE = {"cpu": "a 2-core CPU", "card": "the lent accelerator"}
+#: Flags of the world-model cells only (the SAC baselines update once per policy step).
+MODEL_BASED = ("--train-ratio", "64")
+#: Final evaluation returns the undelayed agent is asked to reach.
+TARGETS = {"cartpole_balance": 900.0, "cartpole_swingup": 700.0}
+#: Environment frames per cell of each part.
+ORACLE_FRAMES = 100_000
+DELAYED_FRAMES = 40_000
+ORACLE_TASKS = ("cartpole_balance", "cartpole_swingup")
+DELAYED_TASK = "cartpole_swingup"
+#: expected's merge periods and, per K, its execution model (flags after the cell's own).
+EXPECTED = {2: (), 4: ("--execution-model", "collapsed")}
+#: The pilot (issue 40, part 1): candidate tasks and (observation, action) delay maxima, each
+#: run as oracle (once per task), dreamer and expected K = 1, PILOT_SEEDS seeds, PILOT_FRAMES.
+PILOT_TASKS = ("cartpole_balance", "cartpole_swingup", "finger_spin", "walker_stand",
+               "walker_walk", "finger_turn_easy")  # fmt: skip
+PILOT_DELAYS = ((8, 4), (4, 2))
+PILOT_FRAMES = {"cpu": 100_000, "card": 100_000}
+PILOT_SEEDS = {"cpu": 2, "card": 3}
+#: Seeds of a second run of each pilot cell on the CPU (base seed EXTRA_SEED, folder
+#: ``pilot/x/``), pooled with the first: 3 seeds in all, the third added once a task's cells
+#: have run. The base seed is far from 0's: the run's evaluation and random-policy keys are
+#: ``seed + 1`` and ``seed + 2``.
+PILOT_EXTRA = {"cpu": 1, "card": 0}
+EXTRA_SEED = 100
+#: The table (part 2): cells chosen from the pilot, ``(task, observation dmax, action dmax)``
+#: (docs/decisions/benchmarks.md), 5 seeds each, TABLE_FRAMES.
+TABLE_CELLS: tuple[tuple[str, int, int], ...] = ()
+TABLE_FRAMES = {"cpu": 100_000, "card": 100_000}
+TABLE_SEEDS = 5
+#: The table's rows besides oracle: world-model methods, then expected per variant (folder
+#: suffix, K, flags), then the model-free baselines (at their own update rates).
+TABLE_MODEL_BASED = ("dreamer", "extended", "latent")
+PAPER_FLAGS = ("--execution-model", "paper", "--prior", "open_loop")
+COLLAPSED = ("--execution-model", "collapsed")
+#: K = 4 runs the collapsed chain: the exact one costs 17x dreamer's update at the debug size
+#: (docs/decisions/benchmarks.md), and the fidelity table found the two level.
+TABLE_EXPECTED = (("", 1, ()), ("", 2, ()), ("", 4, COLLAPSED), ("-paper", 2, PAPER_FLAGS))
+TABLE_MODEL_FREE = ("memoryless", "dcac", "dtrpo")
+PARTS = ("oracle", "delayed", "pilot", "table")
+SEEDS = 3
+#: The heading of a hand-written reading at the end of the report, which a rewrite keeps.
+NOTES = "## Reading (written by hand)"
+#: The file under the results folder that records how the cells were run.
+INVOCATIONS = "learn_cpu_runs.jsonl"
+#: The files of a finished cell that are committed (per-seed metrics, no checkpoints).
+KEPT = ("config.json", "metrics.jsonl", "done", RANDOM_FILE, EVAL_FILE)
+#: The report of the first CPU benchmark (the ``oracle`` and ``delayed`` parts, 2026-12-18),
+#: whose runs were not committed: kept as written.
+EARLIER = "learning-cpu-2026-12-18.md"
+
+
+def grids(parts: Sequence[str], machine: str = "cpu") -> list[tuple[str, Grid]]:
+    """``(folder under the root, grid)`` of each set of cells of ``parts``, in run order; the
+    delayed part has its own oracle cell, at its own budget. ``oracle`` and ``delayed`` (the
+    first CPU benchmark) always run on the CPU's flags."""
+    out = []
+    if "oracle" in parts:
+        out.append(("oracle", _grid(ORACLE_TASKS, ("oracle",), ORACLE_FRAMES, MODEL_BASED)))
+    if "delayed" in parts:
+        task, frames = (DELAYED_TASK,), DELAYED_FRAMES
+        for k, flags in EXPECTED.items():  # the longest cells first: --jobs then ends together
+            grid = _grid(task, ("expected",), frames, MODEL_BASED)
+            out.append(("delayed", dataclasses.replace(grid, K=(k,), expected_flags=flags)))
+        out.append(("delayed", _grid(task, ("oracle", "dreamer", "latent"), frames, MODEL_BASED)))
+        out.append(("delayed", _grid(task, ("memoryless", "dcac"), frames, ())))
+    agent = (*COMMON, *MACHINES[machine])
+    if "pilot" in parts:
+        frames, seeds, extra = PILOT_FRAMES[machine], PILOT_SEEDS[machine], PILOT_EXTRA[machine]
+        for task in PILOT_TASKS:  # task by task, dreamer before expected: the first finish first
+            base = Grid(tasks=(task,), action_dmax=(0,), methods=("oracle",), seeds=seeds,
+                        frames=frames, flags=(*agent, *MODEL_BASED))  # fmt: skip
+            mine = [("pilot/oracle", base)]
+            for method in ("dreamer", "expected"):
+                for obs, act in PILOT_DELAYS:
+                    grid = dataclasses.replace(base, methods=(method,), K=(1,),
+                                               action_dmax=(act,), obs_dmax=obs)  # fmt: skip
+                    mine.append((f"pilot/o{obs}", grid))
+            out += mine
+            if extra:  # more seeds per cell, from their own base seed, after the task's cells
+                flags = ("--seed", str(EXTRA_SEED))
+                out += [(f"pilot/x/{folder.removeprefix('pilot/')}",
+                         dataclasses.replace(g, seeds=extra, flags=(*g.flags, *flags)))
+                        for folder, g in mine]  # fmt: skip
+    if "table" in parts:
+        if not TABLE_CELLS:
+            raise ValueError("the table's cells are chosen by the pilot: run --parts pilot first "
+                             "and set experiments.learn_cells.TABLE_CELLS")  # fmt: skip
+        frames = TABLE_FRAMES[machine]
+        for task, obs, act in TABLE_CELLS:
+            base = Grid(tasks=(task,), action_dmax=(act,), methods=("oracle",),
+                        seeds=TABLE_SEEDS, frames=frames, obs_dmax=obs,
+                        flags=(*agent, *MODEL_BASED))  # fmt: skip
+            out.append(("table/oracle", base))
+            for suffix, k, flags in TABLE_EXPECTED:
+                grid = dataclasses.replace(base, methods=("expected",), K=(k,),
+                                           expected_flags=flags)  # fmt: skip
+                out.append((f"table/o{obs}{suffix}", grid))
+            out.append((f"table/o{obs}", dataclasses.replace(base, methods=TABLE_MODEL_BASED)))
+            free = dataclasses.replace(base, methods=TABLE_MODEL_FREE, flags=agent)
+            out.append((f"table/o{obs}", free))
+    return out
+
+
+def all_cells(parts: Sequence[str], machine: str = "cpu") -> list[Cell]:
+    """Every cell of ``parts``, named ``FOLDER/CELL`` (``oracle/cartpole_balance-oracle``); a
+    cell listed twice (the oracle of a task in two delay cells) once."""
+    out = {}
+    for folder, g in grids(parts, machine):
+        for c in cells(g):
+            out.setdefault(f"{folder}/{c.name}", Cell(f"{folder}/{c.name}", c.flags))
+    return list(out.values())
+
+
+def _grid(tasks, methods, frames: int, flags: tuple[str, ...]) -> Grid:
+    return Grid(tasks=tasks, action_dmax=(4,), methods=methods, seeds=SEEDS, frames=frames,
+                obs_dmax=8, flags=(*AGENT, *flags))  # fmt: skip
+
+
+def publish(root: pathlib.Path, results: pathlib.Path, name: str) -> None:
+    """Copies the :data:`KEPT` files of the finished cell ``root / name`` to ``results / name``
+    (the committed per-seed results)."""
+    dest = results / name
+    dest.mkdir(parents=True, exist_ok=True)
+    for file in KEPT:
+        if (root / name / file).exists():
+            (dest / file).write_bytes((root / name / file).read_bytes())
+
+
+def restore(results: pathlib.Path, root: pathlib.Path, names: Sequence[str]) -> list[str]:
+    """Copies each finished cell of ``names`` that ``results`` holds and ``root`` lacks into
+    ``root``, so that the grid skips it (a fresh clone then runs only what is missing);
+    returns the names copied."""
+    copied = []
+    for name in names:
+        if (results / name / "done").exists() and not (root / name / "done").exists():
+            publish(results, root, name)
+            copied.append(name)
+    return copied
+
+
+def log_invocation(
+    root: pathlib.Path, argv: Sequence[str], start: datetime.datetime, code: int = 0
+) -> None:
+    """Appends the command, its start and end (UTC), its exit code and the machine to
+    ``root``'s :data:`INVOCATIONS`, so that the report says how its cells were run (``--jobs``
+    changes their wall-clock) and for how many process-hours."""
+    end = datetime.datetime.now(datetime.UTC)
+    entry = dict(argv=list(argv), start=start.isoformat(timespec="seconds"),
+                 end=end.isoformat(timespec="seconds"), exit=code, machine=cpu_name())  # fmt: skip
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / INVOCATIONS, "a") as f:
+        f.write(json.dumps(entry) + "\n")
+
+
+def invocations(root: pathlib.Path) -> list[str]:
+    """Markdown items of the commands that ran the cells under ``root``."""
+    path = root / INVOCATIONS
+    if not path.exists():
+        return []
+    items = []
+    for line in path.read_text().splitlines():
+        entry = json.loads(line)
+        command = " ".join(["python -m experiments.learn_cpu", *entry["argv"]])
+        where = f" on {entry['machine']}" if "machine" in entry else ""
+        stopped = " (stopped; resumed later)" if entry.get("exit", 0) else ""
+        items.append(f"  - `{command}`: {entry['start']} to {entry['end']}{where}{stopped}")
+    return items
