@@ -7,9 +7,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
-import os
 import pathlib
-import subprocess
 from collections.abc import Sequence
 
 import numpy as np
@@ -31,7 +29,7 @@ from experiments.learn_cells import (
     invocations,
 )
 from experiments.runs import Run, label, label_order, load_run, series
-from experiments.runtime import cpu_name
+from experiments.runtime import commit, machine
 
 # -- reading the runs ----------------------------------------------------------------------
 
@@ -143,26 +141,6 @@ def plot_learning(runs: Sequence[Run], task: str, path: pathlib.Path) -> pathlib
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     return path
-
-
-def machine() -> str:
-    """The CPU model, its core count and the JAX version, in words."""
-    import jax
-
-    return (f"{cpu_name()}, {os.cpu_count()} cores visible, JAX {jax.__version__} on "
-            f"{jax.devices()[0]}")  # fmt: skip
-
-
-def commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-        )
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "delayjax", "experiments"],
-                               capture_output=True, text=True)  # fmt: skip
-    except OSError:
-        return "unknown"
-    return out.stdout.strip() + (" (with uncommitted changes)" if dirty.stdout.strip() else "")
 
 
 def oracle_section(runs: dict[str, Run], figdir: pathlib.Path, link: str) -> list[str]:

@@ -13,6 +13,7 @@ import logging
 import os
 import pathlib
 import platform
+import subprocess
 import sys
 import threading
 
@@ -31,6 +32,28 @@ def cpu_name() -> str:
             return next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
     except (OSError, StopIteration):
         return platform.processor() or platform.machine()
+
+
+def machine() -> str:
+    """The CPU model, its core count and the JAX version, in words."""
+    import jax
+
+    return (f"{cpu_name()}, {os.cpu_count()} cores visible, JAX {jax.__version__} on "
+            f"{jax.devices()[0]}")  # fmt: skip
+
+
+def commit() -> str:
+    """The short hash of HEAD, marked where ``delayjax/`` or ``experiments/`` has uncommitted
+    changes; ``unknown`` without git."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        )
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "delayjax", "experiments"],
+                               capture_output=True, text=True)  # fmt: skip
+    except OSError:
+        return "unknown"
+    return out.stdout.strip() + (" (with uncommitted changes)" if dirty.stdout.strip() else "")
 
 
 def quiet_logs(verbose: bool) -> None:

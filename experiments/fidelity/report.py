@@ -33,8 +33,8 @@ from experiments.fidelity.intervals import (
     paired_mark,
     paired_sign,
 )
-from experiments.learn_cpu import commit, machine
 from experiments.plot import figure
+from experiments.runtime import commit, machine
 
 #: A hand-written section at the end of the report survives a rewrite.
 NOTES = "## Reading (written by hand)"
