@@ -6,10 +6,13 @@ message. Its pilot runs are the undelayed ``oracle`` (one per task), ``dreamer``
 ``expected`` K = 1 on the delayed task, a few vmapped seeds each. A cell is **chosen** when both
 hold at the pilot's frames:
 
-* *learns*: the oracle's mean final return is at least :data:`LEARN_MARGIN` above the random
+* *learns*: the oracle's mean return is at least :data:`LEARN_MARGIN` above the random
   policy's on the delayed task (the agent has learned something the delays can take away);
 * *hurts*: ``oracle`` above ``dreamer`` by Welch's test over seeds at p < 0.05 (there is a loss
   for the delay-aware methods to recover).
+
+A seed's return is the mean of its evaluations over the last fifth of the frames all runs of
+the cell reached (:func:`tail_returns`).
 
 Run directories are named ``pilot/oracle/TASK-oracle`` and ``pilot/oO/TASK-aA-METHOD[-K1]``
 (``experiments.learn_cells.grids``); runs of more seeds of the same cell, under ``pilot/x/``,
@@ -32,6 +35,9 @@ from experiments.runs import Run, series
 
 #: Return points the oracle must be above the random policy for a cell to count as learned.
 LEARN_MARGIN = 200.0
+#: The pilot's return of a seed is the mean of its evaluations after this share of the frames
+#: (5 evaluations of 8 episodes at the CPU's sizes, against 8 episodes for the last one alone).
+TAIL = 0.8
 #: The pilot's methods on the delayed task, by the name their run directory ends with.
 DELAYED = {"dreamer": "dreamer", "expected-K1": "expected K=1"}
 _NAME = re.compile(r"pilot/(x/)?o(\d+)/(\w+)-a(\d+)-(dreamer|expected-K1)")
@@ -49,7 +55,8 @@ class Candidate(NamedTuple):
 
 
 class Verdict(NamedTuple):
-    """What the pilot says of one candidate; returns are ``[S]`` per-seed finals (or empty)."""
+    """What the pilot says of one candidate; returns are ``[S]`` per seed
+    (:func:`tail_returns`; empty if none)."""
 
     cell: Candidate
     frames: int
@@ -89,12 +96,12 @@ def random_returns(run: Run) -> np.ndarray:
     return np.asarray(json.loads(path.read_text())["returns"], np.float64)
 
 
-def finals_at(run: Run, frames: int) -> np.ndarray:
-    """``[S]`` evaluation returns of ``run`` at its last evaluation at or before ``frames``
-    (empty if none)."""
+def tail_returns(run: Run, frames: int) -> np.ndarray:
+    """``[S]`` per-seed means of ``run``'s evaluation returns over the last fifth of ``frames``
+    (the evaluations at frames in ``(0.8 frames, frames]``; empty if none)."""
     x, values = series(run, "eval_return")
-    keep = x <= frames
-    return values[keep][-1] if keep.any() else np.zeros(0)
+    keep = (x <= frames) & (x > TAIL * frames)
+    return values[keep].mean(0) if keep.any() else np.zeros(0)
 
 
 def candidates(runs: Mapping[str, Run]) -> dict[Candidate, dict[str, list[Run]]]:
@@ -124,12 +131,12 @@ def judge(cell: Candidate, runs: Mapping[str, Sequence[Run]]) -> Verdict:
     frames = min((int(series(r, "eval_return")[0][-1]) for r in evaluated), default=0)
     empty = np.zeros(0)
 
-    def finals(method: str) -> np.ndarray:
-        parts = [finals_at(r, frames) for r in runs.get(method, ())]
+    def returns(method: str) -> np.ndarray:
+        parts = [tail_returns(r, frames) for r in runs.get(method, ())]
         return np.concatenate(parts) if parts else empty
 
-    oracle = finals("oracle")
-    methods = {m: finals(m) for m in DELAYED if m in runs}
+    oracle = returns("oracle")
+    methods = {m: returns(m) for m in DELAYED if m in runs}
     delayed = [r for m in DELAYED for r in runs.get(m, ())]
     rand = np.concatenate([random_returns(r) for r in delayed]) if delayed else empty
     dreamer = methods.get("dreamer", empty)
@@ -170,7 +177,8 @@ def section(
         "## Pilot: the cells that can show the ordering (issue 40, part 1)",
         "",
         *intro,
-        "Final evaluation return (mean action) at the frames every run of the cell reached, mean "
+        "Evaluation return (mean action) of each seed averaged over its evaluations in the last "
+        "fifth of the frames every run of the cell reached (5 evaluations of 8 episodes), mean "
         "± std over seeds (ddof=1), per-seed values in brackets; the random policy on the "
         "delayed task (its episodes pooled); oracle minus dreamer ± its standard error and "
         "Welch's two-sided p. *Learns*: the oracle is at least "

@@ -434,3 +434,14 @@ def test_the_cost_table_takes_compilation_out_and_divides_by_dreamer(tmp_path):
                          "| latent | 700 s | 100 s | 120 | 2.00 |"]  # fmt: skip
     two = [run("dreamer", 1800.0, 0.0, 10), run("latent", 5400.0, 0.0, 10)]
     assert learn_report.process_hours(two) == pytest.approx(2.0)
+
+
+def test_a_pilot_seed_returns_the_mean_of_its_evaluations_in_the_last_fifth(tmp_path):
+    rng = np.random.default_rng(2)
+    rows = _run(tmp_path, "r", rng, method="dreamer", task="cartpole_balance", n=10)  # 20k..200k
+    run = learn_report.load_run(tmp_path / "r")
+    values = np.array([r["eval_return"] for r in rows])  # [10, 3]
+    # at 200k: the evaluations after 160k (180k, 200k); at 150k: those after 120k (140k)
+    np.testing.assert_allclose(pilot.tail_returns(run, 200_000), values[8:].mean(0))
+    np.testing.assert_allclose(pilot.tail_returns(run, 150_000), values[6])
+    assert pilot.tail_returns(run, 10_000).size == 0
