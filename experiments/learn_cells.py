@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import itertools
 import json
 import pathlib
 from collections.abc import Sequence
@@ -90,20 +91,20 @@ def grids(parts: Sequence[str], machine: str = "cpu") -> list[tuple[str, Grid]]:
     agent = (*COMMON, *MACHINES[machine])
     if "pilot" in parts:
         frames, seeds, extra = PILOT_FRAMES[machine], PILOT_SEEDS[machine], PILOT_EXTRA[machine]
-        for task in PILOT_TASKS:  # task by task, dreamer before expected: the first finish first
+        more = ("--seed", str(EXTRA_SEED))
+        phases = (("oracle", "dreamer"), ("expected",))  # the cells that choose, first
+        for methods, task in itertools.product(phases, PILOT_TASKS):
             base = Grid(tasks=(task,), action_dmax=(0,), methods=("oracle",), seeds=seeds,
                         frames=frames, flags=(*agent, *MODEL_BASED))  # fmt: skip
-            mine = [("pilot/oracle", base)]
-            for method in ("dreamer", "expected"):
-                for obs, act in PILOT_DELAYS:
-                    grid = dataclasses.replace(base, methods=(method,), K=(1,),
-                                               action_dmax=(act,), obs_dmax=obs)  # fmt: skip
-                    mine.append((f"pilot/o{obs}", grid))
+            mine = [("pilot/oracle", base)] if "oracle" in methods else []
+            for obs, act in PILOT_DELAYS:
+                grid = dataclasses.replace(base, methods=methods[-1:], K=(1,),
+                                           action_dmax=(act,), obs_dmax=obs)  # fmt: skip
+                mine.append((f"pilot/o{obs}", grid))
             out += mine
-            if extra:  # more seeds per cell, from their own base seed, after the task's cells
-                flags = ("--seed", str(EXTRA_SEED))
+            if extra:  # more seeds of the same cells, from their own base seed
                 out += [(f"pilot/x/{folder.removeprefix('pilot/')}",
-                         dataclasses.replace(g, seeds=extra, flags=(*g.flags, *flags)))
+                         dataclasses.replace(g, seeds=extra, flags=(*g.flags, *more)))
                         for folder, g in mine]  # fmt: skip
     if "table" in parts:
         if not TABLE_CELLS:

@@ -54,12 +54,13 @@ def test_the_pilot_is_oracle_dreamer_and_expected_k1_per_task_and_delay(machine)
     names = [c.name for c in pilot_cells]
     expect = []
     extra = learn_cells.PILOT_EXTRA[machine]
-    for task in learn_cells.PILOT_TASKS:
-        mine = [f"oracle/{task}-oracle"]
-        for method in ("dreamer", "expected-K1"):
+    for first, method in ((True, "dreamer"), (False, "expected-K1")):
+        for task in learn_cells.PILOT_TASKS:
+            mine = [f"oracle/{task}-oracle"] if first else []
             mine += [f"o{o}/{task}-a{a}-{method}" for o, a in learn_cells.PILOT_DELAYS]
-        expect += [f"pilot/{n}" for n in mine] + [f"pilot/x/{n}" for n in mine if extra]
-    assert names == expect  # the oracle once per task, dreamer before expected, then more seeds
+            expect += [f"pilot/{n}" for n in mine] + [f"pilot/x/{n}" for n in mine if extra]
+    # oracle and dreamer (which choose the cells) with their extra seeds on every task first
+    assert names == expect
     assert (extra, learn_cells.PILOT_SEEDS[machine] + extra) == {"cpu": (1, 3), "card": (0, 3)}[
         machine
     ]
