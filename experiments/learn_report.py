@@ -218,8 +218,19 @@ def truncate(run: Run, frames: int) -> Run:
     return dataclasses.replace(run, rows=[row for row in run.rows if row["frames"] <= frames])
 
 
+def wall_seconds(run: Run) -> float:
+    """The run's wall-clock over all its processes: ``elapsed_s`` restarts from 0 when a run is
+    resumed, so each process's last value is summed."""
+    total, last = 0.0, 0.0
+    for row in run.rows:
+        if row["elapsed_s"] < last:
+            total += last
+        last = row["elapsed_s"]
+    return total + last
+
+
 def cost_table(runs: Sequence[Run]) -> list[str]:
-    """Markdown rows: per run, its wall-clock (the last row's ``elapsed_s``), the compilation
+    """Markdown rows: per run, its wall-clock (:func:`wall_seconds`), the compilation
     in it (``compile_s`` summed), the seconds per 10k frames without compilation, and that
     rate over dreamer's."""
 
@@ -227,7 +238,7 @@ def cost_table(runs: Sequence[Run]) -> list[str]:
         return sum(row.get("compile_s") or 0.0 for row in run.rows)
 
     def rate(run: Run) -> float:
-        return (run.rows[-1]["elapsed_s"] - compiling(run)) / run.rows[-1]["frames"] * 1e4
+        return (wall_seconds(run) - compiling(run)) / run.rows[-1]["frames"] * 1e4
 
     by_label = {label(run): run for run in sorted(runs, key=lambda r: label_order(label(r)))}
     ref = rate(by_label["dreamer"]) if "dreamer" in by_label else None
@@ -235,14 +246,14 @@ def cost_table(runs: Sequence[Run]) -> list[str]:
              "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
     for name, run in by_label.items():
         ratio = "-" if ref is None else f"{rate(run) / ref:.2f}"
-        lines.append(f"| {name} | {run.rows[-1]['elapsed_s']:.0f} s | {compiling(run):.0f} s "
+        lines.append(f"| {name} | {wall_seconds(run):.0f} s | {compiling(run):.0f} s "
                      f"| {rate(run):.0f} | {ratio} |")  # fmt: skip
     return lines
 
 
 def process_hours(runs: Sequence[Run]) -> float:
-    """The wall-clock hours of ``runs`` summed (each cell one process)."""
-    return sum(run.rows[-1]["elapsed_s"] for run in runs if run.rows) / 3600
+    """The wall-clock hours of ``runs`` summed (:func:`wall_seconds`)."""
+    return sum(wall_seconds(run) for run in runs if run.rows) / 3600
 
 
 def _row_key(item: tuple[str, np.ndarray]) -> tuple:

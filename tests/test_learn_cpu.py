@@ -446,3 +446,10 @@ def test_a_pilot_seed_returns_the_mean_of_its_evaluations_in_the_last_fifth(tmp_
     np.testing.assert_allclose(pilot.tail_returns(run, 200_000), values[8:].mean(0))
     np.testing.assert_allclose(pilot.tail_returns(run, 150_000), values[6])
     assert pilot.tail_returns(run, 10_000).size == 0
+
+
+def test_wall_seconds_add_the_processes_of_a_resumed_run(tmp_path):
+    rows = [dict(frames=f, elapsed_s=e) for f, e in
+            [(1, 10.0), (2, 50.0), (3, 5.0), (4, 30.0), (5, 2.0)]]  # fmt: skip
+    run = learn_report.Run(tmp_path, dict(method="dreamer"), rows)
+    assert learn_report.wall_seconds(run) == 50.0 + 30.0 + 2.0  # resumed twice
