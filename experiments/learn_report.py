@@ -171,7 +171,7 @@ def oracle_section(runs: dict[str, Run], figdir: pathlib.Path, link: str) -> lis
         lines.append(
             f"| {task} | {frames:,} | {_mean_std(finals if finals is not None else np.zeros(0))} "
             f"| {target or '-'} | {reached} | {_mean_std(random_returns([run]))} | {ref} "
-            f"| {run.rows[-1]['elapsed_s']:.0f} s |"
+            f"| {wall_seconds(run):.0f} s |"
         )
         figures.append(plot_learning([run], task, figdir / f"oracle_{task}.png"))
         if reached == "no":
