@@ -47,6 +47,10 @@ PILOT_SEEDS = {"cpu": 2, "card": 3}
 #: ``seed + 1`` and ``seed + 2``.
 PILOT_EXTRA = {"cpu": 1, "card": 0}
 EXTRA_SEED = 100
+#: Seeds of a third run of each task's oracle (base seed 2 EXTRA_SEED, ``pilot/x2/``): the
+#: oracle is the reference of both delay cells of its task, and its spread over seeds sets most
+#: of the standard error of oracle minus dreamer (cartpole_balance: 615 to 988 over 3 seeds).
+ORACLE_EXTRA = {"cpu": 2, "card": 0}
 #: The table (part 2): cells chosen from the pilot, ``(task, observation dmax, action dmax)``
 #: (docs/decisions/benchmarks.md), 5 seeds each, TABLE_FRAMES.
 TABLE_CELLS: tuple[tuple[str, int, int], ...] = ()
@@ -106,6 +110,14 @@ def grids(parts: Sequence[str], machine: str = "cpu") -> list[tuple[str, Grid]]:
                 out += [(f"pilot/x/{folder.removeprefix('pilot/')}",
                          dataclasses.replace(g, seeds=extra, flags=(*g.flags, *more)))
                         for folder, g in mine]  # fmt: skip
+            if ORACLE_EXTRA[machine] and "oracle" in methods:
+                flags = (*base.flags, "--seed", str(2 * EXTRA_SEED))
+                out.append(
+                    (
+                        "pilot/x2/oracle",
+                        dataclasses.replace(base, seeds=ORACLE_EXTRA[machine], flags=flags),
+                    )
+                )
     if "table" in parts:
         if not TABLE_CELLS:
             raise ValueError("the table's cells are chosen by the pilot: run --parts pilot first "

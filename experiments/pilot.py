@@ -15,8 +15,8 @@ A seed's return is the mean of its evaluations over the last fifth of the frames
 the cell reached (:func:`tail_returns`).
 
 Run directories are named ``pilot/oracle/TASK-oracle`` and ``pilot/oO/TASK-aA-METHOD[-K1]``
-(``experiments.learn_cells.grids``); runs of more seeds of the same cell, under ``pilot/x/``,
-are pooled with them.
+(``experiments.learn_cells.grids``); runs of more seeds of the same cell, under ``pilot/x/``
+(and ``pilot/x2/`` for the oracle), are pooled with them.
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ LEARN_MARGIN = 200.0
 TAIL = 0.8
 #: The pilot's methods on the delayed task, by the name their run directory ends with.
 DELAYED = {"dreamer": "dreamer", "expected-K1": "expected K=1"}
-_NAME = re.compile(r"pilot/(x/)?o(\d+)/(\w+)-a(\d+)-(dreamer|expected-K1)")
+_NAME = re.compile(r"pilot/(x\d*/)?o(\d+)/(\w+)-a(\d+)-(dreamer|expected-K1)")
+_EXTRA = ("", "x/", "x2/")
 
 
 class Candidate(NamedTuple):
@@ -116,7 +117,7 @@ def candidates(runs: Mapping[str, Run]) -> dict[Candidate, dict[str, list[Run]]]
         _, obs, task, act, method = match.groups()
         cell = out.setdefault(Candidate(task, int(obs), int(act)), {})
         cell.setdefault(method, []).append(run)
-        oracle = [runs[f"pilot/{x}oracle/{task}-oracle"] for x in ("", "x/")
+        oracle = [runs[f"pilot/{x}oracle/{task}-oracle"] for x in _EXTRA
                   if f"pilot/{x}oracle/{task}-oracle" in runs]  # fmt: skip
         if oracle:
             cell["oracle"] = oracle

@@ -59,17 +59,22 @@ def test_the_pilot_is_oracle_dreamer_and_expected_k1_per_task_and_delay(machine)
             mine = [f"oracle/{task}-oracle"] if first else []
             mine += [f"o{o}/{task}-a{a}-{method}" for o, a in learn_cells.PILOT_DELAYS]
             expect += [f"pilot/{n}" for n in mine] + [f"pilot/x/{n}" for n in mine if extra]
+            if first and learn_cells.ORACLE_EXTRA[machine]:
+                expect.append(f"pilot/x2/oracle/{task}-oracle")
     # oracle and dreamer (which choose the cells) with their extra seeds on every task first
     assert names == expect
-    assert (extra, learn_cells.PILOT_SEEDS[machine] + extra) == {"cpu": (1, 3), "card": (0, 3)}[
-        machine
-    ]
+    seeds = learn_cells.PILOT_SEEDS[machine] + extra
+    oracle_seeds = seeds + learn_cells.ORACLE_EXTRA[machine]
+    assert (seeds, oracle_seeds) == {"cpu": (3, 5), "card": (3, 3)}[machine]
     for cell in pilot_cells:
         f = cell.flags
-        more = cell.name.startswith("pilot/x/")
+        more, more2 = cell.name.startswith("pilot/x/"), cell.name.startswith("pilot/x2/")
         seeds = extra if more else learn_cells.PILOT_SEEDS[machine]
+        seeds = learn_cells.ORACLE_EXTRA[machine] if more2 else seeds
         assert _flag(f, "--seeds") == str(seeds)
-        assert ("--seed" in f) == more and (not more or _flag(f, "--seed") == "100")
+        assert ("--seed" in f) == (more or more2)
+        if more or more2:
+            assert _flag(f, "--seed") == ("100" if more else "200")
         assert _flag(f, "--frames") == str(learn_cells.PILOT_FRAMES[machine])
         assert _flag(f, "--preset") == {"cpu": "debug", "card": "size1m"}[machine]
         assert _flag(f, "--obs") == "proprio" and _flag(f, "--train-ratio") == "64"
@@ -77,7 +82,7 @@ def test_the_pilot_is_oracle_dreamer_and_expected_k1_per_task_and_delay(machine)
         if "oracle" in cell.name:
             assert "--obs-delay" not in f and _flag(f, "--method") == "oracle"
             continue
-        obs = cell.name.removeprefix("pilot/x/").removeprefix("pilot/").split("/")[0][1:]
+        obs = cell.name.split("/")[-2][1:]
         act = cell.name.split("-a")[-1].split("-")[0]
         assert _flag(f, "--obs-delay") == f"uniform:{obs}"
         assert _flag(f, "--action-delay") == f"uniform:{act}"
@@ -329,7 +334,13 @@ def test_the_pilot_judges_each_candidate_by_its_rule(tmp_path):
         method="dreamer",
         task="cartpole_balance",
         n=5,
-    )  # fmt: skip  (more seeds of the same cell)
+    )  # more seeds of the same cell
+    oracle2 = _run(root, "pilot/x2/oracle/cartpole_balance-oracle", rng, method="oracle",
+                   task="cartpole_balance", n=5)  # fmt: skip
+    for row in oracle2:
+        row["eval_return"] = rng.normal(800.0, 15.0, 3).tolist()
+    path = root / "pilot/x2/oracle/cartpole_balance-oracle/metrics.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in oracle2))
     _pilot_runs(root, rng, "cartpole_balance", 4, 2, 800.0, 795.0)  # the same oracle
     _pilot_runs(root, rng, "walker_stand", 8, 4, 150.0, 50.0)
     finished = learn_report.report.find_runs(root)[0]
@@ -341,7 +352,7 @@ def test_the_pilot_judges_each_candidate_by_its_rule(tmp_path):
     verdicts = {c: pilot.judge(c, r) for c, r in by_cell.items()}
     v = verdicts[pilot.Candidate("cartpole_balance", 8, 4)]
     assert v.frames == 80_000  # dreamer stopped an evaluation early: all read at 80k
-    oracle = np.asarray(hurt["oracle"][3]["eval_return"])
+    oracle = np.asarray(hurt["oracle"][3]["eval_return"] + oracle2[3]["eval_return"])
     dreamer = np.asarray(hurt["dreamer"][3]["eval_return"] + more[3]["eval_return"])  # pooled
     np.testing.assert_array_equal(v.oracle, oracle)
     ref = stats.ttest_ind(oracle, dreamer, equal_var=False)
@@ -357,7 +368,9 @@ def test_the_pilot_judges_each_candidate_by_its_rule(tmp_path):
     assert v.learns and v.hurts and v.chosen  # random returns are below 100 here
     v = verdicts[pilot.Candidate("cartpole_balance", 4, 2)]
     assert v.learns and not v.hurts and not v.chosen and v.frames == 100_000
-    np.testing.assert_array_equal(v.oracle, hurt["oracle"][-1]["eval_return"])
+    np.testing.assert_array_equal(
+        v.oracle, hurt["oracle"][-1]["eval_return"] + oracle2[-1]["eval_return"]
+    )
     v = verdicts[pilot.Candidate("walker_stand", 8, 4)]
     assert v.hurts and not v.learns and not v.chosen  # 150 is not 200 above a random < 100
 
