@@ -193,7 +193,7 @@ def section(
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | --- |",
     ]
     for v in verdicts:
-        gap = "-" if v.gap is None else f"{v.gap[0]:+.1f} ± {v.gap[1]:.1f}, p = {v.gap[2]:.2f}"
+        gap = "-" if v.gap is None else f"{v.gap[0]:+.1f} ± {v.gap[1]:.1f}, p = {v.gap[2]:.2g}"
         rand = "-" if v.random.size == 0 else report.format_cell(v.random, "return")
         yes = lambda b: "yes" if b else "no"  # noqa: E731
         lines.append(
