@@ -466,3 +466,19 @@ def test_wall_seconds_add_the_processes_of_a_resumed_run(tmp_path):
             [(1, 10.0), (2, 50.0), (3, 5.0), (4, 30.0), (5, 2.0)]]  # fmt: skip
     run = learn_report.Run(tmp_path, dict(method="dreamer"), rows)
     assert learn_report.wall_seconds(run) == 50.0 + 30.0 + 2.0  # resumed twice
+
+
+def test_the_command_line_lists_the_pilot_and_refuses_a_report_without_results(tmp_path, capsys):
+    from experiments import learn_cpu
+
+    root = tmp_path / "runs"
+    assert learn_cpu.main(["--dry-run", "--root", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "== cell 1/" in out and "pilot/oracle/cartpole_balance-oracle: new" in out
+    assert not root.exists()  # a dry run makes nothing
+    missing = tmp_path / "none"
+    assert learn_cpu.main(["--report-only", "--results", str(missing), "--root", str(root)]) == 2
+    assert f"{missing} holds no runs" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        learn_cpu.main(["--parts", "everything"])
+    assert "invalid choice: 'everything'" in capsys.readouterr().err
