@@ -22,9 +22,9 @@ pack() {
     mv "$out/learn-runs.tgz.tmp" "$out/learn-runs.tgz"
 }
 (while sleep 60; do pack; done) &
+copier=$!
 # --foreground: timeout signals learn_cpu alone, which passes one SIGTERM to each cell (a second,
 # from timeout's process group, would stop the cells without saving)
-copier=$!
 timeout --foreground -s TERM -k 60 "${LIMIT_S:-480}" python3 -m experiments.learn_cpu --machine card \
   --root "$root" --parts ${PARTS:-pilot} --jobs "${JOBS:-10}" --no-report >"$out/learn.out" 2>&1
 echo "learn_cpu exit $?" >>"$out/learn.out"

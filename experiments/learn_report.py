@@ -13,6 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from experiments import dreamerv3_scores, learn_cells, pilot, plot, report
+from experiments.fidelity import bounds
 from experiments.learn_cells import (
     COMMON,
     DELAYED_FRAMES,
@@ -350,9 +351,10 @@ def pilot_section(runs: dict[str, Run], results: pathlib.Path, figdir: pathlib.P
     verdicts = [pilot.judge(cell, cell_runs) for cell, cell_runs in by_cell.items()]
     ceilings = {}
     for cell in by_cell:
-        path = results.parent / "ceilings" / f"{cell.task}-proprio" / f"obs{cell.obs}-act{cell.act}"
-        if (path / "ceiling.json").exists():
-            ceilings[cell] = json.loads((path / "ceiling.json").read_text())
+        path = bounds.cell_dir(results.parent / "ceilings", cell.task, "proprio", cell.obs,
+                               cell.act) / f"{bounds.CEILING}.json"  # fmt: skip
+        if path.exists():
+            ceilings[cell] = json.loads(path.read_text())
     tasks = dict.fromkeys(cell.task for cell in by_cell)
     figures = [pilot.plot_task(t, by_cell, figdir / f"pilot_{t}.png") for t in tasks]
     return pilot.section(verdicts, ceilings, figures, link)

@@ -383,6 +383,18 @@ def test_the_pilot_judges_each_candidate_by_its_rule(tmp_path):
         assert (out.with_suffix("") / f"pilot_{task}.png").read_bytes()[:8] == PNG
         assert f"(learning-cpu/pilot_{task}.png)" in text
 
+    # a cell's physics ceiling, where the fidelity command wrote one beside the results
+    gains = {"executed-vs-issued": {"present": [0.5, 0.1]},
+             "all_paths-vs-latent": {"present": [0.25, 0.05]}}  # fmt: skip
+    ceiling = tmp_path / "ceilings" / "walker_stand-proprio" / "obs8-act4" / "ceiling.json"
+    ceiling.parent.mkdir(parents=True)
+    ceiling.write_text(json.dumps({"gains": gains}))
+    text = learn_report.write_report(root, out, ["--report-only"])
+    row = next(x for x in text.splitlines() if x.startswith("| walker_stand, obs U[0, 8]"))
+    assert row.endswith("| 0.5 ± 0.1; 0.25 ± 0.05 | **no** |")
+    row = next(x for x in text.splitlines() if x.startswith("| cartpole_balance, obs U[0, 8]"))
+    assert row.endswith("| - | **yes** |")  # no ceiling for this cell
+
 
 def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monkeypatch):
     monkeypatch.setattr(learn_cells, "TABLE_CELLS", (("cartpole_balance", 4, 2),))

@@ -22,6 +22,13 @@ BOUNDED_BY = {
 }
 
 
+def cell_dir(root: Path, task: str, obs: str, dmax_obs: int, d: int, tag: str = "") -> Path:
+    """``root/<task>-<obs>/obs<N>[c]-act<d>[-rho<r>-s<s>]``: the folder of a fidelity cell and
+    of its ceiling file (``experiments.fidelity.run.cell_tag`` makes ``tag``)."""
+    law, rest = (tag[:1], tag[1:]) if tag.startswith("c") else ("", tag)
+    return root / f"{task}-{obs}" / f"obs{dmax_obs}{law}-act{d}{rest}"
+
+
 def load_ceilings(root: Path) -> dict[str, dict]:
     """``{cell: ceiling result}`` of every ``ceiling.json`` under ``root``."""
     out = {}

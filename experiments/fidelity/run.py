@@ -41,6 +41,7 @@ from delayjax.dreamer import preset
 from delayjax.expected import expected_latent_plan
 from experiments.fidelity import bench, ceiling, report, variants
 from experiments.fidelity import data as fdata
+from experiments.fidelity.bounds import cell_dir
 
 OBS_LAWS = ("uniform", "constant")
 
@@ -191,12 +192,6 @@ def cell_tag(args: argparse.Namespace) -> str:
     if args.behaviour != fdata.Behaviour():
         tag += f"-rho{args.behaviour.rho:g}-s{args.behaviour.sigma:g}"
     return tag
-
-
-def cell_dir(root: Path, task: str, obs: str, dmax_obs: int, d: int, tag: str = "") -> Path:
-    """``root/<task>-<obs>/obs<N>[c]-act<d>[-rho<r>-s<s>]``."""
-    law, rest = (tag[:1], tag[1:]) if tag.startswith("c") else ("", tag)
-    return root / f"{task}-{obs}" / f"obs{dmax_obs}{law}-act{d}{rest}"
 
 
 def settings(args: argparse.Namespace, task: str, d: int) -> dict:
