@@ -52,18 +52,32 @@ EXTRA_SEED = 100
 #: of the standard error of oracle minus dreamer (cartpole_balance: 615 to 988 over 3 seeds).
 ORACLE_EXTRA = {"cpu": 2, "card": 0}
 #: The table (part 2): cells chosen from the pilot, ``(task, observation dmax, action dmax)``
-#: (docs/decisions/benchmarks.md), 5 seeds each, TABLE_FRAMES.
-TABLE_CELLS: tuple[tuple[str, int, int], ...] = ()
+#: (docs/decisions/benchmarks.md), TABLE_SEEDS seeds each, TABLE_FRAMES.
+TABLE_CELLS: tuple[tuple[str, int, int], ...] = (
+    ("cartpole_balance", 8, 4),
+    ("cartpole_balance", 4, 2),
+)
 TABLE_FRAMES = {"cpu": 100_000, "card": 100_000}
 TABLE_SEEDS = 5
+#: Base seed of the table's first run of each row, away from the pilot's (0, 100, 200): the
+#: cells were chosen on the pilot's seeds, so the table measures them on fresh ones. A row run
+#: in several parts (:data:`TABLE_EXPECTED`) adds EXTRA_SEED per part, under ``table/xJ/``.
+TABLE_SEED = 1000
 #: The table's rows besides oracle: world-model methods, then expected per variant (folder
-#: suffix, K, flags), then the model-free baselines (at their own update rates).
+#: suffix, K, flags, seeds per run), then the model-free baselines (at their own update rates).
 TABLE_MODEL_BASED = ("dreamer", "extended", "latent")
 PAPER_FLAGS = ("--execution-model", "paper", "--prior", "open_loop")
 COLLAPSED = ("--execution-model", "collapsed")
 #: K = 4 runs the collapsed chain: the exact one costs 17x dreamer's update at the debug size
-#: (docs/decisions/benchmarks.md), and the fidelity table found the two level.
-TABLE_EXPECTED = (("", 1, ()), ("", 2, ()), ("", 4, COLLAPSED), ("-paper", 2, PAPER_FLAGS))
+#: (docs/decisions/benchmarks.md), and the fidelity table found the two level. The expected
+#: rows cost 4 to 7 times dreamer's update, so their 5 seeds run in parts of 2 (K = 4: 1) that
+#: each finish within a working stretch of three hours on the 2-core CPU.
+TABLE_EXPECTED = (
+    ("", 1, (), 2),
+    ("", 2, (), 2),
+    ("", 4, COLLAPSED, 1),
+    ("-paper", 2, PAPER_FLAGS, 2),
+)
 TABLE_MODEL_FREE = ("memoryless", "dcac", "dtrpo")
 PARTS = ("oracle", "delayed", "pilot", "table")
 SEEDS = 3
@@ -122,19 +136,38 @@ def grids(parts: Sequence[str], machine: str = "cpu") -> list[tuple[str, Grid]]:
         if not TABLE_CELLS:
             raise ValueError("the table's cells are chosen by the pilot: run --parts pilot first "
                              "and set experiments.learn_cells.TABLE_CELLS")  # fmt: skip
-        frames = TABLE_FRAMES[machine]
         for task, obs, act in TABLE_CELLS:
-            base = Grid(tasks=(task,), action_dmax=(act,), methods=("oracle",),
-                        seeds=TABLE_SEEDS, frames=frames, obs_dmax=obs,
-                        flags=(*agent, *MODEL_BASED))  # fmt: skip
-            out.append(("table/oracle", base))
-            for suffix, k, flags in TABLE_EXPECTED:
-                grid = dataclasses.replace(base, methods=("expected",), K=(k,),
-                                           expected_flags=flags)  # fmt: skip
-                out.append((f"table/o{obs}{suffix}", grid))
-            out.append((f"table/o{obs}", dataclasses.replace(base, methods=TABLE_MODEL_BASED)))
-            free = dataclasses.replace(base, methods=TABLE_MODEL_FREE, flags=agent)
-            out.append((f"table/o{obs}", free))
+            out += table_grids(task, obs, act, agent, TABLE_FRAMES[machine])
+    return out
+
+
+def table_grids(task: str, obs: int, act: int, agent: tuple[str, ...], frames: int
+                ) -> list[tuple[str, Grid]]:  # fmt: skip
+    """The table's runs of one cell in run order: the oracle, dreamer and latent (the rows of
+    the paper's ordering), expected per :data:`TABLE_EXPECTED`, extended, the model-free
+    baselines."""
+    base = Grid(tasks=(task,), action_dmax=(act,), methods=("oracle",), seeds=TABLE_SEEDS,
+                frames=frames, obs_dmax=obs, flags=(*agent, *MODEL_BASED))  # fmt: skip
+    row = lambda method: dataclasses.replace(base, methods=(method,))  # noqa: E731
+    out = [*in_parts("oracle", base), *in_parts(f"o{obs}", row("dreamer"))]
+    out += in_parts(f"o{obs}", row("latent"))
+    for suffix, k, flags, per_run in TABLE_EXPECTED:
+        grid = dataclasses.replace(base, methods=("expected",), K=(k,), expected_flags=flags)
+        out += in_parts(f"o{obs}{suffix}", grid, per_run)
+    out += in_parts(f"o{obs}", row("extended"))
+    free = dataclasses.replace(base, methods=TABLE_MODEL_FREE, flags=agent)
+    return out + in_parts(f"o{obs}", free)
+
+
+def in_parts(folder: str, grid: Grid, per_run: int = TABLE_SEEDS) -> list[tuple[str, Grid]]:
+    """``grid``'s seeds as runs of at most ``per_run`` seeds: ``("table/FOLDER", first)``, then
+    ``("table/xJ/FOLDER", part J)``; part J has base seed ``TABLE_SEED + J * EXTRA_SEED``. The
+    report pools the parts of a row."""
+    out = []
+    for j, start in enumerate(range(0, grid.seeds, per_run)):
+        flags = (*grid.flags, "--seed", str(TABLE_SEED + j * EXTRA_SEED))
+        part = dataclasses.replace(grid, seeds=min(per_run, grid.seeds - start), flags=flags)
+        out.append((f"table/x{j}/{folder}" if j else f"table/{folder}", part))
     return out
 
 

@@ -8,6 +8,7 @@ import dataclasses
 import datetime
 import json
 import pathlib
+import re
 from collections.abc import Sequence
 
 import numpy as np
@@ -231,9 +232,9 @@ def wall_seconds(run: Run) -> float:
 
 
 def cost_table(runs: Sequence[Run]) -> list[str]:
-    """Markdown rows: per run, its wall-clock (:func:`wall_seconds`), the compilation
-    in it (``compile_s`` summed), the seconds per 10k frames without compilation, and that
-    rate over dreamer's."""
+    """Markdown rows: per run (each part of a row), its seeds, its wall-clock
+    (:func:`wall_seconds`), the compilation in it (``compile_s`` summed), the seconds per 10k
+    frames without compilation, and that rate per seed over dreamer's per seed."""
 
     def compiling(run: Run) -> float:
         return sum(row.get("compile_s") or 0.0 for row in run.rows)
@@ -241,14 +242,17 @@ def cost_table(runs: Sequence[Run]) -> list[str]:
     def rate(run: Run) -> float:
         return (wall_seconds(run) - compiling(run)) / run.rows[-1]["frames"] * 1e4
 
-    by_label = {label(run): run for run in sorted(runs, key=lambda r: label_order(label(r)))}
-    ref = rate(by_label["dreamer"]) if "dreamer" in by_label else None
-    lines = ["| method | wall-clock | compilation | s per 10k frames | / dreamer |",
-             "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
-    for name, run in by_label.items():
-        ratio = "-" if ref is None else f"{rate(run) / ref:.2f}"
-        lines.append(f"| {name} | {wall_seconds(run):.0f} s | {compiling(run):.0f} s "
-                     f"| {rate(run):.0f} | {ratio} |")  # fmt: skip
+    def per_seed(run: Run) -> float:
+        return rate(run) / max(int(run.config.get("seeds") or 1), 1)
+
+    ordered = sorted(runs, key=lambda r: label_order(label(r)))
+    ref = next((per_seed(run) for run in ordered if label(run) == "dreamer"), None)
+    head = "| method | seeds | wall-clock | compilation | s per 10k frames | per seed / dreamer |"
+    lines = [head, "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    for run in ordered:
+        ratio = "-" if ref is None else f"{per_seed(run) / ref:.2f}"
+        lines.append(f"| {label(run)} | {run.config.get('seeds', '?')} | {wall_seconds(run):.0f} s "
+                     f"| {compiling(run):.0f} s | {rate(run):.0f} | {ratio} |")  # fmt: skip
     return lines
 
 
@@ -264,19 +268,46 @@ def _row_key(item: tuple[str, np.ndarray]) -> tuple:
 def table_section(runs: dict[str, Run], figdir: pathlib.Path, link: str, machine_name: str
                   ) -> list[str]:  # fmt: skip
     """Part 2: one :func:`delayed_section` per chosen cell of :data:`TABLE_CELLS` that has
-    runs (``table/oO[-paper]/TASK-aA-*`` and the task's ``table/oracle``)."""
+    runs (``table/[xJ/]oO[-paper]/TASK-aA-*`` and the task's ``table/[xJ/]oracle``), the parts
+    of a row pooled (:func:`merge_parts`) and each seed scored by the pilot's tail mean."""
     lines = []
     for task, obs, act in learn_cells.TABLE_CELLS:
-        mine = [run for name, run in sorted(runs.items())
-                if name == f"table/oracle/{task}-oracle"
-                or (name.split("/")[1] in (f"o{obs}", f"o{obs}-paper")
-                    and name.split("/")[2].startswith(f"{task}-a{act}-"))]  # fmt: skip
-        mine = [run for run in mine if len(series(run, "eval_return")[0])]
-        if len(mine) > 1:
+        mine = re.compile(rf"table/(x\d+/)?(oracle/{task}-oracle|o{obs}(-paper)?/{task}-a{act}-.+)")
+        chosen = [run for name, run in sorted(runs.items()) if mine.fullmatch(name)]
+        chosen = [run for run in chosen if len(series(run, "eval_return")[0])]
+        if len(chosen) > 1:
             title = f"Table: {task}, observation U[0, {obs}], action U[0, {act}]"
             planned = learn_cells.TABLE_FRAMES[machine_name]
-            lines += delayed_section(mine, figdir, link, title, planned, f"table_o{obs}")
+            lines += delayed_section(chosen, figdir, link, title, planned, f"table_o{obs}",
+                                     tail=True)  # fmt: skip
     return lines
+
+
+def merge_parts(runs: Sequence[Run]) -> list[Run]:
+    """The runs of one row (same label and column) as one run whose per-seed values are the
+    parts' concatenated, at the frames every part reached; its path, config and scalars
+    (``elapsed_s``, ...) are its first part's. A row of one run is returned as it is."""
+    groups: dict[tuple, list[Run]] = {}
+    for run in runs:
+        groups.setdefault((label(run), report.group_of(run)), []).append(run)
+    out = []
+    for group in groups.values():
+        if len(group) == 1:
+            out.append(group[0])
+            continue
+        by_frames = [{row["frames"]: row for row in run.rows} for run in group]
+        rows = []
+        for frames in sorted(set.intersection(*(set(b) for b in by_frames))):
+            parts = [b[frames] for b in by_frames]
+            row = dict(parts[0])
+            for key, value in row.items():
+                if isinstance(value, list) and all(isinstance(p.get(key), list) for p in parts):
+                    row[key] = [v for p in parts for v in p[key]]
+            rows.append(row)
+        seeds = sum(int(run.config.get("seeds") or 0) for run in group)
+        out.append(dataclasses.replace(group[0], config={**group[0].config, "seeds": seeds},
+                                       rows=rows))  # fmt: skip
+    return out
 
 
 def delayed_section(
@@ -286,17 +317,28 @@ def delayed_section(
     title: str = f"{DELAYED_TASK} with random delays: observation U[0, 8], action U[0, 4]",
     planned: int = DELAYED_FRAMES,
     prefix: str = "delayed",
+    tail: bool = False,
 ) -> list[str]:
     """A delayed cell's table (every method a row), every run read at :func:`common_frames`
-    (so that a cell stopped early for time is compared with the others at equal frames)."""
+    (so that a cell stopped early for time is compared with the others at equal frames), the
+    runs of a row pooled (:func:`merge_parts`). A seed's return is its last evaluation, or
+    with ``tail`` the mean of its evaluations over the last fifth (:func:`pilot.tail_returns`)."""
     frames = common_frames(runs)
     short = sorted(f"`{run.path.name}` ({run.rows[-1]['frames']:,})" for run in runs
                    if not (run.path / "done").exists())  # fmt: skip
-    runs = report.spread_oracle([truncate(run, frames) for run in runs])
-    finals = report.pool(runs, report.final_return, lambda run: "final")
+    parts = [truncate(run, frames) for run in runs]
+    runs = report.spread_oracle(merge_parts(parts))
+
+    def score(run: Run) -> np.ndarray | None:
+        return pilot.tail_returns(run, frames) if tail else report.final_return(run)
+
+    finals = report.pool(runs, score, lambda run: "final")
     finals = {row: v for (row, _), v in finals.items()}
-    rand = random_returns(runs)
+    rand = random_returns(parts)
     when = f"at {frames:,} frames, the last evaluation every cell reached"
+    if tail:
+        when = (f"per seed, the mean of its evaluations over the last fifth of {frames:,} "
+                "frames (the last evaluation every cell reached)")  # fmt: skip
     if short:
         when += f" (stopped before the {planned:,} planned, for time: {', '.join(short)})"
     lines = [
@@ -306,7 +348,7 @@ def delayed_section(
         f"(the undelayed oracle is a reference). Random policy: {_mean_std(rand)} "
         f"({rand.size} episodes). The other tables and the curves are cut at the same frames.",
         "",
-        report.return_table(runs),
+        report.return_table(runs, score),
         "Per seed: "
         + "; ".join(
             f"{row} {', '.join(f'{v:.0f}' for v in values)}"
@@ -331,10 +373,12 @@ def delayed_section(
         "### Training budget",
         "",
         report.budget_table(runs),
-        "Wall-clock of each cell, its seeds together, in the run that made it (cells shared the "
-        "cores with one other cell, so the ratios to dreamer are rough):",
+        "Wall-clock of each run, its seeds together (a row of several runs lists each), in the "
+        "process that made it. Runs shared the cores with one other run, and the seeds of a run "
+        "are vmapped, so the ratios per seed to dreamer are rough; the update cost measured in "
+        "one run is the benchmark's (`delayed_update.md`):",
         "",
-        *cost_table(runs),
+        *cost_table(parts),
         "",
     ]
     figures = report.write_figures(runs, figdir / f"{prefix}.md")

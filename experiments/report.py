@@ -179,10 +179,13 @@ def _layout(runs: Sequence[Run]) -> tuple[list[str], list[Group]]:
     return rows, sorted({group_of(run) for run in runs})
 
 
-def return_table(runs: Sequence[Run]) -> str:
-    """Table 1: final ``eval_return`` per method label (rows) and (task, action dmax) column."""
+def return_table(
+    runs: Sequence[Run], stat: Callable[[Run], np.ndarray | None] = final_return
+) -> str:
+    """Table 1: final ``eval_return`` (or ``stat``'s ``[S]`` per run) per method label (rows) and
+    (task, action dmax) column."""
     rows, groups = _layout(runs)
-    cells = pool(runs, final_return, lambda run: column_name(group_of(run)))
+    cells = pool(runs, stat, lambda run: column_name(group_of(run)))
     columns = [column_name(g) for g in groups]
     return markdown_table(cells, rows, columns, higher=True, kind="return")
 

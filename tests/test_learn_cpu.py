@@ -5,6 +5,7 @@ the DreamerV3 paper's table."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -98,33 +99,51 @@ def test_the_table_needs_the_pilots_choice_then_runs_every_row(monkeypatch):
     monkeypatch.setattr(
         learn_cells, "TABLE_CELLS", (("cartpole_balance", 4, 2), ("finger_spin", 8, 4))
     )
-    table = {c.name: c.flags for c in learn_cells.all_cells(["table"])}
+    cells = learn_cells.all_cells(["table"])
+    table = {c.name: c.flags for c in cells}
+    assert len(table) == len(cells)  # no run twice
     for task, o, a in learn_cells.TABLE_CELLS:
         rows = {
-            f"table/oracle/{task}-oracle": "oracle",
-            **{f"table/o{o}/{task}-a{a}-{m}": m for m in
+            f"{task}-oracle": ("oracle", "oracle"),
+            **{f"{task}-a{a}-{m}": (f"o{o}", m) for m in
                ("dreamer", "extended", "latent", "memoryless", "dcac", "dtrpo")},
-            **{f"table/o{o}/{task}-a{a}-expected-K{k}": "expected" for k in (1, 2, 4)},
-            f"table/o{o}-paper/{task}-a{a}-expected-K2": "expected",
+            **{f"{task}-a{a}-expected-K{k}": (f"o{o}", "expected") for k in (1, 2, 4)},
+            f"{task}-a{a}-expected-K2-paper": (f"o{o}-paper", "expected"),
         }  # fmt: skip
-        for name, method in rows.items():
-            f = table.pop(name)
-            assert _flag(f, "--method") == method and _flag(f, "--seeds") == "5", name
-            assert _flag(f, "--frames") == str(learn_cells.TABLE_FRAMES["cpu"])
-            model_free = method in ("memoryless", "dcac", "dtrpo")
-            assert ("--train-ratio" in f) != model_free, name
-            if method != "oracle":
-                assert _flag(f, "--obs-delay") == f"uniform:{o}"
-                assert _flag(f, "--action-delay") == f"uniform:{a}"
-            paper, k4 = "-paper/" in name, name.endswith("-K4")
-            assert ("--execution-model" in f) == (paper or k4), name
-            if k4:
-                assert _flag(f, "--execution-model") == "collapsed"
-            if paper:
-                assert (
-                    _flag(f, "--execution-model") == "paper" and _flag(f, "--prior") == "open_loop"
-                )
+        for name, (folder, method) in rows.items():
+            name = name.removesuffix("-paper")
+            parts = {n: f for n, f in table.items()
+                     if re.fullmatch(rf"table/(x\d+/)?{folder}/{name}", n)}  # fmt: skip
+            for n in parts:
+                table.pop(n)
+            # 5 fresh seeds in all, in runs of distinct base seeds away from the pilot's
+            seeds = {int(_flag(f, "--seed")): int(_flag(f, "--seeds")) for f in parts.values()}
+            assert sum(seeds.values()) == learn_cells.TABLE_SEEDS == 5, name
+            starts = sorted(seeds)
+            assert starts == [1000 + 100 * j for j in range(len(starts))], name
+            assert f"table/{folder}/{name}" in parts  # the first part has no xJ/
+            for j in range(1, len(starts)):
+                assert f"table/x{j}/{folder}/{name}" in parts
+            # a part of the expected rows finishes within a working stretch
+            assert len(parts) == (1 if method != "expected" else 5 if "K4" in name else 3), name
+            for f in parts.values():
+                assert _flag(f, "--method") == method, name
+                assert _flag(f, "--frames") == str(learn_cells.TABLE_FRAMES["cpu"])
+                model_free = method in ("memoryless", "dcac", "dtrpo")
+                assert ("--train-ratio" in f) != model_free, name
+                if method != "oracle":
+                    assert _flag(f, "--obs-delay") == f"uniform:{o}"
+                    assert _flag(f, "--action-delay") == f"uniform:{a}"
+                paper, k4 = folder.endswith("-paper"), name.endswith("-K4")
+                assert ("--execution-model" in f) == (paper or k4), name
+                if k4:
+                    assert _flag(f, "--execution-model") == "collapsed"
+                if paper:
+                    assert _flag(f, "--execution-model") == "paper"
+                    assert _flag(f, "--prior") == "open_loop"
     assert table == {}  # no other cell
+    first = [c.name.rsplit("-", 1)[-1] for c in cells[:4]]
+    assert first == ["oracle", "dreamer", "latent", "K1"]  # the paper's ordering first
 
 
 def test_publish_keeps_the_per_seed_files_and_restore_lets_the_grid_skip(tmp_path):
@@ -401,41 +420,50 @@ def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monke
     rng = np.random.default_rng(5)
     root = tmp_path / "runs"
     cell = "table/o4/cartpole_balance-a2"
-    specs = {  # row: (run directory, method, K, execution model, mean return)
-        "oracle": ("table/oracle/cartpole_balance-oracle", "oracle", None, "exact", 900.0),
-        "dreamer": (f"{cell}-dreamer", "dreamer", None, "exact", 300.0),
-        "extended": (f"{cell}-extended", "extended", None, "exact", 310.0),
-        "latent": (f"{cell}-latent", "latent", None, "exact", 500.0),
-        "expected K=1": (f"{cell}-expected-K1", "expected", 1, "exact", 520.0),
-        "expected K=2": (f"{cell}-expected-K2", "expected", 2, "exact", 700.0),
-        "expected K=4 (collapsed)": (f"{cell}-expected-K4", "expected", 4, "collapsed", 710.0),
-        "expected K=2 (paper)": ("table/o4-paper/cartpole_balance-a2-expected-K2", "expected", 2,
-                                 "paper", 690.0),
-        "memoryless": (f"{cell}-memoryless", "memoryless", None, "exact", 200.0),
-        "dcac": (f"{cell}-dcac", "dcac", None, "exact", 250.0),
-        "dtrpo": (f"{cell}-dtrpo", "dtrpo", None, "exact", 150.0),
+    specs = {  # row: (run directories, method, K, execution model, mean return)
+        "oracle": (["table/oracle/cartpole_balance-oracle"], "oracle", None, "exact", 900.0),
+        "dreamer": ([f"{cell}-dreamer"], "dreamer", None, "exact", 300.0),
+        "extended": ([f"{cell}-extended"], "extended", None, "exact", 310.0),
+        "latent": ([f"{cell}-latent"], "latent", None, "exact", 500.0),
+        # a row run in two parts, pooled
+        "expected K=1": ([f"{cell}-expected-K1", "table/x1/o4/cartpole_balance-a2-expected-K1"],
+                         "expected", 1, "exact", 520.0),
+        "expected K=2": ([f"{cell}-expected-K2"], "expected", 2, "exact", 700.0),
+        "expected K=4 (collapsed)": ([f"{cell}-expected-K4"], "expected", 4, "collapsed", 710.0),
+        "expected K=2 (paper)": (["table/o4-paper/cartpole_balance-a2-expected-K2"], "expected",
+                                 2, "paper", 690.0),
+        "memoryless": ([f"{cell}-memoryless"], "memoryless", None, "exact", 200.0),
+        "dcac": ([f"{cell}-dcac"], "dcac", None, "exact", 250.0),
+        "dtrpo": ([f"{cell}-dtrpo"], "dtrpo", None, "exact", 150.0),
     }  # fmt: skip
     finals = {}
-    for row, (path, method, k, model, level) in specs.items():
-        rows = _run(root, path, rng, method=method, task="cartpole_balance", K=k,
-                    action_delay="uniform:2", n=5)  # fmt: skip
-        config = json.loads((root / path / "config.json").read_text())
-        config["flags"]["execution_model"] = model
-        (root / path / "config.json").write_text(json.dumps(config))
-        for r in rows:
-            r["eval_return"] = rng.normal(level, 10.0, 3).tolist()
-        (root / path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-        finals[row] = np.asarray(rows[-1]["eval_return"])
+    for row, (paths, method, k, model, level) in specs.items():
+        parts = []
+        for path in paths:
+            rows = _run(root, path, rng, method=method, task="cartpole_balance", K=k,
+                        action_delay="uniform:2", n=10)  # fmt: skip
+            config = json.loads((root / path / "config.json").read_text())
+            config["flags"]["execution_model"] = model
+            (root / path / "config.json").write_text(json.dumps(config))
+            for r in rows:
+                r["eval_return"] = rng.normal(level, 10.0, 3).tolist()
+            (root / path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+            # a seed's score: its evaluations at 180k and 200k, the last fifth of 200k frames
+            parts.append(np.mean([r["eval_return"] for r in rows[-2:]], axis=0))
+        finals[row] = np.concatenate(parts)
     # a cell of another task or delay is not this table's
     _run(root, "table/o8/cartpole_balance-a4-dreamer", rng, method="dreamer",
          task="cartpole_balance", n=5)  # fmt: skip
     out = tmp_path / "results" / "learning-cpu.md"
     text = learn_report.write_report(root, out, ["--report-only"])
     assert "## Table: cartpole_balance, observation U[0, 4], action U[0, 2], per message" in text
+    assert "the mean of its evaluations over the last fifth of 200,000 frames" in text
     assert "| cartpole_balance a≤2 |" in text and "a≤4" not in text
     per_seed = next(x for x in text.splitlines() if x.startswith("Per seed: "))
     assert f"dtrpo {', '.join(f'{v:.0f}' for v in finals['dtrpo'])}" in per_seed
     assert per_seed.index("dtrpo") < per_seed.index("dreamer") < per_seed.index("expected K=1")
+    assert f"expected K=1 {', '.join(f'{v:.0f}' for v in finals['expected K=1'])};" in per_seed
+    assert finals["expected K=1"].size == 6
     pairs = [("expected K=1", "latent"), ("latent", "dreamer"), ("expected K=2", "expected K=1"),
              ("expected K=4 (collapsed)", "expected K=2"),
              ("expected K=2", "expected K=2 (paper)"),
@@ -447,17 +475,18 @@ def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monke
     assert (out.with_suffix("") / "table_o4_cartpole_balance_a2_eval_return.png").exists()
 
 
-def test_the_cost_table_takes_compilation_out_and_divides_by_dreamer(tmp_path):
-    def run(method, elapsed, compile_s, frames):
+def test_the_cost_table_takes_compilation_out_and_divides_by_dreamer_per_seed(tmp_path):
+    def run(method, elapsed, compile_s, frames, seeds=1):
         rows = [dict(frames=frames // 2, elapsed_s=elapsed / 2, compile_s=compile_s),
                 dict(frames=frames, elapsed_s=elapsed, compile_s=0.0)]  # fmt: skip
-        return learn_report.Run(tmp_path, dict(method=method, K=None), rows)
+        return learn_report.Run(tmp_path, dict(method=method, K=None, seeds=seeds), rows)
 
-    lines = learn_report.cost_table([run("latent", 700.0, 100.0, 50_000),
-                                  run("dreamer", 400.0, 100.0, 50_000)])  # fmt: skip
-    # dreamer: (400 - 100) / 50k frames = 60 s per 10k; latent: 600 / 5 = 120, twice dreamer's
-    assert lines[2:] == ["| dreamer | 400 s | 100 s | 60 | 1.00 |",
-                         "| latent | 700 s | 100 s | 120 | 2.00 |"]  # fmt: skip
+    lines = learn_report.cost_table([run("latent", 700.0, 100.0, 50_000, seeds=2),
+                                     run("dreamer", 400.0, 100.0, 50_000, seeds=4)])  # fmt: skip
+    # dreamer: (400 - 100) / 50k frames = 60 s per 10k, 15 per seed; latent: 600 / 5 = 120 for
+    # its 2 seeds, 60 per seed: 4 times dreamer's
+    assert lines[2:] == ["| dreamer | 4 | 400 s | 100 s | 60 | 1.00 |",
+                         "| latent | 2 | 700 s | 100 s | 120 | 4.00 |"]  # fmt: skip
     two = [run("dreamer", 1800.0, 0.0, 10), run("latent", 5400.0, 0.0, 10)]
     assert learn_report.process_hours(two) == pytest.approx(2.0)
 
