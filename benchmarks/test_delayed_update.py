@@ -8,7 +8,9 @@ and the updates per call. Environment variables:
 
 - ``DELAYJAX_BENCH_PRESET`` (``size12m`` pixels, ``size1m`` proprio (default), ``debug``),
 - ``DELAYJAX_BENCH_DELAYS`` ``dmax_o,dmax_a`` (default ``8,4``, the paper's protocol),
-- ``DELAYJAX_BENCH_BATCH`` (``BxT``, default the preset's), ``DELAYJAX_BENCH_DTYPE``.
+- ``DELAYJAX_BENCH_BATCH`` (``BxT``, default the preset's), ``DELAYJAX_BENCH_DTYPE``,
+- ``DELAYJAX_BENCH_SPACE`` ``obs_dim,actions`` of the proprio presets (default ``24,6``,
+  walker's; cartpole's is ``5,1``).
 
 Run: ``pytest benchmarks/test_delayed_update.py --benchmark-only``.
 """
@@ -32,8 +34,9 @@ DTYPE = os.environ.get("DELAYJAX_BENCH_DTYPE")
 REMAT = os.environ.get("DELAYJAX_BENCH_REMAT", "0") == "1"  # expected_latent(remat=True)
 UPDATES = 4
 NUM_ENVS = 4
-OBS = (64, 64, 3) if PRESET == "size12m" else (24,)
-ACTIONS = 6  # walker
+_SPACE = [int(v) for v in os.environ.get("DELAYJAX_BENCH_SPACE", "24,6").split(",")]  # walker
+OBS = (64, 64, 3) if PRESET == "size12m" else (_SPACE[0],)
+ACTIONS = _SPACE[1]
 
 CASES = [
     ("dreamer", 1, "exact", "closed_loop"),
@@ -131,6 +134,7 @@ def test_delayed_update(benchmark, method, K, model, prior):
         prior=prior,
         preset=PRESET,
         delays=f"{DMAX_O},{DMAX_A}",
+        space=f"{'x'.join(map(str, OBS))},{ACTIONS}",
         batch=f"{c.batch_size}x{c.batch_length}",
         dtype=c.compute_dtype,
         updates=UPDATES,

@@ -65,7 +65,7 @@ TABLE_SEEDS = 5
 TABLE_SEED = 1000
 #: The table's rows besides oracle: world-model methods, then expected per variant (folder
 #: suffix, K, flags, seeds per run), then the model-free baselines (at their own update rates).
-TABLE_MODEL_BASED = ("dreamer", "extended", "latent")
+TABLE_MODEL_BASED = ("dreamer", "latent", "extended")
 PAPER_FLAGS = ("--execution-model", "paper", "--prior", "open_loop")
 COLLAPSED = ("--execution-model", "collapsed")
 #: K = 4 runs the collapsed chain: the exact one costs 17x dreamer's update at the debug size
@@ -143,18 +143,18 @@ def grids(parts: Sequence[str], machine: str = "cpu") -> list[tuple[str, Grid]]:
 
 def table_grids(task: str, obs: int, act: int, agent: tuple[str, ...], frames: int
                 ) -> list[tuple[str, Grid]]:  # fmt: skip
-    """The table's runs of one cell in run order: the oracle, dreamer and latent (the rows of
-    the paper's ordering), expected per :data:`TABLE_EXPECTED`, extended, the model-free
-    baselines."""
+    """The table's runs of one cell in run order: the world-model rows of 5 seeds in one run
+    (oracle, dreamer, latent, extended), expected per :data:`TABLE_EXPECTED` (in parts), the
+    model-free baselines."""
     base = Grid(tasks=(task,), action_dmax=(act,), methods=("oracle",), seeds=TABLE_SEEDS,
                 frames=frames, obs_dmax=obs, flags=(*agent, *MODEL_BASED))  # fmt: skip
     row = lambda method: dataclasses.replace(base, methods=(method,))  # noqa: E731
-    out = [*in_parts("oracle", base), *in_parts(f"o{obs}", row("dreamer"))]
-    out += in_parts(f"o{obs}", row("latent"))
+    out = in_parts("oracle", base)
+    for method in TABLE_MODEL_BASED:
+        out += in_parts(f"o{obs}", row(method))
     for suffix, k, flags, per_run in TABLE_EXPECTED:
         grid = dataclasses.replace(base, methods=("expected",), K=(k,), expected_flags=flags)
         out += in_parts(f"o{obs}{suffix}", grid, per_run)
-    out += in_parts(f"o{obs}", row("extended"))
     free = dataclasses.replace(base, methods=TABLE_MODEL_FREE, flags=agent)
     return out + in_parts(f"o{obs}", free)
 

@@ -142,8 +142,9 @@ def test_the_table_needs_the_pilots_choice_then_runs_every_row(monkeypatch):
                     assert _flag(f, "--execution-model") == "paper"
                     assert _flag(f, "--prior") == "open_loop"
     assert table == {}  # no other cell
-    first = [c.name.rsplit("-", 1)[-1] for c in cells[:4]]
-    assert first == ["oracle", "dreamer", "latent", "K1"]  # the paper's ordering first
+    # the rows of one run first (a working stretch ends on them), then the parts
+    first = [c.name.rsplit("-", 1)[-1] for c in cells[:5]]
+    assert first == ["oracle", "dreamer", "latent", "extended", "K1"]
 
 
 def test_publish_keeps_the_per_seed_files_and_restore_lets_the_grid_skip(tmp_path):
