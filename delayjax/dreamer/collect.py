@@ -44,9 +44,11 @@ class WorldModelStream:
     def interact(self, agent, env, state: LoopState, key: jax.Array) -> LoopState:
         env_state = state.env
         first, last, terminal = env_state.first, env_state.done, terminated(env_state)
-        action, act = agent.act(state.train.params, state.act, env_state.obs, first, key)
+        with jax.named_scope("act"):
+            action, act = agent.act(state.train.params, state.act, env_state.obs, first, key)
         record = agent.record(act, env_state.obs, action, env_state.reward, first, last, terminal)
-        next_env = env.step(env_state, jnp.clip(action, -1.0, 1.0))
+        with jax.named_scope("env_step"):
+            next_env = env.step(env_state, jnp.clip(action, -1.0, 1.0))
         return state.replace(env=next_env, act=act, replay=rb.add(state.replay, record))
 
     def update(self, agent, state: LoopState, replay_config: rb.ReplayConfig, key: jax.Array):
@@ -86,10 +88,12 @@ class DelayedStream(WorldModelStream):
     def interact(self, agent, env, state: LoopState, key: jax.Array) -> LoopState:
         env_state = state.env
         pmf = agent.delay_input(state.train)
-        action, act = agent.act(
-            state.train.params, state.act, env_state.obs, env_state.first, key, delay=pmf
-        )
-        next_env = env.step(env_state, jnp.clip(action, -1.0, 1.0))
+        with jax.named_scope("act"):
+            action, act = agent.act(
+                state.train.params, state.act, env_state.obs, env_state.first, key, delay=pmf
+            )
+        with jax.named_scope("env_step"):
+            next_env = env.step(env_state, jnp.clip(action, -1.0, 1.0))
         released = next_env.record
         return state.replace(
             train=agent.count_delays(state.train, released),

@@ -181,7 +181,8 @@ class Loop:
             return_sum=jnp.where(last, ret, 0.0).sum(),
             length_sum=jnp.where(last, length, 0).sum(),
         )
-        state = self.collect.interact(self.agent, self.env, state, key)
+        with jax.named_scope("interact"):  # names the trace's ops (benchmarks/profile_loop.py)
+            state = self.collect.interact(self.agent, self.env, state, key)
         state = state.replace(
             env_steps=state.env_steps + 1, episode_return=ret, episode_length=length
         )
@@ -235,7 +236,8 @@ class Loop:
 
     def _train_step(self, state: LoopState, key: jax.Array):
         """One update of the strategy (unconditionally)."""
-        return self.collect.update(self.agent, state, self.replay_config, key)
+        with jax.named_scope("update"):
+            return self.collect.update(self.agent, state, self.replay_config, key)
 
     def _update(self, state: LoopState, key: jax.Array):
         """``_train_step`` once the replay is ready, else a no-op with zero metrics."""
