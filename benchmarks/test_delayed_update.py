@@ -88,10 +88,28 @@ def _filled_replay(agent: DelayedDreamer, cfg: rb.ReplayConfig, key: jax.Array):
             return jax.random.randint(k, shape, 0, DMAX_A + 1).astype(s.dtype)
         return jax.random.normal(k, shape).astype(s.dtype)
 
-    keys = jax.random.split(key, len(spec))
-    data = {n: leaf(k, n, s) for k, (n, s) in zip(keys, spec.items(), strict=True)}
+    keys = jax.random.split(key, len(spec) + 1)
+    data = {n: leaf(k, n, s) for k, (n, s) in zip(keys, spec.items(), strict=False)}
+    data.update(
+        _age_chain(keys[-1], data["is_first"].shape), is_first=jnp.zeros_like(data["is_first"])
+    )
     full = jnp.int32(cfg.capacity)
     return rb.ReplayState(data=data, write=full, filled=full)
+
+
+def _age_chain(key: jax.Array, shape: tuple[int, int]) -> dict:
+    """Executed ages ``[E, C]`` that some execution path explains (the expected belief refuses
+    the others): ``e_t = min(d_t, e_{t-1} + 1)`` for uniform ``d_t``, and each step's
+    ``prev_age`` the age before it. The replay then has no episode start (``is_first``), whose
+    age law restarts; that costs the same."""
+    draws = jax.random.randint(key, shape, 0, DMAX_A + 1)
+
+    def step(prev, d):
+        age = jnp.minimum(d, prev + 1)
+        return age, (age, prev)
+
+    _, (ages, prev) = jax.lax.scan(step, jnp.zeros(shape[0], jnp.int32), draws.T)
+    return dict(executed_age=ages.T, prev_age=prev.T)
 
 
 @pytest.mark.parametrize(("method", "K", "model", "prior"), CASES)
