@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from delayjax import methods
 from experiments import dreamerv3_scores, learn_cells, pilot, plot, report
 from experiments.fidelity import bounds
 from experiments.learn_cells import (
@@ -47,6 +48,11 @@ def wall_clock(run: Run, key: str) -> tuple[np.ndarray, np.ndarray]:
     all seeds together) and the ``[N, S]`` values of the rows having ``key``."""
     rows = [row for row in run.rows if row.get(key) is not None]
     return np.asarray([row["elapsed_s"] for row in rows]), series(run, key)[1]
+
+
+def _delayed(run: Run) -> bool:
+    """Whether ``run`` trained on a delayed task (its random policy is the delayed task's)."""
+    return methods.get(str(run.config.get("method"))).delayed
 
 
 def _mean_std(values: np.ndarray) -> str:
@@ -95,6 +101,10 @@ def ordering(finals: dict[str, np.ndarray]) -> list[str]:
         best = lambda rows: max(rows, key=lambda r: finals[r].mean())  # noqa: E731
         pairs.append((best(based), best(free)))
     lines = []
+    if "oracle" in finals and "dreamer" in finals:  # the table's premise, on its own seeds
+        diff, se, p, verdict = compare(finals["oracle"], finals["dreamer"])
+        lines.append(f"- oracle above dreamer (the loss the delays cause, to recover): "
+                     f"{diff:+.1f} ± {se:.1f} (s.e.), p = {p:.2g}: **{verdict}**")  # fmt: skip
     for a, b in pairs:
         diff, se, p, verdict = compare(finals[a], finals[b])
         lines.append(f"- {a} above {b}: {diff:+.1f} ± {se:.1f} (s.e.), p = {p:.2f}: **{verdict}**")
@@ -334,7 +344,7 @@ def delayed_section(
 
     finals = report.pool(runs, score, lambda run: "final")
     finals = {row: v for (row, _), v in finals.items()}
-    rand = random_returns(parts)
+    rand = random_returns([run for run in parts if _delayed(run)] or parts)
     when = f"at {frames:,} frames, the last evaluation every cell reached"
     if tail:
         when = (f"per seed, the mean of its evaluations over the last fifth of {frames:,} "

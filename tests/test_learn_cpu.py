@@ -469,6 +469,16 @@ def test_the_table_tests_the_papers_ordering_on_each_chosen_cell(tmp_path, monke
              ("expected K=4 (collapsed)", "expected K=2"),
              ("expected K=2", "expected K=2 (paper)"),
              ("expected K=4 (collapsed)", "dcac")]  # fmt: skip
+    # the random policy of the delayed task: the delayed runs', not the undelayed oracle's
+    rand = np.concatenate([
+        json.loads((root / path / "random_policy.json").read_text())["returns"]
+        for paths, method, *_ in specs.values() if method != "oracle" for path in paths
+    ])  # fmt: skip
+    random = f"Random policy: {rand.mean():.1f} ± {rand.std(ddof=1):.1f} ({rand.size} episodes)"
+    assert random in text
+    diff, se, p, _ = learn_report.compare(finals["oracle"], finals["dreamer"])
+    line = f"- oracle above dreamer (the loss the delays cause, to recover): {diff:+.1f} ± {se:.1f}"
+    assert line in text, line
     for a, b in pairs:  # the best model-based row against the best model-free one last
         diff, se, p, _ = learn_report.compare(finals[a], finals[b])
         line = f"- {a} above {b}: {diff:+.1f} ± {se:.1f} (s.e.), p = {p:.2f}"
