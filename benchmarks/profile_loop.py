@@ -121,12 +121,13 @@ def summarise(events: list[dict], ops: dict[str, str], top: int) -> dict:
     kernels = [e for e in device if e["_thread"].startswith("Stream")]
     if not kernels:  # a CPU trace: the events named as instructions of the program
         kernels = [e for e in events if e["name"] in ops]
-    kernels = [e for e in kernels if not _CONTAINER.fullmatch(e["name"])]
     per_op = collections.Counter()
     calls = collections.Counter()
     for e in kernels:
         # a kernel names its instruction in its args (hlo_op) on accelerators
         name = (e.get("args") or {}).get("hlo_op") or e["name"]
+        if _CONTAINER.fullmatch(name):
+            continue
         per_op[name] += e["dur"]
         calls[name] += 1
     per_scope = collections.Counter()

@@ -131,3 +131,60 @@ def test_the_quickstart_tables_count_plateau_seeds_and_the_learning_margin(monke
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert cells[:3] == [f"{bucket:,}", str(len(pooled[bucket])), str(below[bucket])], row
         assert cells[4] == f"{min(pooled[bucket]):.0f}"
+
+
+@pytest.fixture
+def profile(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))
+    return importlib.import_module("profile_loop")
+
+
+def test_the_loop_profile_puts_each_kernel_under_its_instructions_scope(profile):
+    hlo = "\n".join([
+        'ENTRY %main {',
+        '  %fusion.1 = f32[2] fusion(%p), kind=kLoop, metadata={op_name="jit(_chunk_one)/while/'
+        'body/interact/act/dot_general" source_file="a.py"}',
+        '  %fusion.2 = f32[2] fusion(%p), metadata={op_name="jit(_chunk_one)/while/body/'
+        'interact/env_step/jit(step)/add"}',
+        '  ROOT %fusion.3 = f32[2] fusion(%p), metadata={op_name="jit(_chunk_one)/cond/update/'
+        'transpose(jvp(rssm))/mul"}',
+        '  %copy.4 = f32[2] copy(%p)',
+        '}',
+    ])  # fmt: skip
+    ops = profile.op_scopes(hlo)
+    assert sorted(ops) == ["fusion.1", "fusion.2", "fusion.3"]  # copy.4 has no metadata
+    assert [profile.scope_of(ops[f"fusion.{i}"]) for i in (1, 2, 3)] == [
+        "interact/act", "interact/env_step", "update"]  # fmt: skip
+    # a scope is whole path components: "dynamic_update_slice" is not "update"
+    assert profile.scope_of("jit(f)/while/body/dynamic_update_slice") == "other"
+    rng = np.random.default_rng(4)
+    durations = rng.uniform(1, 10, 7)
+    names = ["fusion.1", "fusion.2", "fusion.3", "fusion.3", "fusion.2", "while.9", "fusion.1"]
+    events = [dict(name="k", dur=d, args={"hlo_op": n}, _process="/device:GPU:0",
+                   _thread="Stream #14(Compute)")
+              for n, d in zip(names, durations, strict=True)]  # fmt: skip
+    events.append(dict(name="python", dur=99.0, _process="/host:CPU", _thread="python"))
+    out = profile.summarise(events, ops, top=2)
+    by = {n: durations[[i for i, m in enumerate(names) if m == n]].sum() for n in set(names)}
+    assert out["scopes"]["interact/act"] == pytest.approx(by["fusion.1"])
+    assert out["scopes"]["update"] == pytest.approx(by["fusion.3"])
+    # the host's events and the control flow around kernels are not device time
+    assert out["device_us"] == pytest.approx(sum(v for k, v in by.items() if k != "while.9"))
+    assert [t["op"] for t in out["top"]] == sorted(
+        (k for k in by if k != "while.9"), key=lambda k: -by[k])[:2]  # fmt: skip
+
+
+def test_the_loop_profile_report_prints_rates_scopes_and_top_ops(profile, tmp_path, capsys):
+    report = importlib.import_module("report_loop_profile")
+    top = [dict(op="fusion.3", scope="update", us=2e6, calls=64, share=0.5)]
+    result = dict(args=dict(method="expected", K=2, model="exact"), chunk_s=[4.8, 4.9, 5.0],
+                  compile_s=179.0, device="NVIDIA H200", updates_per_s=13.2,
+                  policy_steps_per_s=26.4, device_us=4e6, scopes={"update": 3e6, "other": 1e6},
+                  top=top)  # fmt: skip
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(result))
+    assert report.main([str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "| expected K=2 (exact) | 13.2 | 26.4 | 4.90 | 179 | NVIDIA H200 |" in out
+    assert "| expected K=2 (exact) | 1000 ms (25%) | 3000 ms (75%) | 4000 ms |" in out
+    assert "| `fusion.3` | update | 2000.0 | 64 | 50.0% |" in out
