@@ -12,7 +12,9 @@ loop's named scopes (``interact/act``, ``interact/env_step``, ``update``; see
 
 The JSON holds the rates (updates/s, policy steps/s), compile seconds, the device time per
 scope, the top ops and the trace's lines (to see what the profiler recorded);
-``benchmarks/report_loop_profile.py`` turns it into markdown. On a CPU it runs too (the device
+``benchmarks/report_loop_profile.py`` turns it into markdown. With ``--compile-only`` it stops
+after compiling, so that other methods compile into JAX's persistent cache
+(``JAX_COMPILATION_CACHE_DIR``) while one method times alone. On a CPU it runs too (the device
 lines are then the host's), which is how it is tested.
 """
 
@@ -171,6 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--top", type=int, default=30)
     parser.add_argument("--out", required=True, help="the JSON to write.")
     parser.add_argument("--trace-dir", default=None, help="default: a temporary folder.")
+    parser.add_argument(
+        "--compile-only",
+        action="store_true",
+        help="compile the chunk and stop (fills JAX's persistent cache for a later timed run).",
+    )
     args = parser.parse_args(argv)
 
     start = time.perf_counter()
@@ -186,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     compiled = loop.chunk.lower(state).compile()
     compile_s = time.perf_counter() - start
     say("compiled the chunk")
+    if args.compile_only:
+        return 0
     hlo = compiled.as_text()
     # Fill past one window so that every timed chunk trains fully (as test_train_step).
     for _ in range(10_000):

@@ -4,7 +4,7 @@
 # appended at once to $OUT/<part>.jsonl (DELAYJAX_BENCH_JSONL, see benchmarks/conftest.py), so a
 # part cut short by its time cap keeps what it measured.
 #   benchmarks/run_device.sh [all|expected|env|render|train|core|delayed|baselines|lease|fidelity|
-#                             physics|multi]
+#                             physics|multi|loop]
 #   (OUT: ./bench-out)
 # (all = expected, env, render; train, the DreamerV3 speed benchmark, runs only when named;
 #  core = env and train in one call: the MJX env cases compile in the background while the
@@ -27,6 +27,12 @@
 #  multi = issue 26's table on a host with several GPUs: size12m pixels updates with n seeds on n
 #  GPUs and one agent's batch 16n x 64 over n GPUs, n in 1, 2, 4, 8 (those present)
 #  (benchmarks/test_multi_device.py, to multi.jsonl; then python benchmarks/report_multi.py)
+#  loop = issue 43 part 1: the whole fused training loop (walker_walk pixels, size12m, 16 envs,
+#  train ratio 512) of each method in DELAYJAX_LOOP_CASES (default "oracle dreamer expected",
+#  expected at K=2 exact), all compiled side by side into the persistent cache first, then timed
+#  and traced one at a time (benchmarks/profile_loop.py, to loop-<method>.json and loop.md); a
+#  call cut short keeps the finished methods, and the next call on the warm machine, naming the
+#  rest, finds their programs compiled
 # Then, here: python benchmarks/report_expected.py $OUT/expected.jsonl, and
 # python benchmarks/report_env.py $OUT/env.jsonl; render rates are in render.jsonl's extra_info.
 set -u
@@ -136,4 +142,17 @@ if [[ $part == multi ]]; then
   DELAYJAX_BENCH_JSONL="$out/multi.jsonl" timeout 560 "${bench[@]}" \
     benchmarks/test_multi_device.py 2>&1 | tail -3
   python3 benchmarks/report_multi.py "$out/multi.jsonl" >"$out/multi-gpu.md" && cat "$out/multi-gpu.md"
+fi
+if [[ $part == loop ]]; then
+  cases=${DELAYJAX_LOOP_CASES:-oracle dreamer expected}
+  for m in $cases; do
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 400 python3 benchmarks/profile_loop.py \
+      --method "$m" --compile-only --out /dev/null >"$out/compile-loop-$m.log" 2>&1 &
+  done
+  wait
+  for m in $cases; do
+    timeout 400 python3 benchmarks/profile_loop.py --method "$m" ${DELAYJAX_LOOP_ARGS:-} \
+      --out "$out/loop-$m.json" 2>&1 | tee "$out/loop-$m.log" | tail -n 2
+    python3 benchmarks/report_loop_profile.py "$out"/loop-*.json >"$out/loop.md"
+  done
 fi
