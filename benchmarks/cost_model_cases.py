@@ -85,10 +85,11 @@ def delayed_update(method: str, K: int, model: str, cpu: bool = False, remat: bo
     """``test_delayed_update.py``'s update: size12m pixels at the preset's 16x64 bfloat16, or
     (``cpu``) its CPU table's size1m proprio at 8x32 (the preset's bfloat16, as its command
     runs); ``remat``: the tree recomputed in the backward pass."""
-    from delayjax.dreamer import DelayedDreamer, preset
+    from delayjax.dreamer import preset
+    from delayjax.methods import delayed_dreamer
 
     config = preset("size1m", batch_size=8, batch_length=32) if cpu else preset("size12m")
-    agent = DelayedDreamer(
+    agent = delayed_dreamer(
         config, PROPRIO if cpu else PIXELS, ACTIONS, method=method, dmax_obs=DELAYS[0],
         dmax_action=DELAYS[1], K=K, model=model, prior="closed_loop", remat=remat,
     )  # fmt: skip

@@ -10,15 +10,17 @@ import json
 import pathlib
 import sys
 
+from delayjax import methods
+
 #: The official code's whole loop on an H100 (docs/design.md §9).
 OFFICIAL = (21.7, 43.4)
 
 
 def label(result: dict) -> str:
     args = result["args"]
-    if args["method"] != "expected":
+    if not methods.get(args["method"]).merges:
         return args["method"]
-    return f"expected K={args['K']} ({args['model']})"
+    return f"{args['method']} K={args['K']} ({args['model']})"
 
 
 def rates_table(results: list[dict]) -> list[str]:

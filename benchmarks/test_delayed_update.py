@@ -26,6 +26,7 @@ import pytest
 
 from delayjax import replay as rb
 from delayjax.dreamer import DelayedDreamer, preset
+from delayjax.methods import delayed_dreamer
 
 PRESET = os.environ.get("DELAYJAX_BENCH_PRESET", "size1m")
 DMAX_O, DMAX_A = (int(v) for v in os.environ.get("DELAYJAX_BENCH_DELAYS", "8,4").split(","))
@@ -58,7 +59,7 @@ def _agent(method: str, K: int, model: str, prior: str = "closed_loop") -> Delay
     if _BATCH:
         b, t = (int(v) for v in _BATCH.split("x"))
         overrides.update(batch_size=b, batch_length=t)
-    return DelayedDreamer(
+    return delayed_dreamer(
         preset(PRESET, **overrides),
         OBS,
         ACTIONS,

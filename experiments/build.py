@@ -102,7 +102,7 @@ def make_agent(args: RunSpec, delay: DelayConfig, env) -> tuple[object, str]:
     """The agent of ``args.method`` (``delayjax.methods.make_agent``) and its preset's name."""
     options = agent_options(args)
     agent = methods.make_agent(args.method, env.observation_shape, env.action_size, delay, options)
-    if methods.get(args.method).family == "model_free":
+    if methods.get(args.method).model_free:
         return agent, "debug" if args.preset == "debug" else "default"
     return agent, options.preset_name
 

@@ -4,8 +4,10 @@ Everything a bad command line can be refused for (an unknown choice, a number ou
 malformed delay law, a run directory that cannot be resumed) is checked here, in well under a
 second, before JAX, MuJoCo and flax are imported (about 3 s on two CPU cores; the library's own
 checks, such as whether a train ratio can be realised by whole blocks, still run after that).
-The choices are the library's own lists, copied as literals so that this module imports nothing
-heavy; ``tests/test_cli.py`` keeps each equal to its source.
+The methods and the delay-aware agent's options come from the library's own records
+(:mod:`delayjax.methods`, :mod:`delayjax.options`, which import no JAX); the other choices are
+still copied as literals so that this module imports nothing heavy, and ``tests/test_cli.py``
+keeps each equal to its source.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import math
 import os
 import pathlib
 
+from delayjax import methods
+from delayjax.options import BELIEFS, EXPECTED_MODELS, EXPECTED_STATES, PRIORS
 from experiments.spec import RunSpec
 
 #: ``delayjax.envs.TASKS``.
@@ -35,20 +39,8 @@ TASKS = (
 OBS = ("pixels", "proprio")
 PHYSICS = ("dm_control", "fast")
 PRESETS = ("debug", "size12m", "size1m")
-#: ``delayjax.dreamer.beliefs.BELIEFS``, ``delayjax.expected.EXPECTED_MODELS``.
-BELIEFS = ("issued", "mode", "expected", "executed")
-EXPECTED_MODELS = ("paper", "exact", "collapsed")
-#: ``delayjax.dreamer.delayed.METHODS``: the model-based methods on the delayed task.
-DELAYED_METHODS = ("dreamer", "extended", "latent", "expected")
-#: ``delayjax.dreamer.delayed.PRIORS``, ``delayjax.dreamer.delayed.EXPECTED_STATES``.
-PRIORS = ("closed_loop", "open_loop", "open_loop_eq3")
-EXPECTED_STATES = ("mean", "sample")
-#: The delayed methods that model the executed action's age chain (its stationary law, the
-#: Eq. 9 estimate, the most likely path), which assumes a fresh action delay per message.
-CHAIN_METHODS = ("latent", "expected")
-#: The paper's model-free baselines (``delayjax.baselines``).
-MODEL_FREE = ("memoryless", "dcac", "dtrpo")
-METHODS = ("oracle", *MODEL_FREE, *DELAYED_METHODS)  # the order of Table 1's rows
+#: The methods in the order of Table 1's rows (``delayjax.methods``).
+METHODS = methods.NAMES
 #: ``delayjax.delays.distributions.SPEC_FORMS``.
 SPEC_FORMS = "uniform:DMAX, constant:D, geometric:DMAX:P, or pmf:P0,P1,...,PDMAX"
 #: ``delayjax.envs.dmc.MAX_ACTION_REPEAT``.
@@ -346,14 +338,17 @@ def check_args(parsed: argparse.Namespace) -> RunSpec:
     flag that needs no library code checked. Raises ``ValueError`` naming the flag."""
     args = parsed
     frames, num_envs, ratio = RUN_DEFAULTS["debug" if args.preset == "debug" else "recipe"]
-    if args.method in MODEL_FREE:
+    method = methods.get(args.method)
+    if method.model_free:
         if args.precision == "bfloat16":
             raise ValueError("the model-free baselines compute in float32; drop --precision")
-        if args.method == "dtrpo" and args.train_ratio is not None:
-            raise ValueError("dtrpo is on-policy (one update per rollout); drop --train-ratio")
-        ratio = 1.0  # dtrpo: unused
-        if args.method != "dtrpo":  # SAC: an update per policy step
-            ratio = float(sac_batch_size(args))
+        if method.on_policy and args.train_ratio is not None:
+            raise ValueError(
+                f"{method.name} is on-policy (one update per rollout); drop --train-ratio"
+            )
+        ratio = 1.0  # on-policy: unused
+        if not method.on_policy:  # SAC: an update per policy step
+            ratio = float(methods.sac_batch_size(method.name, args.preset))
     known = {f.name for f in dataclasses.fields(RunSpec)}  # a saved run's stale keys drop out
     args = RunSpec(
         **{
@@ -396,9 +391,11 @@ def check_data_parallel(args: RunSpec) -> None:
     """Refuses a ``--data-parallel`` that does not split the envs, or dtrpo's (it trains on
     the whole rollout, not on sampled windows); the loop checks the batch's share."""
     n = args.data_parallel
-    if n > 1 and args.method == "dtrpo":
-        raise ValueError("--data-parallel splits sampled windows; dtrpo trains on the whole "
-                         "rollout at once: use --seeds to spread it over devices")  # fmt: skip
+    if n > 1 and methods.get(args.method).on_policy:
+        raise ValueError(
+            f"--data-parallel splits sampled windows; {args.method} trains on the whole "
+            "rollout at once: use --seeds to spread it over devices"
+        )
     if args.num_envs % n:
         raise ValueError(f"--data-parallel {n} must divide --num-envs ({args.num_envs})")
 
@@ -416,25 +413,19 @@ def check_delay_mode(args: RunSpec) -> None:
         "stationary chain of the executed action's age, its Eq. 9 estimate and the most likely "
         "path are wrong"
     )
-    if args.method in CHAIN_METHODS:
-        others = [m for m in METHODS if m not in CHAIN_METHODS]
+    method = methods.get(args.method)
+    if method.models_chain:
+        others = [m.name for m in methods.METHODS if not m.models_chain]
         raise ValueError(
             f"--method {args.method} models the execution chain, but {why}; use --delay-mode "
             f"per_message, or a method that does not model it: {', '.join(others)}"
         )
     belief = args.train_actions or "issued"
-    if args.method in DELAYED_METHODS and belief != "issued":
+    if method.delay_aware and belief != "issued":
         raise ValueError(
             f"--train-actions {belief} models the execution chain, but {why}; use --delay-mode "
             "per_message, or --train-actions issued"
         )
-
-
-def sac_batch_size(args: argparse.Namespace) -> int:
-    """The SAC agents' batch (and default train ratio: an update per policy step)."""
-    if args.preset == "debug":
-        return 16
-    return 128 if args.method == "dcac" else 256  # rlrd's DCAC batch; SAC's
 
 
 def given_flags(argv: list[str] | None) -> set[str]:

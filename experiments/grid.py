@@ -49,6 +49,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 
+from delayjax import methods
 from delayjax.envs import TASKS
 from experiments import hosts
 from experiments.flags import METHODS, given_flags
@@ -158,14 +159,14 @@ def cells(grid: Grid) -> list[Cell]:
         common = ("--task", task, "--seeds", str(grid.seeds), "--frames", str(grid.frames))
         common += grid.flags
         delay = ("--obs-delay", f"uniform:{grid.obs_dmax}")
-        if "oracle" in grid.methods:
-            out.append(Cell(f"{task}-oracle", (*common, "--method", "oracle")))
-        delayed = [m for m in grid.methods if m != "oracle"]
+        for method in (m for m in grid.methods if not methods.get(m).delayed):
+            out.append(Cell(f"{task}-{method}", (*common, "--method", method)))
+        delayed = [m for m in grid.methods if methods.get(m).delayed]
         for d, method in itertools.product(grid.action_dmax, delayed):
             flags = (*common, *delay, "--action-delay", f"uniform:{d}", "--method", method)
-            if method == "expected":
+            if methods.get(method).merges:
                 flags += grid.expected_flags
-                out += [Cell(f"{task}-a{d}-expected-K{k}", (*flags, "--K", str(k))) for k in grid.K]
+                out += [Cell(f"{task}-a{d}-{method}-K{k}", (*flags, "--K", str(k))) for k in grid.K]
             else:
                 out.append(Cell(f"{task}-a{d}-{method}", flags))
     return out

@@ -23,14 +23,14 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from delayjax import __version__, delays
+from delayjax import __version__, delays, methods
 from delayjax.agent import param_count
 from delayjax.baselines import SACConfig, TRPOConfig
 from delayjax.checkpoint import CheckpointError, DamagedCheckpointError
 from delayjax.training import DATA_AXIS, SEED_AXIS
 from experiments import cpu_cost, rundir, scores
 from experiments.build import Plan, RunParts, build, delay_config
-from experiments.flags import MODEL_FREE, RunSpec, run_config
+from experiments.flags import RunSpec, run_config
 from experiments.progress import Progress, format_duration, time_left
 from experiments.rows import (
     SHOWN_LOSSES,
@@ -77,7 +77,7 @@ def describe(loop, args: RunSpec, info: RunParts, config) -> None:
     )
     params = jax.eval_shape(agent.init_params, jax.random.key(0))
     c = agent.config
-    family = "model-free" if args.method in MODEL_FREE else "DreamerV3"
+    family = "model-free" if methods.get(args.method).model_free else "DreamerV3"
     print(
         f"agent: {family}, method {args.method}{_method_text(args)}, preset {info.preset}, "
         f"{param_count(params):,} parameters, {getattr(c, 'compute_dtype', 'float32')} "
@@ -147,7 +147,9 @@ def _spread(loop) -> str:
 
 def _ratio_text(args: RunSpec, loop) -> str:
     per = f"{loop.updates} updates per {loop.env_steps} env steps"
-    return per if args.method == "dtrpo" else f"train ratio {args.train_ratio:g} ({per})"
+    if methods.get(args.method).on_policy:
+        return per
+    return f"train ratio {args.train_ratio:g} ({per})"
 
 
 def _batch_text(c) -> str:
@@ -159,15 +161,16 @@ def _batch_text(c) -> str:
 
 
 def _method_text(args: RunSpec) -> str:
-    if args.method == "oracle":
+    method = methods.get(args.method)
+    if not method.delayed:
         return " (no delays applied)"
-    if args.method in MODEL_FREE:
-        family = "TRPO on a belief" if args.method == "dtrpo" else "SAC"
+    if method.model_free:
+        family = "TRPO on a belief" if method.on_policy else "SAC"
         pixels = ", DrQ encoder from pixels" if args.obs == "pixels" else ""
         return f" ({family}{pixels})"
     pmf = "true" if args.true_pmf else "estimated online"
     extra = ""
-    if args.method == "expected":
+    if method.merges:
         extra = f"K={args.K}, {args.execution_model} model, {args.prior} prior, "
         extra += f"{args.expected_state} state, "
     train = f", trained with {args.train_actions} actions" if args.train_actions else ""

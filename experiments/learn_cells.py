@@ -11,6 +11,7 @@ import json
 import pathlib
 from collections.abc import Sequence
 
+from delayjax import methods as method_records
 from experiments.grid import Cell, Grid, cells
 from experiments.rundir import EVAL_FILE, RANDOM_FILE
 from experiments.runtime import cpu_name
@@ -78,7 +79,7 @@ TABLE_EXPECTED = (
     ("", 4, COLLAPSED, 1),
     ("-paper", 2, PAPER_FLAGS, 2),
 )
-TABLE_MODEL_FREE = ("memoryless", "dcac", "dtrpo")
+TABLE_MODEL_FREE = method_records.names(method_records.Family.MODEL_FREE)
 PARTS = ("oracle", "delayed", "pilot", "table")
 SEEDS = 3
 #: The heading of a hand-written reading at the end of the report, which a rewrite keeps.

@@ -84,7 +84,7 @@ ORDER = (
     (_expected_label(4), _expected_label(2)),
     ("expected K=2", "expected K=2 (paper)"),
 )
-MODEL_FREE = ("memoryless", "dcac", "dtrpo")
+MODEL_FREE = methods.names(methods.Family.MODEL_FREE)
 MODEL_BASED_ROWS = (
     "dreamer", "extended", "latent", *(_expected_label(k) for k in EXPECTED), "expected K=1",
     "expected K=2 (paper)",
@@ -256,7 +256,7 @@ def cost_table(runs: Sequence[Run]) -> list[str]:
         return rate(run) / max(int(run.config.get("seeds") or 1), 1)
 
     ordered = sorted(runs, key=lambda r: label_order(label(r)))
-    ref = next((per_seed(run) for run in ordered if label(run) == "dreamer"), None)
+    ref = next((per_seed(run) for run in ordered if label(run) == methods.NAIVE), None)
     head = "| method | seeds | wall-clock | compilation | s per 10k frames | per seed / dreamer |"
     lines = [head, "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for run in ordered:

@@ -221,7 +221,8 @@ def plot_task(task: str, cells: Mapping[Candidate, Mapping[str, Sequence[Run]]],
         if cell.task != task:
             continue
         for method, group in runs.items():
-            key = "oracle" if method == "oracle" else f"{DELAYED[method]}, o{cell.obs} a{cell.act}"
+            undelayed = method not in DELAYED  # the task's oracle
+            key = method if undelayed else f"{DELAYED[method]}, o{cell.obs} a{cell.act}"
             curves = [series(r, "eval_return") for r in group]
             curves = [(x, v) for x, v in curves if len(x)]
             if key in drawn or not curves:
@@ -230,11 +231,11 @@ def plot_task(task: str, cells: Mapping[Candidate, Mapping[str, Sequence[Run]]],
             n = min(len(x) for x, _ in curves)
             x, values = curves[0][0][:n], np.concatenate([v[:n] for _, v in curves], axis=1)
             mean, std = values.mean(1), values.std(1)
-            c = "k" if method == "oracle" else f"C{color % 10}"
-            color += method != "oracle"
+            c = "k" if undelayed else f"C{color % 10}"
+            color += not undelayed
             ax.plot(x, mean, color=c, marker="o", markersize=3, label=key)
             ax.fill_between(x, mean - std, mean + std, color=c, alpha=0.15, lw=0)
-        rand = [random_returns(r) for m, g in runs.items() if m != "oracle" for r in g]
+        rand = [random_returns(r) for m, g in runs.items() if m in DELAYED for r in g]
         rand = np.concatenate(rand) if rand else np.zeros(0)
         if rand.size:
             ax.axhline(rand.mean(), color="grey", ls=":", lw=1)

@@ -26,7 +26,19 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 
 from experiments import plot
-from experiments.runs import Run, dmax, final, is_finished, label, label_order, load_run, series
+from experiments.runs import (
+    Run,
+    dmax,
+    final,
+    is_finished,
+    is_reference,
+    is_reference_label,
+    label,
+    label_order,
+    load_run,
+    method_of,
+    series,
+)
 
 #: A table column: (task, maximum action delay).
 Group = tuple[str, int]
@@ -63,10 +75,10 @@ def group_of(run: Run) -> Group:
 def spread_oracle(runs: Sequence[Run]) -> list[Run]:
     """Oracle runs (undelayed, so no action-delay axis) copied into every action-delay column
     of their task that other runs have; the rest unchanged."""
-    delayed = [run for run in runs if run.config.get("method") != "oracle"]
+    delayed = [run for run in runs if not is_reference(run)]
     out = list(delayed)
     for run in runs:
-        if run.config.get("method") != "oracle":
+        if not is_reference(run):
             continue
         ds = sorted({group_of(r)[1] for r in delayed if r.config.get("task") == run.config["task"]})
         for d in ds or [group_of(run)[1]]:
@@ -128,7 +140,7 @@ def best_rows(cells: Mapping[tuple[str, str], np.ndarray], column: str, higher: 
     means = {
         row: float(np.mean(v))
         for (row, col), v in cells.items()
-        if col == column and row != "oracle"
+        if col == column and not is_reference_label(row)
     }
     finite = [m for m in means.values() if np.isfinite(m)]
     if not finite:
@@ -209,7 +221,8 @@ def loss_table(runs: Sequence[Run], keys: Sequence[str] = LOSS_KEYS) -> str:
 def ratio_text(run: Run) -> str:
     """``"ratio 64"`` (the run's ``train_ratio`` flag), ``"on-policy"`` for dtrpo, ``"ratio ?"``
     if the flag is missing."""
-    if run.config.get("method") == "dtrpo":
+    method = method_of(run)
+    if method is not None and method.on_policy:
         return "on-policy"
     ratio = run.config.get("train_ratio")
     return "ratio ?" if ratio is None else f"ratio {float(ratio):g}"

@@ -16,20 +16,11 @@ import re
 
 import numpy as np
 
-from delayjax import delays
+from delayjax import delays, methods
 
-#: Row order of the methods in tables, ``experiments.flags.METHODS`` (a test keeps them equal;
-#: unknown methods come after, alphabetically).
-METHOD_ORDER = (
-    "oracle",
-    "memoryless",
-    "dcac",
-    "dtrpo",
-    "dreamer",
-    "extended",
-    "latent",
-    "expected",
-)
+#: Row order of the methods in tables, Table 1's (``delayjax.methods.NAMES``; unknown methods
+#: come after, alphabetically).
+METHOD_ORDER = methods.NAMES
 #: Order of the execution models of one method and K (``exact`` is shown without a suffix).
 MODEL_ORDER = ("exact", "paper", "collapsed")
 
@@ -140,9 +131,28 @@ def label(run: Run) -> str:
     method = run.config.get("method")
     if not method:
         raise ValueError(f"{run.path / 'config.json'} has no 'method'")
-    text = f"expected K={run.config['K']}" if method == "expected" else str(method)
+    merges = method in methods.NAMES and methods.get(method).merges
+    text = f"{method} K={run.config['K']}" if merges else str(method)
     model = run.config.get("execution_model", "exact")
     return text if model in (None, "exact") else f"{text} ({model})"
+
+
+def method_of(run: Run) -> methods.Method | None:
+    """The record of a run's method (``delayjax.methods``), ``None`` for a name it lacks."""
+    name = run.config.get("method")
+    return methods.get(name) if name in methods.NAMES else None
+
+
+def is_reference(run: Run) -> bool:
+    """Whether a run is the undelayed reference (``oracle``), not a contender."""
+    method = method_of(run)
+    return method is not None and not method.delayed
+
+
+def is_reference_label(row: str) -> bool:
+    """Whether a table row (:func:`label`) is the undelayed reference's."""
+    name = row.split(" ")[0]
+    return name in methods.NAMES and not methods.get(name).delayed
 
 
 def label_order(text: str) -> tuple:

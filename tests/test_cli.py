@@ -20,6 +20,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from delayjax import methods
 from delayjax.checkpoint import CheckpointError
 from experiments import build, flags, job, rows, rundir, schema, train
 from experiments.progress import Progress, format_duration, render
@@ -373,29 +374,26 @@ def test_flag_choices_are_the_librarys_own():
     from delayjax import envs
     from delayjax.delays import distributions
     from delayjax.dreamer import PRESETS
-    from delayjax.dreamer.beliefs import BELIEFS
-    from delayjax.dreamer.delayed import EXPECTED_STATES, METHODS, PRIORS
-    from delayjax.expected import EXPECTED_MODELS
 
     assert flags.TASKS == envs.TASKS and flags.OBS == envs.dmc.OBS
     assert flags.PHYSICS == envs.physics.PHYSICS and tuple(sorted(PRESETS)) == flags.PRESETS
-    assert flags.BELIEFS == BELIEFS and flags.EXPECTED_MODELS == EXPECTED_MODELS
-    assert flags.DELAYED_METHODS == METHODS and flags.SPEC_FORMS == distributions.SPEC_FORMS
+    assert flags.SPEC_FORMS == distributions.SPEC_FORMS
     assert flags.MAX_ACTION_REPEAT == envs.dmc.MAX_ACTION_REPEAT
-    assert flags.PRIORS == PRIORS and flags.EXPECTED_STATES == EXPECTED_STATES
 
 
-def test_flag_methods_are_the_registrys():
-    from delayjax import methods
+def test_the_method_and_option_lists_have_one_source():
+    """The flags, the agents and the execution models use the very tuples of the JAX-free
+    ``delayjax.methods`` and ``delayjax.options``."""
+    from delayjax import methods, options
+    from delayjax.dreamer.beliefs import BELIEF, BELIEFS
+    from delayjax.dreamer.delayed import EXPECTED_STATES, PRIORS
+    from delayjax.expected import EXPECTED_MODELS
 
-    assert flags.METHODS == methods.NAMES
-    assert methods.names("model_free") == flags.MODEL_FREE
-    assert methods.names("delayed") == flags.DELAYED_METHODS
-    assert tuple(m.name for m in methods.METHODS if m.models_chain) == flags.CHAIN_METHODS
-    for method in flags.MODEL_FREE:
-        for preset in (None, *flags.PRESETS):
-            args = argparse.Namespace(method=method, preset=preset)
-            assert flags.sac_batch_size(args) == methods.sac_batch_size(method, preset)
+    assert flags.METHODS is methods.NAMES and flags.BELIEFS is options.BELIEFS is BELIEFS
+    assert flags.EXPECTED_MODELS is options.EXPECTED_MODELS is EXPECTED_MODELS
+    assert flags.PRIORS is options.PRIORS is PRIORS
+    assert flags.EXPECTED_STATES is options.EXPECTED_STATES is EXPECTED_STATES
+    assert tuple(BELIEF) == BELIEFS  # every belief name has its strategy object
 
 
 _SPEC_PARTS = ["uniform", "constant", "geometric", "pmf", "poisson", "", "3", "-1", "0", "x"]
@@ -442,7 +440,7 @@ def test_a_bad_flag_is_refused_before_jax_is_imported():
         "['--action-repeat', '0'], ['--no-logdir', '--logdir', 'x'], ['--from-step', '3'], "
         "['--delay-mode', 'per_episode'])]; "
         "assert codes == [2] * 6, codes; "
-        "heavy = [m for m in ('jax', 'mujoco', 'flax', 'delayjax') if m in sys.modules]; "
+        "heavy = [m for m in ('jax', 'mujoco', 'flax', 'delayjax.dreamer') if m in sys.modules]; "
         "assert not heavy, heavy"
     )
     done = subprocess.run(
@@ -672,7 +670,7 @@ def test_per_episode_delays_are_refused_for_the_execution_chain(argv, named):
         ["--method", "dreamer"],
         ["--method", "extended", "--train-actions", "issued"],
         ["--method", "oracle"],
-        *(["--method", m] for m in flags.MODEL_FREE),
+        *(["--method", m] for m in methods.names("model_free")),
     ],
 )
 def test_per_episode_delays_are_kept_for_methods_without_the_chain(argv):

@@ -14,9 +14,9 @@ from delayjax.delays import DelayConfig, DelayedEnv, constant, uniform
 from delayjax.dreamer import Dreamer, preset
 from delayjax.dreamer.beliefs import age_window, take_age
 from delayjax.dreamer.categorical import unimix
-from delayjax.dreamer.delayed import DelayedDreamer
 from delayjax.dreamer.rssm import RSSMState
 from delayjax.envs import LinearEnv
+from delayjax.methods import delayed_dreamer
 from delayjax.training import Loop, LoopConfig, delayed_envs
 from tests.reports import true_reports
 
@@ -98,7 +98,7 @@ def plain():
 @pytest.mark.parametrize(("method", "K", "model", "train_actions"), CASES)
 def test_without_delays_every_method_is_plain_dreamer(plain, method, K, model, train_actions):
     state, batch, (ref_total, (ref, ref_metrics, _, ref_post)) = plain
-    agent = DelayedDreamer(
+    agent = delayed_dreamer(
         CFG, OBS, 2, method=method, K=K, model=model, train_actions=train_actions
     )
     dbatch = dict(
@@ -133,7 +133,9 @@ def _chain(pmf: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("seed", [0, 1])
 def test_expected_prior_at_K1_is_the_branch_weighted_average_of_priors(seed):
     dmax_a, dmax_o = 2, 1
-    agent = DelayedDreamer(CFG, OBS, 2, method="expected", dmax_obs=dmax_o, dmax_action=dmax_a, K=1)
+    agent = delayed_dreamer(
+        CFG, OBS, 2, method="expected", dmax_obs=dmax_o, dmax_action=dmax_a, K=1
+    )
     state = agent.init(jax.random.PRNGKey(seed))
     batch = _batch(agent, 2, 1 + CFG.batch_length, seed=10 + seed, dmax_a=dmax_a, first=False)
     pmf = np.random.default_rng(seed).dirichlet(np.ones(dmax_a + 1))
@@ -176,7 +178,7 @@ def _run(method: str, seed: int = 0, chunks: int = 2, **kwargs):
         LinearEnv(action_size=2, episode_length=10),
         DelayConfig(obs_delay=uniform(2), action_delay=uniform(2)),
     )
-    agent = DelayedDreamer(CFG, (5,), 2, method=method, dmax_obs=2, dmax_action=2, **kwargs)
+    agent = delayed_dreamer(CFG, (5,), 2, method=method, dmax_obs=2, dmax_action=2, **kwargs)
     config = LoopConfig(num_envs=2, train_ratio=24, capacity=128, blocks_per_chunk=25)
     loop = Loop(agent, delayed_envs(env, 2), config)
     state = loop.init(jax.random.PRNGKey(seed))
@@ -216,7 +218,7 @@ def test_expected_runs_end_to_end_without_nan(expected_run):
     "kwargs", [dict(K=2, model="paper", train_actions="executed"), dict(K=3, model="collapsed")]
 )
 def test_expected_variants_train_on_delayed_batches(kwargs):
-    agent = DelayedDreamer(CFG, OBS, 2, method="expected", dmax_obs=2, dmax_action=2, **kwargs)
+    agent = delayed_dreamer(CFG, OBS, 2, method="expected", dmax_obs=2, dmax_action=2, **kwargs)
     state = agent.init(jax.random.PRNGKey(0))
     batch = _batch(agent, 2, 1 + CFG.batch_length, seed=3, dmax_a=2)
     train = jax.jit(agent.train)
@@ -274,7 +276,7 @@ def test_online_delay_estimate_is_a_pmf_near_the_truth(expected_run):
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        (dict(method="oracle"), "unknown method"),
+        (dict(method="oracle"), "not a delay-aware"),
         (dict(method="expected", model="magic"), "execution model"),
         (dict(train_actions="sometimes"), "train_actions"),
         (dict(dmax_action=2, true_pmf=(0.5, 0.5)), "pmf"),
@@ -284,12 +286,12 @@ def test_online_delay_estimate_is_a_pmf_near_the_truth(expected_run):
 )
 def test_bad_configurations_are_clear_errors(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        DelayedDreamer(CFG, OBS, 2, **kwargs)
+        delayed_dreamer(CFG, OBS, 2, **kwargs)
 
 
 def test_loop_refuses_an_agent_built_for_other_delays():
     env = DelayedEnv(LinearEnv(action_size=2), DelayConfig(obs_delay=uniform(1)))
-    agent = DelayedDreamer(CFG, (5,), 2, method="dreamer", dmax_obs=2)
+    agent = delayed_dreamer(CFG, (5,), 2, method="dreamer", dmax_obs=2)
     with pytest.raises(ValueError, match="dmax_obs=2"):
         Loop(agent, delayed_envs(env, 2), LoopConfig(num_envs=2, train_ratio=24))
 
@@ -298,7 +300,7 @@ def test_loop_refuses_an_agent_built_for_other_delays():
 def test_with_a_constant_action_delay_the_expected_filter_is_the_executed_path(K, model):
     """All weight on one path: the branch tree (shared noise across branches) must give the
     plain filter driven by the executed actions ``a_{k-2}``, whatever K and the model."""
-    agent = DelayedDreamer(
+    agent = delayed_dreamer(
         CFG, OBS, 2, method="expected", dmax_obs=1, dmax_action=2, K=K, model=model
     )
     state = agent.init(jax.random.PRNGKey(7))
@@ -361,7 +363,7 @@ RESTART_CASES = [
 def test_an_episode_start_inside_a_block_restarts_the_filter(model, K, prior):
     """Actions issued before an episode start change nothing at or after it (bitwise, float32),
     and from the start on the filter is that of a window that begins at the start."""
-    agent = DelayedDreamer(
+    agent = delayed_dreamer(
         CFG, OBS, 2, method="expected", dmax_obs=1, dmax_action=2, K=K, model=model, prior=prior
     )
     state = agent.init(jax.random.PRNGKey(1))
@@ -404,7 +406,7 @@ def test_remat_filter_has_the_same_values_and_gradients(model, K, prior):
     """``remat=True`` recomputes the delay tree in the backward pass: the filter's outputs and
     their gradient with respect to the RSSM are those of the kept tree."""
     kw = dict(method="expected", dmax_obs=1, dmax_action=2, K=K, model=model, prior=prior)
-    agents = [DelayedDreamer(CFG, OBS, 2, remat=r, **kw) for r in (False, True)]
+    agents = [delayed_dreamer(CFG, OBS, 2, remat=r, **kw) for r in (False, True)]
     state = agents[0].init(jax.random.PRNGKey(2))
     B, L = 2, 9
     batch = _episode_batch(agents[0], B, L, 3, seed=6)
@@ -429,7 +431,7 @@ def test_remat_filter_has_the_same_values_and_gradients(model, K, prior):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
     assert max(float(jnp.abs(g).max()) for g in jax.tree.leaves(g0)) > 1e-3
     with pytest.raises(ValueError, match="remat must be True or False"):
-        DelayedDreamer(CFG, OBS, 2, remat=1, **kw)
+        delayed_dreamer(CFG, OBS, 2, remat=1, **kw)
 
 
 ACT_CASES = [
@@ -453,7 +455,7 @@ def test_the_acting_filter_is_the_training_filter(kwargs):
         LinearEnv(action_size=2, episode_length=5),
         DelayConfig(obs_delay=constant(2, 2), action_delay=uniform(2)),
     )
-    agent = DelayedDreamer(CFG, (5,), 2, dmax_obs=2, dmax_action=2, **kwargs)
+    agent = delayed_dreamer(CFG, (5,), 2, dmax_obs=2, dmax_action=2, **kwargs)
     params = agent.init(jax.random.PRNGKey(2)).params
     pmf = jnp.asarray([0.2, 0.5, 0.3])
     env_state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), E))
@@ -519,8 +521,8 @@ def test_open_loop_acting_runs_the_training_chain(model):
         DelayConfig(obs_delay=uniform(3), action_delay=uniform(2)),
     )
     kw = dict(method="expected", dmax_obs=3, dmax_action=2, model=model)
-    opened = DelayedDreamer(CFG, (5,), 2, K=2, prior="open_loop", **kw)
-    closed = DelayedDreamer(CFG, (5,), 2, K=1, prior="closed_loop", **kw)
+    opened = delayed_dreamer(CFG, (5,), 2, K=2, prior="open_loop", **kw)
+    closed = delayed_dreamer(CFG, (5,), 2, K=1, prior="closed_loop", **kw)
     params = opened.init(jax.random.PRNGKey(3)).params
     pmf = jnp.asarray([0.3, 0.4, 0.3])
     env_state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), E))
@@ -546,7 +548,7 @@ def test_open_loop_acting_runs_the_training_chain(model):
 
 
 def _open_case(dmax_a: int, K: int, prior: str, model: str = "exact", seed: int = 0):
-    agent = DelayedDreamer(
+    agent = delayed_dreamer(
         CFG, OBS, 2, method="expected", dmax_obs=1, dmax_action=dmax_a, K=K, model=model,
         prior=prior,
     )  # fmt: skip
@@ -641,8 +643,8 @@ def test_open_loop_prior_equals_an_enumeration_of_imagined_paths(dmax_a, K, prio
 
 def test_expected_state_mean_is_the_mixture_and_sample_its_one_hot_draw():
     kw = dict(method="expected", dmax_obs=2, dmax_action=2, K=1)
-    mean_agent = DelayedDreamer(CFG, OBS, 2, expected_state="mean", **kw)
-    sample_agent = DelayedDreamer(CFG, OBS, 2, expected_state="sample", **kw)
+    mean_agent = delayed_dreamer(CFG, OBS, 2, expected_state="mean", **kw)
+    sample_agent = delayed_dreamer(CFG, OBS, 2, expected_state="sample", **kw)
     params = mean_agent.init(jax.random.PRNGKey(3)).params
     p, rssm, E, H, d = params["rssm"], mean_agent.rssm, 3, 2, 2
     post = RSSMState(

@@ -10,6 +10,7 @@ from delayjax.delays import DelayConfig, DelayedEnv, uniform
 from delayjax.dreamer import preset
 from delayjax.dreamer.delayed import DelayedDreamer
 from delayjax.envs import LinearEnv
+from delayjax.methods import delayed_dreamer
 from delayjax.training import Loop, LoopConfig, delayed_envs
 
 CFG = preset("debug", batch_length=6, imag_length=3)
@@ -22,7 +23,7 @@ def _env(mode: str) -> DelayedEnv:
 
 
 def _agent(method: str, train_actions: str | None = None) -> DelayedDreamer:
-    return DelayedDreamer(
+    return delayed_dreamer(
         CFG, (5,), 2, method=method, dmax_obs=1, dmax_action=2, K=2, train_actions=train_actions
     )
 
@@ -38,7 +39,8 @@ def test_per_episode_delays_refuse_agents_that_model_the_age_chain(method, train
     assert agent.uses_age_chain
     with pytest.raises(ValueError, match="per_episode") as err:
         Loop(agent, delayed_envs(_env("per_episode"), 2), LOOP)
-    for text in (f"method {method!r}", "action_mode='per_message'", "'dreamer' or 'extended'"):
+    named = f"training belief {agent.train_belief!r}, inference belief {agent.infer_belief!r}"
+    for text in (named, "action_mode='per_message'", "'dreamer' or 'extended'"):
         assert text in str(err.value)
     Loop(agent, delayed_envs(_env("per_message"), 2), LOOP)  # the same agent is fine there
 

@@ -11,9 +11,9 @@ from delayjax.delays import constant
 from delayjax.dreamer import Dreamer, preset
 from delayjax.dreamer.beliefs import age_window, take_age
 from delayjax.dreamer.categorical import categorical_kl, unimix
-from delayjax.dreamer.delayed import DelayedDreamer
 from delayjax.dreamer.diagnostics import diagnostics, prediction_errors
 from delayjax.dreamer.rssm import RSSMState
+from delayjax.methods import delayed_dreamer
 from tests.test_delayed_agent import _batch
 
 CFG = preset("debug", batch_length=6, imag_length=3)
@@ -49,13 +49,15 @@ def test_one_step_error_of_plain_dreamer_is_its_own_kl():
     out = prediction_errors(agent, state.params, batch, key, jnp.ones(1), steps=3)
     want = _reference_kl(agent, state.params, batch, batch["action"][:, :-1], key)
     np.testing.assert_allclose(out["pred_kl_1"], want, rtol=1e-5)
-    assert 0 < float(out["pred_h_1"]) < float(out["pred_h_d"])
+    # one step of the executed action from the filter's state is the filter's own h (up to
+    # rounding); d steps open loop lose the observations in between
+    assert float(out["pred_h_1"]) < 1e-6 < float(out["pred_h_d"])
 
 
 def test_with_a_constant_action_delay_the_most_likely_path_is_the_executed_one():
     """Constant delay 2: every executed age is 2, the latent method's path is exact, and its
     one-step error is the KL of the filter driven by the executed actions."""
-    agent = DelayedDreamer(CFG, OBS, 2, method="latent", dmax_obs=1, dmax_action=2)
+    agent = delayed_dreamer(CFG, OBS, 2, method="latent", dmax_obs=1, dmax_action=2)
     state = agent.init(jax.random.PRNGKey(2))
     batch = _batch(agent, 3, 1 + CFG.batch_length, seed=5, dmax_a=2, first=False)
     batch["executed_age"] = jnp.full_like(batch["executed_age"], 2)
@@ -69,7 +71,7 @@ def test_with_a_constant_action_delay_the_most_likely_path_is_the_executed_one()
     want = _reference_kl(agent, state.params, batch, executed, key)
     np.testing.assert_allclose(out["pred_kl_1"], want, rtol=1e-5)
     # The issued-action belief predicts with a_{k-1} instead.
-    issued = DelayedDreamer(CFG, OBS, 2, method="dreamer", dmax_obs=1, dmax_action=2)
+    issued = delayed_dreamer(CFG, OBS, 2, method="dreamer", dmax_obs=1, dmax_action=2)
     other = prediction_errors(issued, state.params, batch, key, pmf, steps=2)
     want = _reference_kl(
         issued, state.params, batch, executed, key, predict_with=batch["action"][:, :-1]
@@ -79,7 +81,7 @@ def test_with_a_constant_action_delay_the_most_likely_path_is_the_executed_one()
 
 
 def test_diagnostics_are_finite_and_the_gradient_variance_positive():
-    agent = DelayedDreamer(CFG, OBS, 2, method="expected", dmax_obs=2, dmax_action=2, K=2)
+    agent = delayed_dreamer(CFG, OBS, 2, method="expected", dmax_obs=2, dmax_action=2, K=2)
     state = agent.init(jax.random.PRNGKey(4))
     batch = _batch(agent, 4, 1 + CFG.batch_length, seed=6, dmax_a=2)
     out = jax.jit(lambda s, b, k: diagnostics(agent, s, b, k, 2, 2))(

@@ -19,9 +19,9 @@ from delayjax.dreamer import (
     world_model_loss_grad_variance,
     world_model_update,
 )
-from delayjax.dreamer.delayed import DelayedDreamer
 from delayjax.dreamer.world_model import WORLD_MODEL
 from delayjax.envs import LinearEnv
+from delayjax.methods import delayed_dreamer
 from experiments.fidelity import bench, report, variants
 from experiments.fidelity import data as fdata
 
@@ -144,7 +144,7 @@ def test_the_share_of_the_gap_is_given_only_for_a_resolved_gap():
 
 def _agent(method="dreamer", delay=None, **kw):
     delay = delay or DelayConfig(obs_delay=uniform(2), action_delay=uniform(2))
-    return DelayedDreamer(
+    return delayed_dreamer(
         CFG, (3,), 1, method=method, dmax_obs=delay.dmax_obs, dmax_action=delay.dmax_action,
         true_pmf=delay.action_delay, **kw,
     )  # fmt: skip

@@ -24,6 +24,14 @@ CLASSES = dict(
     expected=DelayedDreamer,
 )
 DEBUG = methods.AgentOptions(obs="proprio", preset="debug")
+#: The delay-aware methods as the paper describes them (Sec. 5.1): training belief, the belief
+#: carrying the held posterior to the present (None: the posterior itself), action buffer seen.
+PAPER_TABLE = dict(
+    dreamer=("issued", None, False),
+    extended=("issued", None, True),
+    latent=("mode", "mode", False),
+    expected=("expected", "expected", True),
+)
 
 
 def test_the_registry_lists_table_1_once_each():
@@ -40,7 +48,8 @@ def test_each_method_builds_its_agent_and_a_loop_on_its_training_env(name):
     agent = methods.make_agent(name, (5,), 2, DELAY, DEBUG)
     assert type(agent) is CLASSES[name] and agent.action_size == 2
     if isinstance(agent, DelayedDreamer):
-        assert (agent.method, agent.dmax_obs, agent.dmax_action) == (name, 2, 1)
+        beliefs = (agent.train_belief, agent.infer_belief, agent.augmented)
+        assert (beliefs, agent.dmax_obs, agent.dmax_action) == (PAPER_TABLE[name], 2, 1)
     if isinstance(agent, (DCAC, DTRPO)):
         assert (agent.dmax_obs, agent.dmax_action) == (2, 1)
     train_env = methods.training_env(name, env, DELAY)

@@ -12,8 +12,8 @@ from PIL import Image
 
 from delayjax.delays import DelayConfig, DelayedEnv, uniform
 from delayjax.dreamer import Dreamer, preset
-from delayjax.dreamer.delayed import DelayedDreamer
 from delayjax.envs import LinearEnv, VectorEnv
+from delayjax.methods import delayed_dreamer
 from delayjax.training import Loop, LoopConfig, delayed_envs
 from experiments import flags, plot, video
 
@@ -41,7 +41,7 @@ def test_rollout_rewards_add_up_to_the_evaluation_returns():
 def test_delayed_rollout_executes_pending_issued_actions():
     dmax = 3
     config = DelayConfig(obs_delay=uniform(2), action_delay=uniform(dmax))
-    agent = DelayedDreamer(
+    agent = delayed_dreamer(
         preset("debug", batch_size=2, batch_length=8), OBS, 2,
         method="expected", dmax_obs=2, dmax_action=dmax, K=2,
     )  # fmt: skip

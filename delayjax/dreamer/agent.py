@@ -27,9 +27,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from delayjax.dreamer.beliefs import mean_step
 from delayjax.dreamer.categorical import kl_loss_probs, unimix
 from delayjax.dreamer.collect import WorldModelStream
 from delayjax.dreamer.config import DreamerConfig
+from delayjax.dreamer.diagnostics import diagnostics
 from delayjax.dreamer.heads import (
     CNN_MULTS,
     Actor,
@@ -268,6 +270,28 @@ class Dreamer:
         traj = jax.tree.map(lambda s, x: jnp.concatenate([s[:, None], x], 1), starts, imagined)
         actions = jnp.concatenate([actions, act(last, k_last)[:, None]], 1)  # [N, H+1, A]
         return traj, actions, None
+
+    def predict(self, p, post, issued, report, key, pmf, horizon, ages=None, laws=False):
+        """The states ``[E, horizon]`` after each step of ``issued`` ``[E, horizon, A]`` from
+        ``post`` ``[E]`` (``p`` the RSSM's parameters): undelayed, every issued action executes
+        (``report``, ``pmf`` and ``ages`` unused, as the delay-aware agent's ``predict`` takes
+        them); ``z`` sampled, or carried as its law with ``laws`` (``beliefs.mean_step``)."""
+        law_step = jax.vmap(mean_step(self.rssm, p))
+
+        def step(state: RSSMState, xs) -> tuple[RSSMState, RSSMState]:
+            action, k = xs
+            state = law_step(state, action) if laws else self.rssm.img_step(p, state, action, k)[0]
+            return state, state
+
+        if laws:
+            post = RSSMState(post.deter, post.stoch.astype(jnp.float32))
+        xs = (jnp.swapaxes(issued[:, :horizon], 0, 1), jax.random.split(key, horizon))
+        return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), jax.lax.scan(step, post, xs)[1])
+
+    def diagnose(self, state: TrainState, batch: dict, key: jax.Array, steps: int, micro: int):
+        """Prediction errors and world-model gradient variance on one replayed batch
+        (:func:`delayjax.dreamer.diagnostics.diagnostics`)."""
+        return diagnostics(self, state, batch, key, steps, micro)
 
     def replay_aug(self, rest: dict) -> jax.Array | None:
         """Extra actor/critic input on the replayed steps ``[B, T, X]`` (None here)."""

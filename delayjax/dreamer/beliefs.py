@@ -41,8 +41,7 @@ from delayjax.delays import execution
 from delayjax.delays.paths import most_likely_ages
 from delayjax.dreamer.categorical import unimix
 from delayjax.dreamer.rssm import RSSM, RSSMState
-
-BELIEFS = ("issued", "mode", "expected", "executed")
+from delayjax.options import BELIEFS
 
 
 def law_table(pmf: jax.Array, report: jax.Array, horizon: int, model: str) -> jax.Array:

@@ -21,7 +21,6 @@ import jax
 import jax.numpy as jnp
 
 from delayjax import replay as rb
-from delayjax.dreamer.diagnostics import diagnostics
 from delayjax.envs.protocol import terminated
 from delayjax.training.collect import Windows, check_delayed_env
 from delayjax.training.state import LoopConfig, LoopState
@@ -63,10 +62,10 @@ class WorldModelStream:
         return state.replace(train=new_train, replay=replay), metrics
 
     def diagnose(self, agent, state, replay_config, key, steps: int, micro: int) -> dict:
-        """Prediction errors and world-model gradient variance (``dreamer.diagnostics``)."""
+        """Prediction errors and world-model gradient variance (``agent.diagnose``)."""
         k_sample, k_diag = jax.random.split(key)
         batch, _ = rb.sample(state.replay, k_sample, agent.config.batch_size, replay_config)
-        return diagnostics(agent, state.train, batch, k_diag, steps, micro)
+        return agent.diagnose(state.train, batch, k_diag, steps, micro)
 
 
 @dataclass(frozen=True)
@@ -77,12 +76,12 @@ class DelayedStream(WorldModelStream):
         check_delayed_env(env, agent.dmax_obs, agent.dmax_action)
         if env.env.config.action_mode == "per_episode" and agent.uses_age_chain:
             raise ValueError(
-                f"the agent (method {agent.method!r}, training belief {agent.belief!r}) models "
-                "the executed action's age chain, which assumes a fresh action delay per "
-                "message, but the environment draws one action delay per episode (action_mode="
-                "'per_episode'), so the chain, its Eq. 9 estimate and the most likely path "
-                "would be wrong; use action_mode='per_message', or method 'dreamer' or "
-                "'extended' with train_actions None or 'issued'"
+                f"the agent (training belief {agent.train_belief!r}, inference belief "
+                f"{agent.infer_belief!r}) models the executed action's age chain, which assumes "
+                "a fresh action delay per message, but the environment draws one action delay "
+                "per episode (action_mode='per_episode'), so the chain, its Eq. 9 estimate and "
+                "the most likely path would be wrong; use action_mode='per_message', or method "
+                "'dreamer' or 'extended' with train_actions None or 'issued'"
             )
 
     def interact(self, agent, env, state: LoopState, key: jax.Array) -> LoopState:

@@ -2,7 +2,9 @@
 
 All methods train on the relabelled undelayed stream of ``delays.DelayedEnv`` (observation
 delays removed, Sec. 4.2) and differ in what they assume about the executed action
-(:mod:`delayjax.dreamer.beliefs`) and in the state the actor sees:
+(:mod:`delayjax.dreamer.beliefs`) and in the state the actor sees: the agent's
+``train_belief``, ``infer_belief`` and ``augmented``, which :mod:`delayjax.methods` sets for each
+method (``methods.get(name).delay_aware_fields``):
 
 ============ ======================= ========================== ============================
 method       world model (training)  inference state            actor/critic input
@@ -15,7 +17,7 @@ method       world model (training)  inference state            actor/critic inp
              expected KL prior
 ============ ======================= ========================== ============================
 
-``N = dmax_o + dmax_a``. ``train_actions`` overrides the training belief (``executed``: the
+``N = dmax_o + dmax_a``. Other training beliefs make the ablations (``executed``: the
 reported ages, the paper-ablation "expectation only at inference"). Imagination for the actor
 follows the same belief (``executed`` imagines with ``expected``: no hindsight there), with
 the issued actions of the imagined steps pushed through the action buffer.
@@ -63,11 +65,7 @@ from delayjax.delays import stats as delay_stats
 from delayjax.delays.distributions import validate_pmf
 from delayjax.delays.wrapper import StepRecord
 from delayjax.dreamer.agent import Dreamer, TrainState
-from delayjax.dreamer.beliefs import (
-    BELIEF,
-    BELIEFS,
-    Issued,
-)
+from delayjax.dreamer.beliefs import BELIEF, Issued
 from delayjax.dreamer.branches import (
     Branch,
     OpenInput,
@@ -90,33 +88,33 @@ from delayjax.expected import (
     expected_latent_plan,
     spread_below,
 )
+from delayjax.options import (
+    BELIEFS,
+    EXPECTED_STATES,
+    INFERENCE_BELIEFS,
+    PRIORS,
+    check_choice,
+)
 
 sg = jax.lax.stop_gradient
 
-METHODS = ("dreamer", "extended", "latent", "expected")
-TRAIN_BELIEF = dict(dreamer="issued", extended="issued", latent="mode", expected="expected")
-INFER_BELIEF = dict(dreamer="posterior", extended="posterior", latent="mode", expected="expected")
 DELAY_RECORD_KEYS = ("valid", "executed_age", "prev_age", "action_buffer")
-#: KL prior of ``expected`` (Sec. 4.4): ``closed_loop`` (every branch also observes each step),
-#: ``open_loop`` (branches imagine from the block-start posterior; ``z̄`` the prior mixture) and
-#: ``open_loop_eq3`` (the same with ``z̄ = p(z | h̄)``, Eq. 3).
-PRIORS = ("closed_loop", "open_loop", "open_loop_eq3")
-#: ``z`` of the expected latent the actor sees at inference: the merged law (``mean``) or a
-#: one-hot sample of it with straight-through gradients (``sample``).
-EXPECTED_STATES = ("mean", "sample")
 ESTIMATE_FLOOR = 1e-6  # share of the uniform law in the estimated delay pmf (delay_input)
 
 
 @dataclass(frozen=True)
 class DelayedDreamer(DelayedActing, DelayedImagination, Dreamer):
     """DreamerV3 for random observation delays ``0..dmax_obs`` and action delays
-    ``0..dmax_action`` (see the module docstring for the methods).
+    ``0..dmax_action`` (see the module docstring for the methods; the defaults are
+    ``expected``'s).
 
     Attributes:
-      method: ``dreamer``, ``extended``, ``latent`` or ``expected``.
+      train_belief: the world model's execution belief in training (``options.BELIEFS``).
+      infer_belief: the belief that carries the held posterior to the present for the actor
+        (``options.INFERENCE_BELIEFS``); ``None``: the actor sees the held posterior.
+      augmented: the actor and critic also see the last ``dmax_o + dmax_a`` issued actions.
       K: merge period of the expected latent (training prior and inference).
-      model: execution model of ``expected``: ``paper``, ``exact`` or ``collapsed``.
-      train_actions: belief of the world model in training; ``None``: the method's.
+      model: execution model of the branch tree: ``paper``, ``exact`` or ``collapsed``.
       true_pmf: the action-delay pmf to use instead of the online estimate (Eq. 9), or ``None``.
       stats_prior: Dirichlet concentration of the online estimate (per executed age).
       pred_steps: horizon of the d-step prediction-error diagnostic.
@@ -129,12 +127,13 @@ class DelayedDreamer(DelayedActing, DelayedImagination, Dreamer):
         keeping its branches (``expected_latent(remat=True)``; the same update).
     """
 
-    method: str = "expected"
+    train_belief: str = "expected"
+    infer_belief: str | None = "expected"
+    augmented: bool = True
     dmax_obs: int = 0
     dmax_action: int = 0
     K: int = 4
     model: str = "exact"
-    train_actions: str | None = None
     true_pmf: tuple[float, ...] | None = None
     stats_prior: float = 1.0
     pred_steps: int = 8
@@ -146,11 +145,10 @@ class DelayedDreamer(DelayedActing, DelayedImagination, Dreamer):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.method not in METHODS:
-            raise ValueError(
-                f"unknown method {self.method!r}; valid choices: {', '.join(METHODS)} "
-                "(oracle is delayjax.dreamer.Dreamer on the undelayed task)"
-            )
+        check_choice(self.train_belief, "train_belief", BELIEFS)
+        if self.infer_belief is not None:
+            check_choice(self.infer_belief, "infer_belief", INFERENCE_BELIEFS)
+        boolean(self.augmented, "augmented")
         for name in ("dmax_obs", "dmax_action"):
             nonnegative_int(getattr(self, name), name, numpy=False)
         for name in ("K", "pred_steps"):
@@ -159,10 +157,6 @@ class DelayedDreamer(DelayedActing, DelayedImagination, Dreamer):
             raise ValueError(
                 f"unknown execution model {self.model!r}; valid choices: "
                 f"{', '.join(EXPECTED_MODELS)}"
-            )
-        if self.train_actions is not None and self.train_actions not in BELIEFS:
-            raise ValueError(
-                f"unknown train_actions {self.train_actions!r}; valid choices: {', '.join(BELIEFS)}"
             )
         if self.true_pmf is not None:
             pmf = tuple(float(p) for p in validate_pmf(self.true_pmf, self.dmax_action))
@@ -183,11 +177,11 @@ class DelayedDreamer(DelayedActing, DelayedImagination, Dreamer):
         if self.stats_prior < 0:
             raise ValueError(f"stats_prior must be >= 0, got {self.stats_prior}")
         # Fail now, not deep inside jit, on a tree that cannot be planned.
-        if self.method == "expected" and self.dmax_obs > 0:
+        if self.inference_belief.tree and self.dmax_obs > 0:
             expected_latent_plan(
                 self.dmax_action, horizon=self.dmax_obs, K=self.K, model=self.model
             )
-        if self.train_belief.tree and self.K > 1:
+        if self.training_belief.tree and self.K > 1:
             expected_latent_plan(self.dmax_action, horizon=self.K, K=self.K, model=self.model)
 
     # -- sizes and choices --------------------------------------------------------------------
@@ -198,48 +192,38 @@ class DelayedDreamer(DelayedActing, DelayedImagination, Dreamer):
         return self.dmax_obs + self.dmax_action
 
     @property
-    def belief(self) -> str:
-        """The world model's execution belief in training."""
-        return self.train_actions or TRAIN_BELIEF[self.method]
-
-    @property
-    def train_belief(self) -> Issued:
+    def training_belief(self) -> Issued:
         """The training belief's strategy object (:mod:`delayjax.dreamer.beliefs`)."""
-        return BELIEF[self.belief]
+        return BELIEF[self.train_belief]
 
     @property
     def inference_belief(self) -> Issued:
         """The belief that carries the held posterior to the present (``issued`` for the
-        methods that act on the posterior itself, which only diagnostics carry)."""
-        name = INFER_BELIEF[self.method]
-        return BELIEF["issued" if name == "posterior" else name]
+        agents that act on the posterior itself, which only diagnostics carry)."""
+        return BELIEF[self.infer_belief or "issued"]
 
     @property
     def carries_to_present(self) -> bool:
-        """Whether the actor sees the held posterior carried to the present (``latent``,
-        ``expected``) rather than the posterior itself."""
-        return INFER_BELIEF[self.method] != "posterior"
+        """Whether the actor sees the held posterior carried to the present rather than the
+        posterior itself."""
+        return self.infer_belief is not None
 
     @property
     def uses_age_chain(self) -> bool:
         """Whether the agent models the executed action's age chain (in training or acting):
-        ``latent``, ``expected``, or a training belief other than ``issued``."""
-        return self.method in ("latent", "expected") or self.belief != "issued"
+        it carries the posterior to the present, or trains on a belief other than ``issued``."""
+        return self.carries_to_present or self.train_belief != "issued"
 
     @property
     def open_loop(self) -> bool:
         """The world model's KL prior is the paper's open-loop one (``prior`` not closed-loop)."""
-        return self.train_belief.tree and self.prior != "closed_loop"
+        return self.training_belief.tree and self.prior != "closed_loop"
 
     @property
     def filter_period(self) -> int:
         """The merge period of the posterior chain, in training and in acting alike: ``1``
         under an open-loop prior (its chain is the ``K = 1`` filter), else ``K``."""
         return 1 if self.open_loop else self.K
-
-    @property
-    def augmented(self) -> bool:
-        return self.method in ("extended", "expected")
 
     @property
     def aug_size(self) -> int:
@@ -429,7 +413,7 @@ class DelayedDreamer(DelayedActing, DelayedImagination, Dreamer):
     def observe_noise(self, params, start, tokens, batch, pmf, noise, open_noise=None):
         """:meth:`observe` with its Gumbel noise given ``[B, T, stoch, classes]``: the filter's,
         and the open-loop prior's branches' (only used by that prior)."""
-        belief, (B, T), p = self.train_belief, tokens.shape[:2], params["rssm"]
+        belief, (B, T), p = self.training_belief, tokens.shape[:2], params["rssm"]
         post_in = self.rssm.posterior_input(p, tokens)  # every step's in one product
         issued, inputs, resets, reports = self.window_inputs(post_in, batch, noise)
         ages = belief.path(pmf, reports.reshape(-1), 1, self.model)  # each step from its report
@@ -472,10 +456,7 @@ class DelayedDreamer(DelayedActing, DelayedImagination, Dreamer):
 __all__ = [
     "DELAY_RECORD_KEYS",
     "EXPECTED_STATES",
-    "INFER_BELIEF",
-    "METHODS",
     "PRIORS",
-    "TRAIN_BELIEF",
     "Branch",
     "DelayedActState",
     "DelayedDreamer",

@@ -80,7 +80,7 @@ class DelayedActing:
         post_in = self.rssm.posterior_input(p, token)  # once, before the steps that share it
         post_in = jnp.broadcast_to(post_in[:, None], (E, G, post_in.shape[-1]))
         inputs = StepInput(post_in, observed, gumbel_noise(key, E, G, (c.stoch, c.classes)))
-        belief, ages = self.train_belief, None
+        belief, ages = self.training_belief, None
         if true_ages is not None:
             ages = self._true_path(true_ages, t, carry.held_at, G)
         elif not belief.tree:  # the belief's path over exactly the gap's steps
@@ -139,10 +139,11 @@ class DelayedActing:
         actions (age 0), ``latent`` the most likely path, and ``ages`` ``[E, horizon]`` a given
         path (the ``executed`` upper bound); with ``laws``, ``z`` is carried as its law
         (the prior probabilities, ``mean_step``) instead. ``expected``: the expected latent
-        (:meth:`_expected_now`)."""
+        (:meth:`_expected_now`; with ``laws``, ``z`` as the merged law whatever
+        ``expected_state``)."""
         d, belief = self.dmax_action, self.inference_belief
         if ages is None and belief.tree:
-            return self._expected_now(p, post, issued, report, key, pmf, horizon)
+            return self._expected_now(p, post, issued, report, key, pmf, horizon, laws)
         if ages is None:
             ages = belief.path(pmf, report, horizon, self.model)
 
@@ -165,15 +166,17 @@ class DelayedActing:
         _, states = jax.lax.scan(step, post, (jnp.arange(horizon), keys))
         return swap_tree(states)
 
-    def _expected_now(self, p, post, issued, report, key, pmf, horizon=None) -> RSSMState:
+    def _expected_now(
+        self, p, post, issued, report, key, pmf, horizon=None, laws=False
+    ) -> RSSMState:
         """The expected latent ``[E, H]`` after each of ``H`` steps (default ``dmax_o``) from
-        the held posterior (paper Sec. 4.2): ``z`` the merged law (``mean``) or its one-hot
-        sample with straight-through gradients (``sample``)."""
+        the held posterior (paper Sec. 4.2): ``z`` the merged law (``mean``, or ``laws``) or
+        its one-hot sample with straight-through gradients (``sample``)."""
         H = self.dmax_obs if horizon is None else horizon
         start = RSSMState(post.deter, post.stoch.astype(jnp.float32))
         kw = dict(horizon=H, K=self.K, model=self.model, init_age=report, for_gradients=False)
         kw.update(adapt=self.merge_rule)
-        if self.expected_state == "mean":
+        if laws or self.expected_state == "mean":
             states, _, _ = expected_latent(mean_step(self.rssm, p), start, issued, pmf, **kw)
             return states
 
@@ -210,8 +213,8 @@ class DelayedActing:
         ``true_ages``: int ``[E, dmax_o + 1]``, the true executed ages ``e_{t-1-dmax_o} ..
         e_{t-1}`` (ground truth, for the ``executed`` upper bound of ``experiments.fidelity``):
         the filter and the step to the present then follow the true execution path.
-        ``laws``: path beliefs carry ``z`` to the present as its law, not a sample (see
-        :meth:`predict`; ``expected`` follows ``expected_state``).
+        ``laws``: ``z`` is carried to the present as its law, not a sample (see
+        :meth:`predict`; without it ``expected`` follows ``expected_state``).
 
         Returns ``(state at t [E], carry)``; the carry's action history does not yet hold
         ``a_t`` (:meth:`act` appends it, :meth:`issue` for a given action).

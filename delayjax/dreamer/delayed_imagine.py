@@ -5,7 +5,7 @@ From replayed posteriors the actor imagines ``imag_length`` steps. Each step's a
 the action buffer, and the executed action's age follows the training belief's imagined laws
 given the replay record's report: the ``expected`` transition over the ages, or the most likely
 age. It relies on the agent's ``config``, ``rssm``, ``policy``, ``augment``, ``buffer_size``,
-``action_size``, ``dmax_action``, ``model`` and ``train_belief``.
+``action_size``, ``dmax_action``, ``model`` and ``training_belief``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ class DelayedImagination:
         n = starts.deter.shape[0]
         buffer = rest["action_buffer"].reshape(n, self.buffer_size, self.action_size)
         report = rest["prev_age"].reshape(n)  # e_{k-1}
-        belief = self.train_belief.imagined
+        belief = self.training_belief.imagined
         laws = jnp.swapaxes(belief.laws(pmf, report, H, self.model), 0, 1)  # [H, n, d+1]
 
         def act(state: RSSMState, buf: jax.Array, noise: jax.Array) -> jax.Array:

@@ -4,30 +4,31 @@
   the latent of the undelayed ground truth. The reference is the posterior filtered with the
   *executed* actions (the executor's reports in the replay); predictions start from it and run
   1 and ``d`` steps open loop with the issued actions under the method's inference belief
-  (``issued`` for dreamer/extended and plain DreamerV3, the most likely path for latent, the
-  expected latent for expected), with ``z`` carried as probabilities. Errors: the KL from the
-  reference posterior to the predicted ``z`` law (nats, summed over latents) and the relative
-  squared error of ``h``, averaged over valid steps whose horizon crosses no episode start.
+  (``agent.predict``: the issued actions for dreamer/extended and plain DreamerV3, the most
+  likely path for latent, the expected latent for expected), with ``z`` carried as its law.
+  Errors: the KL from the reference posterior to the predicted ``z`` law (nats, summed over
+  latents) and the relative squared error of ``h``, averaged over valid steps whose horizon
+  crosses no episode start.
 * ``world_model_grad_variance``: the trace of the covariance of the world-model gradient across
   ``M`` micro-batches of the batch (:func:`delayjax.dreamer.gradvar.microbatch_grad_variance`).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from delayjax.dreamer.beliefs import age_window, mean_step, most_likely_paths, take_age
+from delayjax.dreamer.beliefs import age_window, take_age
 from delayjax.dreamer.categorical import categorical_kl, unimix
 from delayjax.dreamer.gradvar import microbatch_grad_variance
 from delayjax.dreamer.rssm import RSSMState
-from delayjax.expected import expected_latent
+from delayjax.dreamer.state import TrainState
 
-if TYPE_CHECKING:  # the agent's collect strategy imports this module
-    from delayjax.dreamer.agent import Dreamer, TrainState
+#: A DreamerV3 agent (``Dreamer`` or ``DelayedDreamer``; the agents import this module).
+Dreamer = Any
 
 WORLD_MODEL = ("enc", "rssm", "dec", "rew", "con")
 
@@ -46,14 +47,6 @@ def _with_delay_fields(agent: Dreamer, batch: dict) -> dict:
     )
 
 
-def _delays(agent: Dreamer) -> tuple[int, str, str, int]:
-    """``(dmax_a, inference belief, execution model, K)`` of an agent."""
-    if hasattr(agent, "method"):
-        how = {"dreamer": "issued", "extended": "issued", "latent": "mode"}
-        return agent.dmax_action, how.get(agent.method, "expected"), agent.model, agent.K
-    return 0, "issued", "exact", 1
-
-
 def prediction_errors(
     agent: Dreamer, params: dict, batch: dict, key: jax.Array, pmf: jax.Array, steps: int
 ) -> dict:
@@ -64,7 +57,7 @@ def prediction_errors(
     """
     batch = _with_delay_fields(agent, batch)
     c, rssm, p = agent.config, agent.rssm, params["rssm"]
-    dmax_a, belief, model, K = _delays(agent)
+    dmax_a = getattr(agent, "dmax_action", 0)  # the undelayed Dreamer has none
     B, T = batch["reward"].shape[0], batch["reward"].shape[1] - 1
     if not 1 <= steps <= T:
         raise ValueError(f"prediction horizon must be in 1..{T} (the window), got {steps}")
@@ -80,8 +73,6 @@ def prediction_errors(
     states = jax.tree.map(lambda s, x: jnp.concatenate([s[:, None], x], 1), start, post)
     ref = unimix(logits, c.unimix)  # [B, T, ...] reference z law of window steps 1..T
 
-    tree_step = mean_step(rssm, p)
-
     def predict(d: int):
         n = T - d + 1  # starts j = 0..T-d
         j = np.arange(n)
@@ -92,30 +83,9 @@ def prediction_errors(
         later = batch["action"][:, j[:, None] + np.arange(d)]
         issued = jnp.concatenate([before, later], 2).reshape(B * n, dmax_a + d, -1)
         report = batch["prev_age"][:, j].reshape(B * n)
-        if belief == "expected":
-            per_step, _, _ = expected_latent(
-                tree_step,
-                s0,
-                issued,
-                pmf,
-                horizon=d,
-                K=K,
-                model=model,
-                init_age=report,
-                for_gradients=False,
-            )
-            last = jax.tree.map(lambda x: x[:, -1], per_step)
-        else:
-            if belief == "mode":
-                ages = most_likely_paths(pmf, report, d, model)
-            else:
-                ages = jnp.zeros((B * n, d), jnp.int32)
-            last = s0
-            for i in range(d):
-                act = jax.vmap(lambda w, a: w[dmax_a - a])(
-                    issued[:, i : i + dmax_a + 1], ages[:, i]
-                )
-                last = jax.vmap(tree_step)(last, act)
+        k = jax.random.fold_in(key, d)  # unused: z is carried as its law
+        ahead = agent.predict(p, s0, issued, report, k, pmf, d, laws=True)
+        last = jax.tree.map(lambda x: x[:, -1], ahead)
         target = j + d - 1  # index into the [B, T] reference
         q = ref[:, target].reshape(B * n, *ref.shape[2:])
         h = post.deter[:, target].reshape(B * n, -1).astype(jnp.float32)

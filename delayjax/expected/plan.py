@@ -13,9 +13,9 @@ from delayjax._checks import positive_int
 from delayjax.delays import execution
 from delayjax.delays.distributions import check_dmax
 from delayjax.delays.execution import AgeTreeLevel
+from delayjax.options import EXPECTED_MODELS
 
 ExpectedModel = Literal["paper", "exact", "collapsed"]
-EXPECTED_MODELS = ("paper", "exact", "collapsed")
 DEFAULT_MEMORY_LIMIT = 4 * 2**30  # bytes of branch states alive at once
 
 

@@ -35,7 +35,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from delayjax import envs
+from delayjax import envs, methods
 from delayjax.delays import DelayConfig, DelayedEnv, constant, uniform
 from delayjax.dreamer import preset
 from delayjax.expected import expected_latent_plan
@@ -212,7 +212,7 @@ def settings(args: argparse.Namespace, task: str, d: int) -> dict:
 def cost(v: variants.Variant, d: int, length: int) -> float:
     """Transitions per training step: the order in which workers take variants (costliest
     first). The open-loop prior runs a second tree."""
-    if v.method != "expected":
+    if not methods.get(v.method).merges:
         return 1.0
     nodes = expected_latent_plan(d, horizon=length, K=v.K, model=v.model).total_nodes / length
     return nodes * (2.0 if v.prior == "open_loop" else 1.0)

@@ -24,9 +24,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from delayjax import methods
 from delayjax.delays import DelayConfig
 from delayjax.dreamer import DreamerConfig
 from delayjax.dreamer.delayed import DelayedDreamer
+from delayjax.methods import delayed_dreamer
 
 MODELS = ("paper", "exact", "collapsed")
 #: Relative spread ``Σ p ||h_τ - h̄||² / ||h̄||²`` below which ``adaptive`` merges.
@@ -54,11 +56,11 @@ class Variant:
     @property
     def readings(self) -> tuple[str, ...]:
         """The ``expected_state`` readings evaluated at inference."""
-        return ("mean",) if self.method == "dreamer" else ("mean", "sample")
+        return ("mean", "sample") if methods.get(self.method).carries_to_present else ("mean",)
 
     def agent(self, config: DreamerConfig, obs_shape, action_size: int, delay: DelayConfig):
         """The ``DelayedDreamer`` of this variant, given the true action-delay pmf."""
-        return DelayedDreamer(
+        return delayed_dreamer(
             config,
             tuple(obs_shape),
             action_size,
