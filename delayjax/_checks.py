@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numbers
 
-import jax
 import numpy as np
 
 
@@ -77,6 +76,8 @@ def concrete(x: object) -> np.ndarray | None:
     A tracer (under ``jit``, ``vmap`` or ``grad``) has no value on the host: its checks are left
     to the caller's documented traced behaviour.
     """
+    import jax  # here, so that the integer checks serve modules that import no JAX
+
     try:
         return np.asarray(x)
     except jax.errors.TracerArrayConversionError:

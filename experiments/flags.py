@@ -16,36 +16,26 @@ import argparse
 import dataclasses
 import datetime
 import json
-import math
 import os
 import pathlib
 
 from delayjax import methods
-from delayjax.options import BELIEFS, EXPECTED_MODELS, EXPECTED_STATES, PRIORS
+from delayjax.delay_specs import SPEC_FORMS, read_spec
+from delayjax.options import (
+    BELIEFS,
+    EXPECTED_MODELS,
+    EXPECTED_STATES,
+    MAX_ACTION_REPEAT,
+    OBS,
+    PHYSICS,
+    PRIORS,
+    TASKS,
+)
+from delayjax.options import PRESET_NAMES as PRESETS
 from experiments.spec import RunSpec
 
-#: ``delayjax.envs.TASKS``.
-TASKS = (
-    "finger_spin",
-    "finger_turn_easy",
-    "finger_turn_hard",
-    "walker_stand",
-    "walker_walk",
-    "walker_run",
-    "cartpole_balance",
-    "cartpole_swingup",
-)
-#: ``delayjax.envs.dmc.OBS``, ``delayjax.envs.physics.PHYSICS``, ``delayjax.dreamer.PRESETS``.
-OBS = ("pixels", "proprio")
-PHYSICS = ("dm_control", "fast")
-PRESETS = ("debug", "size12m", "size1m")
 #: The methods in the order of Table 1's rows (``delayjax.methods``).
 METHODS = methods.NAMES
-#: ``delayjax.delays.distributions.SPEC_FORMS``.
-SPEC_FORMS = "uniform:DMAX, constant:D, geometric:DMAX:P, or pmf:P0,P1,...,PDMAX"
-#: ``delayjax.envs.dmc.MAX_ACTION_REPEAT``.
-MAX_ACTION_REPEAT = 1000
-
 #: Flags that do not change the training computation, so they may differ on --resume
 #: (evaluation draws its own keys).
 RUN_ONLY_FLAGS = (
@@ -289,48 +279,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_delay_spec(spec: str) -> int:
-    """The largest delay of a ``--obs-delay`` / ``--action-delay`` spec (``SPEC_FORMS``), checked
-    as ``delayjax.delays.parse`` checks it (the same errors; a test keeps the two equal).
-    Raises ``ValueError`` naming the valid forms."""
-    kind, _, rest = str(spec).strip().partition(":")
-    args = rest.split(":") if rest else []
-    try:
-        if kind in ("uniform", "constant") and len(args) == 1:
-            name = "dmax" if kind == "uniform" else "delay"
-            return _steps(args[0], name)
-        if kind == "geometric" and len(args) == 2:
-            int(args[0]), float(args[1])  # both convert before dmax is checked, as in parse
-            dmax, p = _steps(args[0], "dmax"), float(args[1])
-            if not 0.0 < p <= 1.0:
-                raise ValueError(
-                    f"geometric delay needs an arrival probability p in (0, 1], got {p!r}"
-                )
-            return dmax
-        if kind == "pmf" and len(args) == 1:
-            return _check_pmf([float(x) for x in args[0].split(",")])
-    except ValueError as err:
-        raise ValueError(f"bad delay spec {spec!r}: {err}") from None
-    raise ValueError(f"bad delay spec {spec!r}; valid forms: {SPEC_FORMS}")
-
-
-def _steps(text: str, name: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise ValueError(f"{name} must be a non-negative integer number of steps, got {value}")
-    return value
-
-
-def _check_pmf(p: list[float]) -> int:
-    bad = [d for d, x in enumerate(p) if not math.isfinite(x)]
-    if bad:
-        raise ValueError(f"delay pmf has non-finite entries at delays {bad}")
-    bad = [d for d, x in enumerate(p) if x < 0]
-    if bad:
-        raise ValueError(f"delay pmf has negative entries at delays {bad}")
-    total = math.fsum(p)
-    if abs(total - 1.0) > 1e-6:
-        raise ValueError(f"delay pmf sums to {total!r}, not 1 (tolerance 1e-06)")
-    return len(p) - 1
+    """The largest delay of a ``--obs-delay`` / ``--action-delay`` spec (``SPEC_FORMS``), read by
+    the library's own grammar (``delayjax.delay_specs``, no JAX). Raises ``ValueError`` naming
+    the valid forms."""
+    return read_spec(spec).dmax
 
 
 def check_args(parsed: argparse.Namespace) -> RunSpec:

@@ -371,13 +371,16 @@ def test_module_entry_point_runs():
 
 
 def test_flag_choices_are_the_librarys_own():
-    from delayjax import envs
+    """The flags, the environments and the delay laws use the very tuples of the JAX-free
+    ``delayjax.options`` and ``delayjax.delay_specs``; the presets' names are kept equal to
+    the preset table (which needs JAX: its optimiser settings)."""
+    from delayjax import envs, options
     from delayjax.delays import distributions
     from delayjax.dreamer import PRESETS
 
-    assert flags.TASKS == envs.TASKS and flags.OBS == envs.dmc.OBS
-    assert flags.PHYSICS == envs.physics.PHYSICS and tuple(sorted(PRESETS)) == flags.PRESETS
-    assert flags.SPEC_FORMS == distributions.SPEC_FORMS
+    assert flags.TASKS is options.TASKS is envs.TASKS and flags.OBS is envs.dmc.OBS
+    assert flags.PHYSICS is envs.physics.PHYSICS and tuple(sorted(PRESETS)) == flags.PRESETS
+    assert flags.SPEC_FORMS is distributions.SPEC_FORMS
     assert flags.MAX_ACTION_REPEAT == envs.dmc.MAX_ACTION_REPEAT
 
 
@@ -418,19 +421,33 @@ _SPEC_PARTS = ["uniform", "constant", "geometric", "pmf", "poisson", "", "3", "-
         st.text(max_size=12),
     )
 )
-def test_delay_specs_are_checked_as_the_library_parses_them(spec):
-    """``flags.check_delay_spec`` (no JAX) accepts exactly what ``delays.parse`` accepts, with
-    the same message, and returns the pmf's largest delay."""
-    from delayjax import delays
+def test_delay_specs_are_read_as_the_pmf_constructors_build_them(spec):
+    """The plain-Python grammar (``delay_specs.read_spec``, which the flags check with) accepts
+    exactly the specs whose law the numpy constructors build from the spec split by hand, with
+    the same largest delay, and ``delays.parse`` gives that law."""
+    from delayjax.delays import distributions as d
 
+    kind, _, rest = str(spec).strip().partition(":")
+    args = rest.split(":") if rest else []
+    build = {
+        ("uniform", 1): lambda a: d.uniform(int(a[0])),
+        ("constant", 1): lambda a: d.constant(int(a[0])),
+        ("geometric", 2): lambda a: d.geometric(int(a[0]), float(a[1])),
+        ("pmf", 1): lambda a: d.from_pmf([float(x) for x in a[0].split(",")]),
+    }.get((kind, len(args)))
     try:
-        pmf = delays.parse(spec)
-    except ValueError as err:
-        with pytest.raises(ValueError) as mine:
+        want = None if build is None else np.asarray(build(args))
+    except ValueError:
+        want = None
+    if want is None:
+        with pytest.raises(ValueError, match="bad delay spec") as mine:
             flags.check_delay_spec(spec)
-        assert str(mine.value) == str(err)
+        with pytest.raises(ValueError, match="bad delay spec") as library:
+            d.parse(spec)
+        assert str(mine.value) == str(library.value)
     else:
-        assert flags.check_delay_spec(spec) == pmf.shape[0] - 1
+        assert flags.check_delay_spec(spec) == want.size - 1
+        np.testing.assert_array_equal(np.asarray(d.parse(spec)), want)
 
 
 def test_a_bad_flag_is_refused_before_jax_is_imported():

@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from delayjax._checks import nonnegative_int
-
-PMF_TOLERANCE = 1e-6
+from delayjax.delay_specs import PMF_TOLERANCE, read_spec
+from delayjax.delay_specs import SPEC_FORMS as SPEC_FORMS  # re-exported
 
 
 def check_dmax(dmax: object, name: str = "dmax") -> int:
@@ -129,23 +129,10 @@ def sample(key: jax.Array, pmf: jax.Array, shape: Sequence[int] = ()) -> jax.Arr
     return quantile(pmf, jax.random.uniform(key, tuple(shape)))
 
 
-SPEC_FORMS = "uniform:DMAX, constant:D, geometric:DMAX:P, or pmf:P0,P1,...,PDMAX"
-
-
 def parse(spec: str) -> jax.Array:
     """A pmf from a command-line spec: ``uniform:8``, ``constant:3``, ``geometric:6:0.35``,
-    ``pmf:0.2,0.5,0.3``. Raises ``ValueError`` naming the valid forms."""
-    kind, _, rest = str(spec).strip().partition(":")
-    args = rest.split(":") if rest else []
-    try:
-        if kind == "uniform" and len(args) == 1:
-            return uniform(int(args[0]))
-        if kind == "constant" and len(args) == 1:
-            return constant(int(args[0]))
-        if kind == "geometric" and len(args) == 2:
-            return geometric(int(args[0]), float(args[1]))
-        if kind == "pmf" and len(args) == 1:
-            return from_pmf([float(x) for x in args[0].split(",")])
-    except ValueError as err:
-        raise ValueError(f"bad delay spec {spec!r}: {err}") from None
-    raise ValueError(f"bad delay spec {spec!r}; valid forms: {SPEC_FORMS}")
+    ``pmf:0.2,0.5,0.3`` (the grammar and its checks: :func:`delayjax.delay_specs.read_spec`).
+    Raises ``ValueError`` naming the valid forms."""
+    form, args, _ = read_spec(spec)
+    build = dict(uniform=uniform, constant=constant, geometric=geometric)
+    return build[form](*args) if form in build else from_pmf(args)

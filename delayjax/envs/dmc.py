@@ -51,11 +51,10 @@ from delayjax.envs import physics as sim
 from delayjax.envs.names import check_task
 from delayjax.envs.task import Task
 from delayjax.envs.vector import VectorEnv
+from delayjax.options import MAX_ACTION_REPEAT, OBS
 
-OBS = ("pixels", "proprio")
 IMAGE_SIZE = 64  # pixels, square
 CAMERA = 0
-MAX_ACTION_REPEAT = 1000  # a repeat beyond a whole episode is almost surely a mistake
 
 
 def get_task(name: str) -> Task:

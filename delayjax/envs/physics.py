@@ -41,7 +41,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-PHYSICS = ("dm_control", "fast")
+from delayjax.options import PHYSICS
+
 DOMAINS = ("finger", "walker", "cartpole")
 
 _INTEGRATORS = {
