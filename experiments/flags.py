@@ -32,6 +32,7 @@ from delayjax.options import (
     TASKS,
 )
 from delayjax.options import PRESET_NAMES as PRESETS
+from experiments import layout
 from experiments.spec import RunSpec
 
 #: The methods in the order of Table 1's rows (``delayjax.methods``).
@@ -410,7 +411,7 @@ def parse_args(argv: list[str] | None = None) -> RunSpec:
             f"--logdir {args.logdir} and --resume {args.resume} name different runs; "
             "give only --resume DIR"
         )
-    path = run / "config.json"
+    path = run / layout.CONFIG_FILE
     if not path.is_file():
         raise ResumeError(f"cannot resume: {path} does not exist (is {run} a run directory?)")
     try:
@@ -453,4 +454,4 @@ def default_logdir(args: argparse.Namespace, now: datetime.datetime | None = Non
 
 def finished(run_dir: str | os.PathLike) -> bool:
     """Whether the run in ``run_dir`` trained to its last frame (its ``done`` marker)."""
-    return (pathlib.Path(run_dir) / "done").exists()
+    return layout.is_done(run_dir)

@@ -51,7 +51,7 @@ from collections.abc import Callable, Sequence
 
 from delayjax import methods
 from delayjax.envs import TASKS
-from experiments import hosts
+from experiments import hosts, layout
 from experiments.flags import METHODS, given_flags
 
 #: train flags (destinations) that the grid sets per cell.
@@ -174,9 +174,9 @@ def cells(grid: Grid) -> list[Cell]:
 
 def status(path: pathlib.Path) -> str:
     """``done``, ``resume`` (checkpoints, no marker) or ``new``."""
-    if (path / "done").exists():
+    if layout.is_done(path):
         return "done"
-    ckpt = path / "checkpoints"
+    ckpt = path / layout.CHECKPOINTS
     if ckpt.is_dir() and any(p.name.isdigit() and p.is_dir() for p in ckpt.iterdir()):
         return "resume"  # a committed checkpoint (orbax renames its tmp dir to the step)
     return "new"
@@ -230,7 +230,7 @@ def _finished(
     failed: list[str],
     on_done: Callable[[str], None] | None = None,
 ) -> None:
-    if code != 0 or not (root / name / "done").exists():
+    if code != 0 or not layout.is_done(root / name):
         failed.append(f"{name} (exit {code})")
     elif on_done is not None:
         on_done(name)

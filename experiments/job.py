@@ -28,7 +28,7 @@ from delayjax.agent import param_count
 from delayjax.baselines import SACConfig, TRPOConfig
 from delayjax.checkpoint import CheckpointError, DamagedCheckpointError
 from delayjax.training import DATA_AXIS, SEED_AXIS
-from experiments import cpu_cost, rundir, scores
+from experiments import cpu_cost, layout, rundir, scores
 from experiments.build import Plan, RunParts, build, delay_config
 from experiments.flags import RunSpec, run_config
 from experiments.progress import Progress, format_duration, time_left
@@ -304,7 +304,7 @@ def run(
         state = loop.init(jax.random.key(args.seed))
         if run_dir is not None:
             config = full_config(args, loop, argv)
-            (run_dir.dir / "config.json").write_text(json.dumps(config, indent=1) + "\n")
+            (run_dir.dir / layout.CONFIG_FILE).write_text(json.dumps(config, indent=1) + "\n")
     stop, compile_clock = Stop(status, clock), CompileClock().install()
     job = _Job(loop, args, info, run_dir, status, start, compile_clock, clock)
     outcome: dict = {}
@@ -444,7 +444,7 @@ class _Job:
         text = f"done: {plan.frames:,} frames in {elapsed:.1f}s"
         text += f" (compilation {self.compile.total:.1f}s)"
         if run_dir is not None:
-            (run_dir.dir / "done").write_text("")
+            layout.mark_done(run_dir.dir)
             run_dir.close()
             text += f"; saved in {run_dir.dir} (curves: python -m experiments.plot {run_dir.dir})"
         print(text + ".")

@@ -12,8 +12,8 @@ import pathlib
 from collections.abc import Sequence
 
 from delayjax import methods as method_records
+from experiments import layout
 from experiments.grid import Cell, Grid, cells
-from experiments.rundir import EVAL_FILE, RANDOM_FILE
 from experiments.runtime import cpu_name
 
 #: Flags of every cell: from proprioception, an evaluation of 8 episodes per seed every 5
@@ -87,7 +87,7 @@ NOTES = "## Reading (written by hand)"
 #: The file under the results folder that records how the cells were run.
 INVOCATIONS = "learn_cpu_runs.jsonl"
 #: The files of a finished cell that are committed (per-seed metrics, no checkpoints).
-KEPT = ("config.json", "metrics.jsonl", "done", RANDOM_FILE, EVAL_FILE)
+KEPT = layout.RESULT_FILES
 #: The report of the first CPU benchmark (the ``oracle`` and ``delayed`` parts, 2026-12-18),
 #: whose runs were not committed: kept as written.
 EARLIER = "learning-cpu-2026-12-18.md"
@@ -203,7 +203,7 @@ def restore(results: pathlib.Path, root: pathlib.Path, names: Sequence[str]) -> 
     returns the names copied."""
     copied = []
     for name in names:
-        if (results / name / "done").exists() and not (root / name / "done").exists():
+        if layout.is_done(results / name) and not layout.is_done(root / name):
             publish(results, root, name)
             copied.append(name)
     return copied

@@ -28,6 +28,7 @@ import datetime
 import pathlib
 import sys
 
+from experiments import layout
 from experiments.grid import run_cells
 from experiments.learn_cells import MACHINES, PARTS, all_cells, log_invocation, publish, restore
 from experiments.learn_report import write_report
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     todo = all_cells(args.parts, args.machine)
     if not args.dry_run:  # cells that finished under an earlier version of this command
         for cell in todo:
-            if (root / cell.name / "done").exists():
+            if layout.is_done(root / cell.name):
                 publish(root, results, cell.name)
     if not args.report_only:
         if not args.dry_run:

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from delayjax import methods
-from experiments import dreamerv3_scores, learn_cells, pilot, plot, report
+from experiments import dreamerv3_scores, layout, learn_cells, pilot, plot, report
 from experiments.fidelity import bounds
 from experiments.learn_cells import (
     COMMON,
@@ -335,7 +335,7 @@ def delayed_section(
     with ``tail`` the mean of its evaluations over the last fifth (:func:`pilot.tail_returns`)."""
     frames = common_frames(runs)
     short = sorted(f"`{run.path.name}` ({run.rows[-1]['frames']:,})" for run in runs
-                   if not (run.path / "done").exists())  # fmt: skip
+                   if not layout.is_done(run.path))  # fmt: skip
     parts = [truncate(run, frames) for run in runs]
     runs = report.spread_oracle(merge_parts(parts))
 

@@ -30,7 +30,7 @@ from typing import NamedTuple
 import numpy as np
 
 from experiments import plot, report
-from experiments.rundir import RANDOM_FILE
+from experiments.layout import RANDOM_FILE
 from experiments.runs import Run, series
 
 #: Return points the oracle must be above the random policy for a cell to count as learned.

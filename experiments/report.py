@@ -25,7 +25,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
-from experiments import plot
+from experiments import layout, plot
 from experiments.runs import (
     Run,
     dmax,
@@ -47,7 +47,7 @@ Cells = dict[tuple[str, str], np.ndarray]
 
 LOSS_KEYS = ("dyn_loss", "grad_var")
 CURVE_KEYS = ("dyn_loss", "grad_var", "eval_return", "train_return")
-RUN_FILES = ("config.json", "metrics.jsonl", "done")
+RUN_FILES = (layout.CONFIG_FILE, layout.METRICS_FILE, layout.DONE_FILE)
 
 
 def find_runs(root: pathlib.Path) -> tuple[list[pathlib.Path], list[pathlib.Path]]:

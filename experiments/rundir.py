@@ -20,13 +20,9 @@ import numpy as np
 
 from delayjax.checkpoint import CheckpointError, Checkpoints, DamagedCheckpointError
 from experiments.flags import RunSpec, run_config
+from experiments.layout import CHECKPOINTS, DONE_FILE, EVAL_FILE, METRICS_FILE, RANDOM_FILE
 from experiments.rows import Interval, tensorboard_scalars
 from experiments.tensorboard import EventWriter
-
-#: The random policy's returns of a run, next to its metrics.
-RANDOM_FILE = "random_policy.json"
-#: The latest evaluation's returns, ``[seeds, episodes]``, with its frame.
-EVAL_FILE = "evaluation.json"
 
 
 class RunDir:
@@ -38,7 +34,7 @@ class RunDir:
         self.frames_per_chunk = frames_per_chunk
         fresh = args.resume is None
         self.checkpoints = Checkpoints(
-            self.dir / "checkpoints", keep=args.keep_checkpoints, create=fresh
+            self.dir / CHECKPOINTS, keep=args.keep_checkpoints, create=fresh
         )
         step = self.checkpoints.latest_step
         if fresh and step is not None:
@@ -48,10 +44,15 @@ class RunDir:
                 f"{step * frames_per_chunk:,}): continue it with --resume {self.dir}, "
                 "or give another --logdir"
             )
-        self.metrics = self.dir / "metrics.jsonl"
+        self.metrics = self.dir / METRICS_FILE
         self.tb = None
         if fresh:
-            stale = [self.metrics, self.dir / "done", self.dir / RANDOM_FILE, self.dir / EVAL_FILE]
+            stale = [
+                self.metrics,
+                self.dir / DONE_FILE,
+                self.dir / RANDOM_FILE,
+                self.dir / EVAL_FILE,
+            ]
             for old in [*stale, *self.dir.glob("events.out.tfevents.*")]:
                 old.unlink(missing_ok=True)
 

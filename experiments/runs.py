@@ -17,6 +17,7 @@ import re
 import numpy as np
 
 from delayjax import delays, methods
+from experiments import layout
 
 #: Row order of the methods in tables, Table 1's (``delayjax.methods.NAMES``; unknown methods
 #: come after, alphabetically).
@@ -85,14 +86,14 @@ def load_run(path: str | pathlib.Path) -> Run:
     path = pathlib.Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"{path} is not a run directory")
-    config = _read_json(path / "config.json")
+    config = _read_json(path / layout.CONFIG_FILE)
     flags = config.get("flags", config) if isinstance(config, dict) else config
-    return Run(path, flags, _read_jsonl(path / "metrics.jsonl"))
+    return Run(path, flags, _read_jsonl(path / layout.METRICS_FILE))
 
 
 def is_finished(path: str | pathlib.Path) -> bool:
     """Whether the run directory has its ``done`` marker."""
-    return (pathlib.Path(path) / "done").is_file()
+    return layout.is_done(path)
 
 
 def series(run: Run, key: str) -> tuple[np.ndarray, np.ndarray]:
