@@ -1,48 +1,30 @@
 """The training job of ``experiments.train``, once its flags are checked: describe the run,
-train chunk by chunk, report, checkpoint, and stop cleanly.
-
-The chunks run in a worker thread, so that the main thread, which only waits, answers Ctrl-C
-and SIGTERM at once even while XLA compiles or runs a long chunk (a Python signal handler
-cannot run while its thread is inside XLA): the first signal says what will happen and stops
-after the current chunk, saving it; a second one quits without saving. Where nothing would be
-saved (``--no-logdir``, or no chunk finished since the start or the last checkpoint), the first
-signal quits at once.
+open or resume its run directory, and train it through :class:`experiments.hostloop.HostLoop`
+in a worker thread while the main thread answers signals (:class:`experiments.hostloop.Stop`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
 
 import jax
-import numpy as np
 
 from delayjax import __version__, delays, methods
 from delayjax.agent import param_count
 from delayjax.baselines import SACConfig, TRPOConfig
 from delayjax.checkpoint import CheckpointError, DamagedCheckpointError
 from delayjax.training import DATA_AXIS, SEED_AXIS
-from experiments import cpu_cost, layout, rundir, scores
+from experiments import cpu_cost, layout, rundir
 from experiments.build import Plan, RunParts, build, delay_config
 from experiments.flags import RunSpec, run_config
-from experiments.progress import Progress, format_duration, time_left
+from experiments.hostloop import HostLoop, Status, Stop
 from experiments.rows import (
-    SHOWN_LOSSES,
     Interval,
-    latest_returns,
-    legend,
-    non_finite,
-    report_row,
-    return_fields,
-    running_returns,
-    shown_return,
-    summary_line,
 )
 from experiments.runtime import CompileClock
 
@@ -109,7 +91,7 @@ def describe(loop, args: RunSpec, info: RunParts, config) -> None:
 
 
 def evaluation_text(args: RunSpec, plan: Plan) -> str:
-    """The plan's line on evaluation: how many episodes, how often (``_Job._report`` runs one
+    """The plan's line on evaluation: how many episodes, how often (``HostLoop._report`` runs one
     at every ``--eval-every``-th report and after the last) and the random policy's baseline."""
     if not args.eval_every:
         return "evaluation: none (--eval-every 0), and no random-policy baseline."
@@ -194,66 +176,6 @@ def _jsonable(tree: dict) -> dict:
     return json.loads(json.dumps(tree, default=str))
 
 
-@dataclasses.dataclass
-class Status:
-    """What the training thread tells the signal handler (host-side, one per run)."""
-
-    saving: bool  # a run directory to save into
-    since: str  # "the start" or "the checkpoint at frame N"
-    fresh_chunks: int = 0  # chunks finished since then (0: nothing to save)
-    chunk_start: float = math.nan  # perf_counter() when the current chunk began
-    chunk_seconds: float = math.nan  # how long the last whole chunk took, less compilation
-    last_good: Callable[[], str] = lambda: "nothing saved"
-
-
-class Stop:
-    """SIGINT / SIGTERM handlers for a run whose chunks run in another thread (module
-    docstring). ``requested``: finish the chunk, save and stop; ``quit``: leave now."""
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self, status: Status, clock=time.perf_counter) -> None:
-        self.status = status
-        self.requested = False
-        self.quit = threading.Event()
-        self._clock = clock
-        self._previous: dict = {}
-
-    def _say(self, text: str) -> None:
-        print(f"\n{text}", file=sys.stderr, flush=True)
-
-    def handle(self, signum=signal.SIGINT, frame=None) -> None:
-        s = self.status
-        if self.requested:
-            self._say(f"interrupted again: quitting without saving; {s.last_good()}.")
-            self.quit.set()
-        elif not s.saving:
-            self._say("interrupted: quitting now (--no-logdir: nothing is saved).")
-            self.quit.set()
-        elif s.fresh_chunks == 0:
-            self._say(
-                f"interrupted: nothing has been trained since {s.since}, so there is nothing to "
-                "save; quitting now."
-            )
-            self.quit.set()
-        else:
-            self.requested = True
-            left = s.chunk_seconds - (self._clock() - s.chunk_start)
-            when = format_duration(max(left, 1.0)) if math.isfinite(left) else "?"
-            self._say(
-                f"interrupted: stopping after the current chunk (about {when} left) and saving it; "
-                "press Ctrl-C again to quit without saving."
-            )
-
-    def __enter__(self) -> Stop:
-        self._previous = {s: signal.signal(s, self.handle) for s in self.SIGNALS}
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, handler in self._previous.items():
-            signal.signal(s, handler)
-
-
 def run(
     loop,
     args: RunSpec,
@@ -306,7 +228,7 @@ def run(
             config = full_config(args, loop, argv)
             (run_dir.dir / layout.CONFIG_FILE).write_text(json.dumps(config, indent=1) + "\n")
     stop, compile_clock = Stop(status, clock), CompileClock().install()
-    job = _Job(loop, args, info, run_dir, status, start, compile_clock, clock)
+    job = HostLoop(loop, args, info, run_dir, status, start, compile_clock, clock)
     outcome: dict = {}
 
     def work() -> None:
@@ -335,182 +257,3 @@ def _other_steps(err: CheckpointError, args: RunSpec) -> str:
     if isinstance(err, DamagedCheckpointError) and err.others:
         return f". Continue from another: --resume {args.resume} --from-step {err.others[-1]}"
     return ""
-
-
-class _Job:
-    """The training thread's side of :func:`run`."""
-
-    def __init__(
-        self,
-        loop,
-        args,
-        info,
-        run_dir,
-        status: Status,
-        start: float,
-        compile_clock: CompileClock,
-        clock: Callable[[], float] = time.perf_counter,
-    ) -> None:
-        self.loop, self.args, self.info, self.run_dir = loop, args, info, run_dir
-        self.status, self.start, self.compile, self.clock = status, start, compile_clock, clock
-        self.plan: Plan = info.plan
-        on = {"on": True, "off": False}.get(args.progress)
-        # The bar's clock leaves compilation out, so its rates and ETA are the programs'.
-        self.bar = Progress(
-            self.plan.frames, enabled=on, clock=lambda: self.clock() - self.compile.total
-        )
-        self.random = None  # the random policy's returns [eval_episodes]
-        self.last_eval = None  # the latest evaluation's returns [(seeds,) eval_episodes]
-
-    def train(self, state, first: int, interval: Interval, stop: Stop, carried=None) -> int:
-        """Trains from chunk ``first`` with the report's partial totals ``interval``;
-        ``carried``: each seed's latest finished return when resuming (``None``: none)."""
-        args, plan, run_dir, status, bar = self.args, self.plan, self.run_dir, self.status, self.bar
-        seeds = args.seeds
-        carried = np.full(seeds, np.nan) if carried is None else np.asarray(carried, np.float64)
-        costs: list[float] = []  # each chunk's seconds with its report's, less compilation
-        legend_shown = False
-        if self.info.eval_env is not None and args.random_baseline:
-            self.random = self._random_policy()
-            if run_dir is not None:
-                run_dir.write_random(self.random)
-        bar.print(f"compiling and running the first chunk ({plan.frames_per_chunk:,} frames)...")
-        bar.update(first * plan.frames_per_chunk, 0, {})
-        done, latest = first, {}
-        for i in range(first, plan.chunks):
-            t0, c0 = self.clock(), self.compile.total
-            status.chunk_start = t0
-            new, m = self.loop.chunk(state)
-            m = jax.device_get(m)
-            if stop.quit.is_set():  # the main thread has left without saving
-                return 130
-            frames = (i + 1) * plan.frames_per_chunk
-            updates = int(np.max(jax.device_get(new.train.updates)))
-            bad = non_finite(m)
-            if bad:
-                where = run_dir.last_good() if run_dir is not None else "nothing saved"
-                bar.close()
-                print(
-                    f"error: non-finite {', '.join(bad)} in the chunk ending at frame "
-                    f"{frames:,} (update {updates:,}); stopping. {where}.",
-                    file=sys.stderr,
-                )
-                return 1
-            state, done = new, i + 1
-            compiled = self.compile.total - c0
-            seconds = self.clock() - t0
-            interval.add(m, plan.frames_per_chunk, seconds, compiled)
-            status.chunk_seconds = seconds - compiled
-            status.fresh_chunks += 1
-            if np.min(m["updates_done"]) > 0:
-                latest["loss"] = float(np.mean(m["loss"]))
-                name = next(k for k in SHOWN_LOSSES if f"{k}_loss" in m)
-                latest[name] = float(np.mean(m[f"{name}_loss"]))
-            report = plan.is_report(i)
-            if report or bar.enabled:  # the running totals leave the device only to be shown
-                episodes = jax.device_get((state.episode_return, state.episode_length))
-                running = running_returns(*episodes, self.info.episode_steps)
-                recent = latest_returns(carried, interval)
-                latest["return"] = shown_return(return_fields(recent, running, seeds))
-            if report:
-                row = self._report(state, i, interval, frames, updates, recent, running)
-                interval, carried = Interval(), recent
-                left = time_left([*costs, self._spent(t0, c0)], plan.chunks - done)
-                if not legend_shown:
-                    bar.print(legend(self.info.episode_steps))
-                    legend_shown = True
-                bar.print(summary_line(row, self.loop.config.diag_steps, left))
-                if run_dir is not None:
-                    run_dir.log(row)
-                    reports = math.ceil(done / plan.chunks_per_report)
-                    if reports % args.checkpoint_every == 0 or done == plan.chunks:
-                        self._save(done, state, None)
-            shown = {k: latest[k] for k in ("return", "loss", *SHOWN_LOSSES) if k in latest}
-            bar.update(frames, updates, shown)
-            costs.append(self._spent(t0, c0))
-            if stop.requested and done < plan.chunks:
-                bar.close()
-                if run_dir.checkpoints.latest_step != done:
-                    self._save(done, state, interval)
-                print(
-                    f"interrupted: saved frame {run_dir.frame(done):,} to "
-                    f"{run_dir.checkpoints.directory}; continue with --resume {run_dir.dir}.",
-                    file=sys.stderr,
-                )
-                run_dir.close()
-                return 130
-        bar.close()
-        elapsed = self.clock() - self.start
-        text = f"done: {plan.frames:,} frames in {elapsed:.1f}s"
-        text += f" (compilation {self.compile.total:.1f}s)"
-        if run_dir is not None:
-            layout.mark_done(run_dir.dir)
-            run_dir.close()
-            text += f"; saved in {run_dir.dir} (curves: python -m experiments.plot {run_dir.dir})"
-        print(text + ".")
-        if self.last_eval is None:
-            print("score: not measured (--eval-every 0: no evaluation).")
-        elif self.random is None:
-            print(
-                f"score after {plan.frames:,} frames: evaluation return "
-                f"{self.last_eval.mean():.1f} (no random policy measured: --no-random-baseline)."
-            )
-        else:
-            print(scores.score_line(self.args.task, self.last_eval, self.random, plan.frames))
-        return 0
-
-    def _spent(self, t0: float, c0: float) -> float:
-        """Seconds since ``t0`` less the compilation since the compile clock read ``c0``."""
-        return self.clock() - t0 - (self.compile.total - c0)
-
-    def _save(self, done: int, state, interval: Interval | None) -> None:
-        self.run_dir.save(done, state, self.args, interval)
-        self.status.fresh_chunks = 0
-        self.status.since = f"the checkpoint at frame {self.run_dir.frame(done):,}"
-
-    def _random_policy(self) -> np.ndarray:
-        """A uniformly random policy's returns on the evaluation env (``[eval_episodes]``)."""
-        env, steps = self.info.eval_env, self.info.eval_steps
-        self.bar.print(f"measuring a random policy's return ({env.num_envs} episodes)...")
-        fun = jax.jit(lambda k: scores.random_returns(env, k, steps))
-        ret = np.asarray(jax.device_get(fun(jax.random.key(self.args.seed + 2))), np.float64)
-        spread = f" ± {ret.std(ddof=1):.1f}" if ret.size > 1 else ""
-        self.bar.print(
-            f"random policy: evaluation return {ret.mean():.1f}{spread} over {ret.size} "
-            f"episodes of {self.args.task} (uniform actions; a perfect episode is "
-            f"{scores.TASK_MAX:.0f})."
-        )
-        return ret
-
-    def _report(
-        self,
-        state,
-        i: int,
-        interval: Interval,
-        frames: int,
-        updates: int,
-        recent: np.ndarray,
-        running: np.ndarray,
-    ) -> dict:
-        """Diagnostics (once training started), evaluation when due, and the metrics row."""
-        args, plan = self.args, self.plan
-        key = jax.random.fold_in(jax.random.key(args.seed + 1), i)
-        diag = {}
-        c0 = self.compile.total
-        if updates > 0:
-            diag = jax.device_get(self.loop.diagnose(state, key))
-        evaluation = None
-        report = math.ceil((i + 1) / plan.chunks_per_report)
-        last = i + 1 == plan.chunks
-        if self.info.eval_env is not None and (report % args.eval_every == 0 or last):
-            env, steps = self.info.eval_env, self.info.eval_steps
-            ret = self.loop.evaluate(state, env, jax.random.fold_in(key, 1), steps)
-            evaluation = np.asarray(jax.device_get(ret), np.float64)
-            self.last_eval = evaluation
-            if self.run_dir is not None:
-                self.run_dir.write_evaluation(frames, evaluation)
-        interval.compile_s += self.compile.total - c0  # the report's programs compile once
-        elapsed = self.clock() - self.start
-        return report_row(
-            interval, frames, updates, elapsed, args.seeds, diag, evaluation, recent, running
-        )

@@ -209,7 +209,7 @@ def test_the_plan_says_how_often_evaluation_runs():
         every, reports = int(rng.integers(1, 12)), int(rng.integers(1, 40))
         plan = build.Plan(reports, 1, 1, 16)
         args = flags.parse_args(["--preset", "debug", "--eval-every", str(every)])
-        # the reports that _Job._report evaluates after: report % every == 0 or the last
+        # the reports that HostLoop._report evaluates after: report % every == 0 or the last
         count = sum(1 for r in range(1, reports + 1) if r % every == 0 or r == reports)
         text = job.evaluation_text(args, plan)
         assert f", {count} in all;" in text, (every, reports, text)
