@@ -16,8 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from delayjax._checks import nonnegative_int
-from delayjax.delay_specs import PMF_TOLERANCE, read_spec
+from delayjax.delay_specs import PMF_TOLERANCE as PMF_TOLERANCE  # re-exported
 from delayjax.delay_specs import SPEC_FORMS as SPEC_FORMS  # re-exported
+from delayjax.delay_specs import check_probabilities, read_spec
 
 
 def check_dmax(dmax: object, name: str = "dmax") -> int:
@@ -50,17 +51,7 @@ def validate_pmf(
                 f"a delay pmf for dmax={dmax} needs {dmax + 1} entries (delays 0..{dmax}), "
                 f"got {p.size}"
             )
-    if not np.all(np.isfinite(p)):
-        raise ValueError(
-            f"delay pmf has non-finite entries at delays {np.flatnonzero(~np.isfinite(p)).tolist()}"
-        )
-    if np.any(p < 0):
-        raise ValueError(
-            f"delay pmf has negative entries at delays {np.flatnonzero(p < 0).tolist()}"
-        )
-    total = float(p.sum())
-    if abs(total - 1.0) > PMF_TOLERANCE:
-        raise ValueError(f"delay pmf sums to {total!r}, not 1 (tolerance {PMF_TOLERANCE})")
+    check_probabilities(p.tolist())  # the entries, as the spec grammar checks them
     return p
 
 

@@ -275,7 +275,13 @@ class Dreamer:
         """The states ``[E, horizon]`` after each step of ``issued`` ``[E, horizon, A]`` from
         ``post`` ``[E]`` (``p`` the RSSM's parameters): undelayed, every issued action executes
         (``report``, ``pmf`` and ``ages`` unused, as the delay-aware agent's ``predict`` takes
-        them); ``z`` sampled, or carried as its law with ``laws`` (``beliefs.mean_step``)."""
+        them); ``z`` sampled, or carried as its law with ``laws`` (:meth:`rollout`)."""
+        return self.rollout(p, post, issued[:, :horizon], key, laws)
+
+    def rollout(self, p, post, actions, key, laws=False) -> RSSMState:
+        """The states ``[E, H]`` after executing ``actions`` ``[E, H, A]`` from ``post`` ``[E]``
+        with the prior: ``z`` sampled with ``split(key, H)`` (``RSSM.img_step``), or with
+        ``laws`` carried as its law (``beliefs.mean_step``)."""
         law_step = jax.vmap(mean_step(self.rssm, p))
 
         def step(state: RSSMState, xs) -> tuple[RSSMState, RSSMState]:
@@ -285,7 +291,7 @@ class Dreamer:
 
         if laws:
             post = RSSMState(post.deter, post.stoch.astype(jnp.float32))
-        xs = (jnp.swapaxes(issued[:, :horizon], 0, 1), jax.random.split(key, horizon))
+        xs = (jnp.swapaxes(actions, 0, 1), jax.random.split(key, actions.shape[1]))
         return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), jax.lax.scan(step, post, xs)[1])
 
     def diagnose(self, state: TrainState, batch: dict, key: jax.Array, steps: int, micro: int):

@@ -16,8 +16,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from delayjax.delays.wrapper import AgentObservation
-from delayjax.dreamer.beliefs import mean_step, take_age
-from delayjax.dreamer.branches import StepInput, gumbel_noise, swap_tree, where
+from delayjax.dreamer.beliefs import mean_step
+from delayjax.dreamer.branches import StepInput, gumbel_noise, where
 from delayjax.dreamer.rssm import RSSMState
 from delayjax.expected import expected_latent
 
@@ -147,24 +147,10 @@ class DelayedActing:
         if ages is None:
             ages = belief.path(pmf, report, horizon, self.model)
 
-        law_step = jax.vmap(mean_step(self.rssm, p))
-
-        def step(state, inputs):
-            i, k = inputs
-            window = jax.lax.dynamic_slice_in_dim(issued, i, d + 1, 1)
-            action = take_age(window, ages[:, i])
-            if laws:
-                state = law_step(state, action)
-            else:
-                state, _ = self.rssm.img_step(p, state, action, k)
-            return state, state
-
-        if laws:
-            post = RSSMState(post.deter, post.stoch.astype(jnp.float32))
-
-        keys = jax.random.split(key, horizon)
-        _, states = jax.lax.scan(step, post, (jnp.arange(horizon), keys))
-        return swap_tree(states)
+        # step i executes issued[i + d - e_i]
+        at = jnp.arange(horizon)[None] + d - ages.astype(jnp.int32)
+        actions = jnp.take_along_axis(issued, at[..., None], 1)
+        return self.rollout(p, post, actions, key, laws)
 
     def _expected_now(
         self, p, post, issued, report, key, pmf, horizon=None, laws=False
